@@ -1,0 +1,1 @@
+"""Tools that turn demonstrations into WebDataset episode shards with a manifest."""

@@ -1,0 +1,3 @@
+"""dit-policy: multi-task, language-conditioned diffusion-transformer robot policies."""
+
+__version__ = "0.1.0"

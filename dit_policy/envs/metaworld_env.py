@@ -1,0 +1,155 @@
+"""MetaWorld v3 (Sawyer) helpers shared by demo generation and evaluation.
+
+One place defines: the MT10 task list, the language instructions (train paraphrases and held-out
+paraphrases), how an environment is built with its goal observable, how a reset is seeded, and the
+scripted expert of each task. Train and eval reset seeds come from disjoint integer ranges, so an
+evaluation never replays a goal seen in the demonstrations.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+MT10_TASKS: tuple[str, ...] = (
+    "reach-v3",
+    "push-v3",
+    "pick-place-v3",
+    "door-open-v3",
+    "drawer-open-v3",
+    "drawer-close-v3",
+    "button-press-topdown-v3",
+    "peg-insert-side-v3",
+    "window-open-v3",
+    "window-close-v3",
+)
+
+SUITES: dict[str, tuple[str, ...]] = {"mt10": MT10_TASKS}
+
+# task -> (train paraphrases, held-out paraphrases). Held-out ones never appear in demonstrations.
+INSTRUCTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "reach-v3": (
+        ("reach to the goal position", "move the gripper to the target", "reach the red goal"),
+        ("bring the hand to the target point", "go to the goal location"),
+    ),
+    "push-v3": (
+        ("push the puck to the goal", "slide the puck to the target", "push the block to the goal"),
+        ("shove the puck onto the target", "move the puck to the goal by pushing"),
+    ),
+    "pick-place-v3": (
+        ("pick up the puck and place it at the goal", "grasp the puck and put it on the target",
+         "pick and place the puck at the goal"),
+        ("lift the puck and set it down at the target", "take the puck to the goal through the air"),
+    ),
+    "door-open-v3": (
+        ("open the door", "swing the door open", "pull the door open"),
+        ("open the door by its handle", "make the door open"),
+    ),
+    "drawer-open-v3": (
+        ("open the drawer", "pull the drawer open", "slide the drawer out"),
+        ("pull out the drawer", "draw the drawer open"),
+    ),
+    "drawer-close-v3": (
+        ("close the drawer", "push the drawer shut", "slide the drawer closed"),
+        ("shut the drawer", "push the drawer in"),
+    ),
+    "button-press-topdown-v3": (
+        ("press the button from the top", "push the button down", "press the button down from above"),
+        ("push down on the button", "hit the button from above"),
+    ),
+    "peg-insert-side-v3": (
+        ("insert the peg into the hole", "put the peg in the side hole", "slide the peg into the hole"),
+        ("push the peg into the opening", "fit the peg into the hole from the side"),
+    ),
+    "window-open-v3": (
+        ("open the window", "slide the window open", "push the window open"),
+        ("move the window to open it", "slide open the window"),
+    ),
+    "window-close-v3": (
+        ("close the window", "slide the window closed", "push the window shut"),
+        ("shut the window", "slide the window shut"),
+    ),
+}
+
+EXPERT_CLASS: dict[str, str] = {"peg-insert-side-v3": "SawyerPegInsertionSideV3Policy"}
+
+STATE_NAMES: list[str] = (
+    [f"hand_{a}" for a in "xyz"]
+    + ["gripper_dist"]
+    + [f"obj1_pos_{a}" for a in "xyz"]
+    + [f"obj1_quat_{a}" for a in "wxyz"]
+    + [f"obj2_pos_{a}" for a in "xyz"]
+    + [f"obj2_quat_{a}" for a in "wxyz"]
+)
+STATE_NAMES = STATE_NAMES + [f"prev_{n}" for n in STATE_NAMES] + [f"goal_{a}" for a in "xyz"]
+ACTION_NAMES: list[str] = ["delta_x", "delta_y", "delta_z", "gripper"]
+
+EMBODIMENT: dict = {
+    "name": "sawyer_metaworld",
+    "state_dim": 39,
+    "action_dim": 4,
+    "state_names": STATE_NAMES,
+    "action_names": ACTION_NAMES,
+    "fps": 80,  # MuJoCo dt 0.0025 s x frame_skip 5 = 12.5 ms per control step
+    "action_space": "delta_eef_xyz+gripper",
+    "cameras": [],
+}
+
+MAX_EPISODE_STEPS = 200
+_SEED_STRIDE_TASK = 1_000_000  # episodes per task and split can never collide below this
+_SEED_OFFSET = {"train": 0, "eval": 1_000_000_000}
+
+
+def suite_tasks(suite: str) -> tuple[str, ...]:
+    if suite not in SUITES:
+        raise ValueError(f"unknown MetaWorld suite '{suite}', expected one of {sorted(SUITES)}")
+    return SUITES[suite]
+
+
+def episode_seed(split: str, seed: int, task: str, episode: int) -> int:
+    """Reset seed for (split, seed, task, episode). Train and eval ranges are disjoint by construction."""
+    if split not in _SEED_OFFSET:
+        raise ValueError(f"split must be 'train' or 'eval', got '{split}'")
+    if not 0 <= episode < 10_000 or not 0 <= seed < 99:
+        raise ValueError(f"episode must be in [0, 10000) and seed in [0, 99), got {episode=} {seed=}")
+    task_idx = sorted(INSTRUCTIONS).index(task)
+    return _SEED_OFFSET[split] + seed * 10 * _SEED_STRIDE_TASK + task_idx * _SEED_STRIDE_TASK + episode
+
+
+def make_env(task: str):
+    """A goal-observable MetaWorld v3 env for `task` whose resets are driven by `reset(env, seed)`."""
+    import metaworld  # imported lazily: building the env module is slow
+
+    envs = metaworld.env_dict.ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+    key = f"{task}-goal-observable"
+    if key not in envs:
+        raise ValueError(f"unknown MetaWorld task '{task}'")
+    env = envs[key]()
+    env._freeze_rand_vec = False
+    env.seeded_rand_vec = True
+    env.max_path_length = 10_000  # our runner enforces its own episode limit
+    return env
+
+
+def reset(env, seed: int) -> np.ndarray:
+    """Reset `env` to the object/goal layout determined by `seed`. Returns the float32 state [39]."""
+    env.seed(int(seed))
+    obs, _ = env.reset()
+    return obs.astype(np.float32)
+
+
+def step(env, action: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Step with an action clipped to [-1, 1]. Returns (state [39] float32, success)."""
+    obs, _, _, _, info = env.step(np.clip(action, -1.0, 1.0))
+    return obs.astype(np.float32), bool(info["success"])
+
+
+def make_expert(task: str):
+    """The scripted expert of `task` (metaworld.policies): `expert.get_action(obs) -> [4]`."""
+    import metaworld.policies as policies
+
+    warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
+    base = task.removesuffix("-v3")
+    name = EXPERT_CLASS.get(task, "Sawyer" + "".join(w.capitalize() for w in base.split("-")) + "V3Policy")
+    return getattr(policies, name)()
