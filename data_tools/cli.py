@@ -1,0 +1,119 @@
+"""`dit-data`: generate, inspect and validate episode-shard datasets.
+
+    dit-data generate metaworld --suite mt10 --episodes-per-task 50 --out data/mt10 [--workers 4]
+    dit-data inspect data/mt10
+    dit-data validate data/mt10
+
+Bad input ends with one line, `dit-data: error: ...`, and a non-zero exit status.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _non_negative(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argparse parser of `dit-data` with its subcommands."""
+    parser = argparse.ArgumentParser(prog="dit-data", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{generate,inspect,validate}")
+
+    gen = sub.add_parser("generate", help="generate demonstrations from a simulator's scripted experts")
+    sources = gen.add_subparsers(dest="source", required=True, metavar="{metaworld}")
+    mw = sources.add_parser("metaworld", help="MetaWorld v3 scripted experts (Sawyer, state only)")
+    mw.add_argument("--suite", default="mt10", help="task suite (default: mt10)")
+    mw.add_argument("--tasks", nargs="+", default=None, help="only these tasks of the suite")
+    mw.add_argument("--episodes-per-task", type=_positive, required=True, help="successful episodes per task")
+    mw.add_argument("--out", required=True, help="output dataset directory")
+    mw.add_argument("--workers", type=_positive, default=None, help="worker processes (default: CPUs, <= 8)")
+    mw.add_argument("--seed", type=_non_negative, default=0, help="dataset seed in [0, 99) (default: 0)")
+    mw.add_argument("--episodes-per-shard", type=_positive, default=100, help="episodes per tar shard")
+    mw.add_argument("--extra-steps", type=_non_negative, default=5, help="steps recorded after success")
+    mw.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
+    mw.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    ins = sub.add_parser("inspect", help="print a human summary of a dataset")
+    ins.add_argument("dataset", help="dataset directory (holding manifest.json)")
+    val = sub.add_parser("validate", help="read every sample and report corrupt samples or shards")
+    val.add_argument("dataset", help="dataset directory (holding manifest.json)")
+    return parser
+
+
+def _generate(args: argparse.Namespace) -> int:
+    from data_tools.metaworld_gen import GenerationError, generate_metaworld
+
+    start = time.perf_counter()
+    try:
+        manifest = generate_metaworld(
+            args.out,
+            suite=args.suite,
+            episodes_per_task=args.episodes_per_task,
+            workers=args.workers,
+            seed=args.seed,
+            episodes_per_shard=args.episodes_per_shard,
+            extra_steps=args.extra_steps,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
+            tasks=args.tasks,
+        )
+    except GenerationError as e:
+        raise SystemExit(f"dit-data: error: {e}") from None
+    failed = sum(manifest["provenance"]["failed_episodes"].values())
+    print(
+        f"wrote {manifest['num_episodes']} episodes ({manifest['num_frames']} frames, {failed} failed "
+        f"rollouts dropped) in {len(manifest['shards'])} shards to {args.out} "
+        f"in {time.perf_counter() - start:.1f} s"
+    )
+    return 0
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from data_tools.inspect_tools import inspect_dataset
+
+    print(inspect_dataset(args.dataset))
+    return 0
+
+
+def _validate(args: argparse.Namespace) -> int:
+    from data_tools.inspect_tools import validate_dataset
+
+    report = validate_dataset(args.dataset)
+    for where, reason in report.problems:
+        print(f"CORRUPT {where}: {reason}")
+    status = "OK" if report.ok else f"{len(report.problems)} problem(s)"
+    print(f"validated {report.episodes} episodes, {report.frames} frames in {report.shards} shards: {status}")
+    return 0 if report.ok else 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `dit-data` console script."""
+    args = build_parser().parse_args(argv)
+    handlers = {"generate": _generate, "inspect": _inspect, "validate": _validate}
+    try:
+        code = handlers[args.command](args)
+    except (ValueError, FileNotFoundError, FileExistsError) as e:
+        raise SystemExit(f"dit-data: error: {e}") from None
+    except KeyboardInterrupt:
+        raise SystemExit("dit-data: interrupted; nothing was written to the output directory") from None
+    if code:
+        raise SystemExit(code)
+    return code
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,269 @@
+"""Scripted-expert MetaWorld v3 demonstrations, written as episode shards (`data_tools.shards`).
+
+Per task, episode indices 0, 1, 2, ... are rolled out with the task's scripted expert from the reset
+seed `metaworld_env.episode_seed("train", seed, task, index)`. An episode is recorded until `extra_steps`
+steps after its first success (or `MAX_EPISODE_STEPS`); failed episodes are dropped and counted, and the
+first `episodes_per_task` successful indices are kept. Because a rollout depends only on its reset seed,
+the output is the same for any number of workers.
+
+Work is cut into chunks of (task, index range) and spread over a process pool (forkserver, or spawn
+where there is no forkserver); each worker builds one env per task and reuses it. Episodes are written
+in round-robin task order (ordinal 0 of every task, then ordinal 1, ...), so every shard mixes all tasks
+and a streaming shuffle buffer sees all tasks early. Each episode gets one train paraphrase of its task,
+cycling through them; held-out paraphrases never appear in the data.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import math
+import multiprocessing as mp
+import signal
+import sys
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+import dit_policy
+from data_tools.shards import Episode, check_output_dir, write_dataset
+from dit_policy.envs import metaworld_env as mw
+
+CHUNK_EPISODES = 10  # episodes per work item; fixed so scheduling never depends on the worker count
+MAX_EPISODE_INDEX = 10_000  # episode_seed accepts indices below this
+
+
+class GenerationError(RuntimeError):
+    """A scripted expert failed too often to yield the requested number of successful episodes."""
+
+
+@dataclass
+class Rollout:
+    """One expert rollout: states [T,39] float32 (observed before each action), actions [T,4] float32."""
+
+    task: str
+    episode: int
+    seed: int
+    state: np.ndarray
+    action: np.ndarray
+    success: bool
+    success_step: int | None
+
+
+def rollout(env, expert, task: str, episode: int, seed: int, extra_steps: int = 5) -> Rollout:
+    """Run `expert` in `env` from the reset seed of (train, seed, task, episode) and record it.
+
+    Stops `extra_steps` steps after the first success, or after `MAX_EPISODE_STEPS` steps. The recorded
+    actions are the clipped float32 actions actually sent to the env.
+    """
+    reset_seed = mw.episode_seed("train", seed, task, episode)
+    obs = mw.reset(env, reset_seed)
+    states: list[np.ndarray] = []
+    actions: list[np.ndarray] = []
+    success_step: int | None = None
+    for t in range(mw.MAX_EPISODE_STEPS):
+        action = np.clip(expert.get_action(obs), -1.0, 1.0).astype(np.float32)
+        states.append(obs)
+        actions.append(action)
+        obs, success = mw.step(env, action)
+        if success and success_step is None:
+            success_step = t
+        if success_step is not None and t >= success_step + extra_steps:
+            break
+    return Rollout(
+        task, episode, reset_seed, np.stack(states), np.stack(actions), success_step is not None, success_step
+    )
+
+
+_ENV_CACHE: dict[str, tuple] = {}  # per process: task -> (env, expert), built on first use
+
+
+def _env_and_expert(task: str) -> tuple:
+    if task not in _ENV_CACHE:
+        _ENV_CACHE[task] = (mw.make_env(task), mw.make_expert(task))
+    return _ENV_CACHE[task]
+
+
+def _run_chunk(work: tuple[str, int, int, int, int]) -> list[Rollout]:
+    """Worker entry point: roll out episodes [start, stop) of `task`."""
+    task, start, stop, seed, extra_steps = work
+    env, expert = _env_and_expert(task)
+    return [rollout(env, expert, task, ep, seed, extra_steps) for ep in range(start, stop)]
+
+
+def _worker_init() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C and stops the pool
+
+
+def _pool(workers: int):
+    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    ctx = mp.get_context(method)
+    if method == "forkserver":
+        ctx.set_forkserver_preload(["metaworld", "metaworld.policies", "data_tools.metaworld_gen"])
+    return ctx.Pool(workers, initializer=_worker_init)
+
+
+def collect_rollouts(
+    tasks: Sequence[str],
+    episodes_per_task: int,
+    seed: int = 0,
+    extra_steps: int = 5,
+    workers: int = 1,
+    progress: bool = True,
+) -> tuple[dict[str, list[Rollout]], dict[str, int]]:
+    """The first `episodes_per_task` successful rollouts of each task, and each task's failure count.
+
+    Runs in rounds: each round attempts the missing count plus a 5% margin for every task still short.
+    Failures are counted only below the last kept index, so the counts do not depend on the margin.
+    """
+    attempts_cap = min(MAX_EPISODE_INDEX, 2 * episodes_per_task + 20)
+    done: dict[str, dict[int, Rollout]] = {t: {} for t in tasks}
+    next_index = dict.fromkeys(tasks, 0)
+
+    def successes(task: str) -> int:
+        return sum(r.success for r in done[task].values())
+
+    first_round_chunks = len(tasks) * math.ceil(math.ceil(1.05 * episodes_per_task) / CHUNK_EPISODES)
+    workers = min(workers, first_round_chunks)
+    failed = 0
+    bar = tqdm(total=0, unit="ep", desc="metaworld episodes", disable=not progress, dynamic_ncols=True)
+    pool = _pool(workers) if workers > 1 else None
+    try:
+        while short := [t for t in tasks if successes(t) < episodes_per_task]:
+            work = []
+            for task in short:
+                if next_index[task] >= attempts_cap:
+                    raise GenerationError(
+                        f"the {task} expert succeeded only {successes(task)} times in "
+                        f"{next_index[task]} episodes; need {episodes_per_task}"
+                    )
+                missing = episodes_per_task - successes(task)
+                stop = min(attempts_cap, next_index[task] + missing + math.ceil(0.05 * missing))
+                work += [
+                    (task, s, min(s + CHUNK_EPISODES, stop), seed, extra_steps)
+                    for s in range(next_index[task], stop, CHUNK_EPISODES)
+                ]
+                next_index[task] = stop
+            bar.total += sum(w[2] - w[1] for w in work)
+            bar.refresh()
+            results = pool.imap_unordered(_run_chunk, work) if pool else map(_run_chunk, work)
+            for chunk in results:
+                for r in chunk:
+                    done[r.task][r.episode] = r
+                    failed += not r.success
+                bar.update(len(chunk))
+                bar.set_postfix(failed=failed)
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+        else:
+            _ENV_CACHE.clear()  # don't keep MuJoCo envs alive in a caller's (e.g. the trainer's) process
+    kept: dict[str, list[Rollout]] = {}
+    failures: dict[str, int] = {}
+    for task in tasks:
+        ordered = [done[task][i] for i in sorted(done[task])]
+        kept[task] = [r for r in ordered if r.success][:episodes_per_task]
+        last = kept[task][-1].episode
+        failures[task] = sum(not r.success for r in ordered if r.episode < last)
+    return kept, failures
+
+
+def _episodes(kept: dict[str, list[Rollout]], tasks: Sequence[str], dataset: str) -> Iterator[Episode]:
+    """Shard order: ordinal-major, task-minor (every task's k-th episode, then the (k+1)-th)."""
+    n = max(len(v) for v in kept.values())
+    for k in range(n):
+        for task in tasks:
+            if k >= len(kept[task]):
+                continue
+            r = kept[task][k]
+            train = mw.INSTRUCTIONS[task][0]
+            instruction = train[k % len(train)]
+            length = len(r.state)
+            meta = {
+                "dataset": dataset,
+                "embodiment": mw.EMBODIMENT["name"],
+                "task": task,
+                "instruction": instruction,
+                "segments": [{"start": 0, "end": length, "instruction": instruction}],
+                "fps": mw.EMBODIMENT["fps"],
+                "length": length,
+                "seed": r.seed,
+                "episode": r.episode,
+                "success_step": r.success_step,
+            }
+            yield Episode(key=f"{task}__{r.episode:05d}", meta=meta, state=r.state, action=r.action)
+
+
+def generate_metaworld(
+    out_dir: str | Path,
+    suite: str = "mt10",
+    episodes_per_task: int = 50,
+    workers: int | None = None,
+    seed: int = 0,
+    episodes_per_shard: int = 100,
+    extra_steps: int = 5,
+    overwrite: bool = False,
+    progress: bool = True,
+    tasks: Sequence[str] | None = None,
+) -> dict:
+    """Generate scripted-expert demos for `suite` (or the `tasks` subset of it) into `out_dir`.
+
+    Returns the manifest that was written to `out_dir/manifest.json`. `workers=None` uses up to 8 CPUs.
+    Raises ValueError for bad arguments and FileExistsError if `out_dir` is non-empty and not `overwrite`.
+    """
+    suite_tasks = mw.suite_tasks(suite)
+    tasks = list(suite_tasks if tasks is None else tasks)
+    unknown = [t for t in tasks if t not in suite_tasks]
+    if unknown or not tasks or len(set(tasks)) != len(tasks):
+        raise ValueError(f"tasks must be distinct tasks of suite {suite!r}, got {tasks}")
+    if episodes_per_task < 1:
+        raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
+    if episodes_per_task > MAX_EPISODE_INDEX // 2 - 10:
+        raise ValueError(
+            f"episodes_per_task must be <= {MAX_EPISODE_INDEX // 2 - 10}, got {episodes_per_task}"
+        )
+    if extra_steps < 0:
+        raise ValueError(f"extra_steps must be >= 0, got {extra_steps}")
+    if episodes_per_shard < 1:
+        raise ValueError(f"episodes_per_shard must be >= 1, got {episodes_per_shard}")
+    mw.episode_seed("train", seed, tasks[0], 0)  # validates the seed range
+    if workers is None:
+        workers = min(mp.cpu_count(), 8)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    check_output_dir(out_dir, overwrite)  # fail before spending minutes on rollouts
+
+    dataset = f"metaworld_{suite}"
+    provenance = {
+        "generator": "data_tools.metaworld_gen",
+        "dit_policy_version": dit_policy.__version__,
+        "metaworld_version": importlib.metadata.version("metaworld"),
+        "suite": suite,
+        "seed": seed,
+        "episodes_per_task": episodes_per_task,
+        "extra_steps": extra_steps,
+        "max_episode_steps": mw.MAX_EPISODE_STEPS,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "command": list(sys.argv),
+    }
+    kept, failures = collect_rollouts(tasks, episodes_per_task, seed, extra_steps, workers, progress)
+    provenance["failed_episodes"] = failures
+    instructions = {
+        t: {"train": list(mw.INSTRUCTIONS[t][0]), "heldout": list(mw.INSTRUCTIONS[t][1])} for t in tasks
+    }
+    return write_dataset(
+        out_dir,
+        _episodes(kept, tasks, dataset),
+        embodiment=mw.EMBODIMENT,
+        dataset_name=dataset,
+        tasks=tasks,
+        instructions=instructions,
+        provenance=provenance,
+        episodes_per_shard=episodes_per_shard,
+        overwrite=overwrite,
+    )

@@ -1,0 +1,318 @@
+"""Episode shards: the on-disk format every generator and converter writes, and its manifest.
+
+One WebDataset sample holds one whole episode:
+
+    <key>.meta.json    dataset, embodiment, task, instruction, segments, fps, length, ...
+    <key>.state.npy    float32 [T, state_dim]
+    <key>.action.npy   float32 [T, action_dim]
+    <key>.<extra>      optional extra files (e.g. compressed camera frames), stored verbatim
+
+`write_dataset` streams episodes into `shard-000000.tar`, ... inside a temporary directory next to
+the target, writes `manifest.json` (embodiment spec, shard list, counts, normalization stats,
+instructions, provenance) and only then renames the directory into place, so an interrupted run never
+leaves a dataset that looks complete. Tar headers carry a fixed mtime (`SOURCE_DATE_EPOCH`, default 0),
+so the same episodes always give byte-identical shards.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import tarfile
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+FORMAT_VERSION = 1
+MANIFEST_NAME = "manifest.json"
+SHARD_PATTERN = "shard-{:06d}.tar"
+STAT_KEYS = ("mean", "std", "min", "max", "q01", "q99")
+REQUIRED_MANIFEST_KEYS = (
+    "format_version",
+    "dataset",
+    "embodiment",
+    "shards",
+    "num_episodes",
+    "num_frames",
+    "stats",
+    "tasks",
+    "instructions",
+)
+REQUIRED_EMBODIMENT_KEYS = ("name", "state_dim", "action_dim")
+REQUIRED_META_KEYS = ("dataset", "embodiment", "task", "instruction", "segments", "fps", "length")
+GENERATE_HINT = "dit-data generate metaworld --suite mt10 --episodes-per-task 50 --out {path}"
+
+
+@dataclass
+class Episode:
+    """One episode ready to be written as one WebDataset sample.
+
+    Args:
+        key: unique sample key; no '.' or '/' (WebDataset splits file names at the first dot).
+        meta: JSON-serializable metadata; must hold `REQUIRED_META_KEYS` (`length` is filled in if absent).
+        state: [T, state_dim] observations; state[t] is observed before action[t] is taken.
+        action: [T, action_dim] actions actually executed.
+        extras: extra files of the sample, name -> bytes (e.g. {"cam_front.mp4": b"..."}).
+    """
+
+    key: str
+    meta: dict
+    state: np.ndarray
+    action: np.ndarray
+    extras: dict[str, bytes] = field(default_factory=dict)
+
+
+def compute_stats(arrays: list[np.ndarray]) -> dict[str, list[float]]:
+    """Per-dimension mean/std/min/max/q01/q99 over all rows of `arrays` (each [T, D]), in float64.
+
+    `std` is the population standard deviation (ddof=0). Values are plain Python floats, ready for JSON.
+    """
+    if not arrays:
+        raise ValueError("compute_stats needs at least one array")
+    dims = {a.shape[-1] if a.ndim == 2 else None for a in arrays}
+    if len(dims) != 1 or None in dims:
+        raise ValueError(
+            f"compute_stats needs 2-D arrays with one shared last dim, got shapes "
+            f"{sorted({a.shape for a in arrays})[:4]}"
+        )
+    x = np.concatenate([np.asarray(a, dtype=np.float64) for a in arrays], axis=0)  # (N, D)
+    if x.shape[0] == 0:
+        raise ValueError("compute_stats got zero rows")
+    q01, q99 = np.quantile(x, [0.01, 0.99], axis=0)
+    values = {
+        "mean": x.mean(axis=0),
+        "std": x.std(axis=0),
+        "min": x.min(axis=0),
+        "max": x.max(axis=0),
+        "q01": q01,
+        "q99": q99,
+    }
+    return {k: [float(v) for v in values[k]] for k in STAT_KEYS}
+
+
+def check_output_dir(out_dir: str | Path, overwrite: bool) -> Path:
+    """Refuse to write into an existing non-empty directory (or a file) unless `overwrite`."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"output path {out} exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise FileExistsError(f"output directory {out} is not empty; pass --overwrite to replace it")
+    return out
+
+
+def _npy_bytes(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, array, allow_pickle=False)
+    return buf.getvalue()
+
+
+def _encode(ep: Episode, embodiment: Mapping) -> tuple[dict[str, bytes], np.ndarray, np.ndarray]:
+    """Check one episode against the embodiment and encode its files. Raises ValueError naming the key."""
+    if not ep.key or "." in ep.key or "/" in ep.key:
+        raise ValueError(f"episode key {ep.key!r} must be non-empty and contain no '.' or '/'")
+    state = np.asarray(ep.state, dtype=np.float32)
+    action = np.asarray(ep.action, dtype=np.float32)
+    s_dim, a_dim = int(embodiment["state_dim"]), int(embodiment["action_dim"])
+    if state.ndim != 2 or state.shape[1] != s_dim:
+        raise ValueError(f"episode {ep.key}: state shape {state.shape}, expected [T, {s_dim}]")
+    if action.ndim != 2 or action.shape[1] != a_dim:
+        raise ValueError(f"episode {ep.key}: action shape {action.shape}, expected [T, {a_dim}]")
+    if len(state) != len(action) or len(state) == 0:
+        raise ValueError(f"episode {ep.key}: state has {len(state)} frames, action {len(action)}")
+    if not (np.isfinite(state).all() and np.isfinite(action).all()):
+        raise ValueError(f"episode {ep.key}: state/action contain NaN or inf")
+    meta = dict(ep.meta)
+    meta.setdefault("length", len(state))
+    missing = [k for k in REQUIRED_META_KEYS if k not in meta]
+    if missing:
+        raise ValueError(f"episode {ep.key}: meta lacks {missing}")
+    if meta["length"] != len(state):
+        raise ValueError(f"episode {ep.key}: meta length {meta['length']} != {len(state)} frames")
+    files = {
+        "meta.json": json.dumps(meta, sort_keys=True).encode(),
+        "state.npy": _npy_bytes(state),
+        "action.npy": _npy_bytes(action),
+    }
+    for name, data in ep.extras.items():
+        if name in files:
+            raise ValueError(f"episode {ep.key}: extra file {name!r} clashes with a standard file")
+        files[name] = bytes(data)
+    return files, state, action
+
+
+def _install(tmp: Path, out: Path, overwrite: bool) -> None:
+    """Move the finished `tmp` directory to `out`, replacing `out` only if allowed."""
+    check_output_dir(out, overwrite)  # again: something may have appeared while we were writing
+    if out.exists():
+        old = out.with_name(f"{out.name}.old-{os.getpid()}")
+        os.rename(out, old)
+        os.rename(tmp, out)
+        shutil.rmtree(old)
+    else:
+        os.rename(tmp, out)
+
+
+def write_dataset(
+    out_dir: str | Path,
+    episodes: Iterable[Episode],
+    *,
+    embodiment: Mapping,
+    dataset_name: str,
+    tasks: Sequence[str],
+    instructions: Mapping[str, Mapping[str, Sequence[str]]],
+    provenance: Mapping,
+    episodes_per_shard: int = 100,
+    overwrite: bool = False,
+) -> dict:
+    """Write `episodes` as WebDataset shards plus `manifest.json` into `out_dir`; return the manifest.
+
+    The directory appears only once complete (written to `<out_dir>.tmp-<pid>` and renamed). `provenance`
+    is serialized after `episodes` is exhausted, so a generator may fill it in (e.g. failure counts).
+    """
+    import webdataset as wds  # imported here: it pulls in torch, which inspect/validate do not need
+
+    if episodes_per_shard < 1:
+        raise ValueError(f"episodes_per_shard must be >= 1, got {episodes_per_shard}")
+    missing = [k for k in REQUIRED_EMBODIMENT_KEYS if k not in embodiment]
+    if missing:
+        raise ValueError(f"embodiment spec lacks {missing}")
+    out = check_output_dir(out_dir, overwrite)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    mtime = float(os.environ.get("SOURCE_DATE_EPOCH", 0))
+    shards: list[dict] = []
+    states: list[np.ndarray] = []
+    actions: list[np.ndarray] = []
+    keys: set[str] = set()
+    writer = None
+    try:
+        for ep in episodes:
+            if ep.key in keys:
+                raise ValueError(f"duplicate episode key {ep.key!r}")
+            keys.add(ep.key)
+            files, state, action = _encode(ep, embodiment)
+            if writer is None or shards[-1]["episodes"] >= episodes_per_shard:
+                if writer is not None:
+                    writer.close()
+                name = SHARD_PATTERN.format(len(shards))
+                writer = wds.TarWriter(str(tmp / name), encoder=False, mtime=mtime, format="PAX_FORMAT")
+                shards.append({"path": name, "episodes": 0, "frames": 0})
+            writer.write({"__key__": ep.key, **files})
+            shards[-1]["episodes"] += 1
+            shards[-1]["frames"] += len(state)
+            states.append(state)
+            actions.append(action)
+        if writer is not None:
+            writer.close()
+            writer = None
+        if not shards:
+            raise ValueError("no episodes to write")
+        manifest = {
+            "format_version": FORMAT_VERSION,
+            "dataset": dataset_name,
+            "embodiment": dict(embodiment),
+            "shards": shards,
+            "num_episodes": sum(s["episodes"] for s in shards),
+            "num_frames": sum(s["frames"] for s in shards),
+            "stats": {"state": compute_stats(states), "action": compute_stats(actions)},
+            "tasks": list(tasks),
+            "instructions": {t: {k: list(v) for k, v in instructions[t].items()} for t in tasks},
+            "provenance": dict(provenance),
+        }
+        (tmp / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n")
+        _install(tmp, out, overwrite)
+    except BaseException:
+        if writer is not None:
+            writer.close()
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return manifest
+
+
+def load_manifest(dataset_dir: str | Path) -> dict:
+    """Read and check `<dataset_dir>/manifest.json` (a path to the file itself works too).
+
+    Raises FileNotFoundError (saying how to generate data) if there is none, and ValueError naming the
+    file if it is not valid JSON, lacks required keys, or has an unsupported format version.
+    """
+    path = Path(dataset_dir)
+    if path.name != MANIFEST_NAME or path.is_dir():
+        path = path / MANIFEST_NAME
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no dataset at {path.parent} ({MANIFEST_NAME} missing); generate one with: "
+            + GENERATE_HINT.format(path=path.parent)
+        )
+    try:
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path} is not valid JSON ({e})") from None
+    if not isinstance(manifest, dict):
+        raise ValueError(f"{path} must hold a JSON object, got {type(manifest).__name__}")
+    missing = [k for k in REQUIRED_MANIFEST_KEYS if k not in manifest]
+    if missing:
+        raise ValueError(f"{path} lacks required keys {missing}")
+    if manifest["format_version"] != FORMAT_VERSION:
+        raise ValueError(
+            f"{path} has format_version {manifest['format_version']!r}, this version reads {FORMAT_VERSION}"
+        )
+    emb = manifest["embodiment"]
+    if not isinstance(emb, dict) or any(k not in emb for k in REQUIRED_EMBODIMENT_KEYS):
+        raise ValueError(f"{path}: embodiment must hold {list(REQUIRED_EMBODIMENT_KEYS)}")
+    shards = manifest["shards"]
+    if not isinstance(shards, list) or any(not isinstance(s, dict) or "path" not in s for s in shards):
+        raise ValueError(f"{path}: shards must be a list of {{'path': ..., 'episodes': ..., 'frames': ...}}")
+    for part, dim in (("state", emb["state_dim"]), ("action", emb["action_dim"])):
+        stats = manifest["stats"].get(part) if isinstance(manifest["stats"], dict) else None
+        if not isinstance(stats, dict) or any(len(stats.get(k, ())) != dim for k in STAT_KEYS):
+            raise ValueError(f"{path}: stats.{part} must hold {list(STAT_KEYS)} with {dim} values each")
+    return manifest
+
+
+def shard_paths(dataset_dir: str | Path, manifest: dict | None = None) -> list[str]:
+    """Absolute paths of the shards listed in the dataset's manifest, in manifest order."""
+    root = Path(dataset_dir)
+    manifest = manifest if manifest is not None else load_manifest(root)
+    return [str((root / s["path"]).resolve()) for s in manifest["shards"]]
+
+
+def split_member_name(name: str) -> tuple[str, str]:
+    """WebDataset's split of a tar member name into (sample key, file suffix) at the first dot."""
+    head, _, base = name.rpartition("/")
+    stem, _, ext = base.partition(".")
+    return (f"{head}/{stem}" if head else stem), ext
+
+
+def iter_tar_samples(
+    path: str | Path, suffixes: Sequence[str] | None = None
+) -> Iterator[tuple[str, dict[str, bytes]]]:
+    """Yield (key, {suffix: bytes}) per sample of a tar shard, grouping consecutive members by key.
+
+    Only files whose suffix is in `suffixes` are read (all if None); a key whose files are not
+    contiguous is yielded more than once, which callers report as a duplicate. Tar errors propagate.
+    """
+    with tarfile.open(path, "r:") as tf:
+        key: str | None = None
+        files: dict[str, bytes] = {}
+        for member in tf:
+            if not member.isfile():
+                continue
+            k, ext = split_member_name(member.name)
+            if key is not None and k != key:
+                yield key, files
+                files = {}
+            key = k
+            if suffixes is None or ext in suffixes:
+                handle = tf.extractfile(member)
+                data = handle.read() if handle is not None else b""
+                if len(data) != member.size:
+                    raise tarfile.ReadError(f"{member.name}: read {len(data)} of {member.size} bytes")
+                files[ext] = data
+        if key is not None:
+            yield key, files

@@ -1,0 +1,285 @@
+"""Typed configuration: dataclass schemas merged with YAML and CLI dotlist overrides by OmegaConf.
+
+`load_config(path, overrides)` returns a validated `Config` dataclass (never a DictConfig). An unknown key,
+a wrong type or an out-of-range value raises `ConfigError` with one line naming the key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+NORM_MODES = ("mean_std", "min_max", "quantile", "identity")
+
+
+class ConfigError(ValueError):
+    """A configuration problem, reported as one line naming the key."""
+
+
+def _check(ok: bool, key: str, msg: str) -> None:
+    if not ok:
+        raise ConfigError(f"config key '{key}': {msg}")
+
+
+@dataclass
+class GenerateConfig:
+    """How the default job generates demonstrations when `data.root` has none.
+
+    Args:
+        enabled: generate MetaWorld demos into `data.root` if it holds no manifest.json.
+        suite: MetaWorld suite name (e.g. mt10).
+        episodes_per_task: successful expert episodes per task.
+        workers: parallel generator processes.
+        seed: generation seed (reset seeds are disjoint from evaluation's).
+        tasks: a subset of the suite's tasks (null = all).
+    """
+
+    enabled: bool = False
+    suite: str = "mt10"
+    episodes_per_task: int = 50
+    workers: int = 2
+    seed: int = 0
+    tasks: list[str] | None = None
+
+
+@dataclass
+class DataConfig:
+    """The training data stream.
+
+    Args:
+        root: dataset directory holding manifest.json and WebDataset shards.
+        num_workers: DataLoader worker processes (0 decodes in the training process).
+        shuffle_buffer: windows held in the shuffle buffer.
+        state_norm: normalization of states: mean_std | min_max | quantile | identity.
+        action_norm: normalization of actions (min_max and quantile map to [-1, 1]).
+        generate: demo generation used by the default job when `root` is empty.
+    """
+
+    root: str = "data/mt10"
+    num_workers: int = 1
+    shuffle_buffer: int = 20000
+    state_norm: str = "mean_std"
+    action_norm: str = "min_max"
+    generate: GenerateConfig = field(default_factory=GenerateConfig)
+
+    def __post_init__(self) -> None:
+        _check(self.state_norm in NORM_MODES, "data.state_norm", f"must be one of {NORM_MODES}")
+        _check(self.action_norm in NORM_MODES, "data.action_norm", f"must be one of {NORM_MODES}")
+        _check(self.num_workers >= 0, "data.num_workers", "must be >= 0")
+        _check(self.shuffle_buffer >= 1, "data.shuffle_buffer", "must be >= 1")
+
+
+@dataclass
+class DiTConfig:
+    """Denoiser trunk. `size` picks a named preset; non-null fields override it.
+
+    Args:
+        size: preset name registered in dit_policy.models.dit (tiny | s | b | l).
+        width: token width d (null = preset).
+        depth: number of DiT blocks (null = preset).
+        heads: attention heads (null = preset).
+        mlp_ratio: FFN hidden width / d.
+        dropout: attention/FFN dropout.
+    """
+
+    size: str = "s"
+    width: int | None = None
+    depth: int | None = None
+    heads: int | None = None
+    mlp_ratio: float = 4.0
+    dropout: float = 0.0
+
+
+@dataclass
+class PolicyConfig:
+    """The policy and the data contract it owns (observation history and action horizon).
+
+    Args:
+        type: dit (diffusion transformer) | mlp_bc (MSE regression baseline on the same inputs).
+        obs_horizon: To, observations per sample (oldest first).
+        action_horizon: H, actions predicted per chunk.
+        action_exec: Ta, actions executed before replanning.
+        dit: denoiser trunk.
+        text_encoder: transformers model name or path; "minilm" = the packaged all-MiniLM-L6-v2.
+        max_tokens: language tokens kept per instruction.
+        lang_dropout: probability of dropping the instruction in training (enables guidance).
+        guidance_scale: classifier-free guidance at inference (1.0 = off).
+        num_train_timesteps: DDPM steps in training.
+        beta_schedule: diffusers beta schedule name.
+        num_inference_steps: DDIM steps at inference.
+        mlp_hidden: hidden width of the mlp_bc head.
+        mlp_layers: hidden layers of the mlp_bc head.
+    """
+
+    type: str = "dit"
+    obs_horizon: int = 1
+    action_horizon: int = 16
+    action_exec: int = 8
+    dit: DiTConfig = field(default_factory=DiTConfig)
+    text_encoder: str = "minilm"
+    max_tokens: int = 16
+    lang_dropout: float = 0.0
+    guidance_scale: float = 1.0
+    num_train_timesteps: int = 100
+    beta_schedule: str = "squaredcos_cap_v2"
+    num_inference_steps: int = 10
+    mlp_hidden: int = 512
+    mlp_layers: int = 3
+
+    def __post_init__(self) -> None:
+        _check(self.type in ("dit", "mlp_bc"), "policy.type", "must be 'dit' or 'mlp_bc'")
+        _check(self.obs_horizon >= 1, "policy.obs_horizon", "must be >= 1")
+        _check(self.action_horizon >= 1, "policy.action_horizon", "must be >= 1")
+        _check(
+            1 <= self.action_exec <= self.action_horizon,
+            "policy.action_exec",
+            f"must be in [1, action_horizon={self.action_horizon}]",
+        )
+        _check(0.0 <= self.lang_dropout < 1.0, "policy.lang_dropout", "must be in [0, 1)")
+        _check(
+            1 <= self.num_inference_steps <= self.num_train_timesteps,
+            "policy.num_inference_steps",
+            f"must be in [1, num_train_timesteps={self.num_train_timesteps}]",
+        )
+
+
+@dataclass
+class TrainConfig:
+    """The optimisation loop.
+
+    Args:
+        steps: optimizer steps.
+        batch_size: samples per process per micro-batch.
+        grad_accum: micro-batches per optimizer step.
+        lr: peak learning rate (AdamW).
+        min_lr_ratio: final lr / peak lr at the end of the cosine.
+        warmup_steps: linear warm-up steps.
+        weight_decay: AdamW weight decay.
+        grad_clip: max gradient norm (0 = off).
+        mixed_precision: no | bf16 | fp16.
+        ema_decay: max EMA decay of the weights used for evaluation (warms up as 1-(1+step)^-2/3; 0 = off).
+        seed: global seed.
+        log_every: steps between logged metrics.
+        ckpt_every: steps between checkpoints (a checkpoint is always written at the end).
+        keep_checkpoints: newest checkpoints kept on disk (0 = all).
+        compile: torch.compile the denoiser.
+        threads: torch intra-op threads per process (0 = leave torch's default).
+    """
+
+    steps: int = 3000
+    batch_size: int = 256
+    grad_accum: int = 1
+    lr: float = 1e-3
+    min_lr_ratio: float = 0.02
+    warmup_steps: int = 100
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    mixed_precision: str = "no"
+    ema_decay: float = 0.995
+    seed: int = 0
+    log_every: int = 50
+    ckpt_every: int = 1000
+    keep_checkpoints: int = 3
+    compile: bool = False
+    threads: int = 0
+
+    def __post_init__(self) -> None:
+        _check(self.steps >= 1, "train.steps", "must be >= 1")
+        _check(self.batch_size >= 1, "train.batch_size", "must be >= 1")
+        _check(self.grad_accum >= 1, "train.grad_accum", "must be >= 1")
+        _check(self.lr > 0, "train.lr", "must be > 0")
+        _check(self.mixed_precision in ("no", "bf16", "fp16"), "train.mixed_precision", "no | bf16 | fp16")
+        _check(0.0 <= self.ema_decay < 1.0, "train.ema_decay", "must be in [0, 1)")
+        _check(self.ckpt_every >= 1, "train.ckpt_every", "must be >= 1")
+        _check(self.log_every >= 1, "train.log_every", "must be >= 1")
+
+
+@dataclass
+class EvalConfig:
+    """Evaluation run by the training job after its last step.
+
+    Args:
+        after_train: evaluate the final EMA checkpoint when training ends.
+        suite: evaluation suite (metaworld-mt10).
+        episodes_per_task: rollouts per task.
+        seed: evaluation seed (its reset seeds never overlap training demos).
+        workers: env worker processes.
+        heldout: also evaluate with held-out instruction paraphrases.
+        swap: also run the instruction-swap check.
+    """
+
+    after_train: bool = False
+    suite: str = "metaworld-mt10"
+    episodes_per_task: int = 10
+    seed: int = 0
+    workers: int = 2
+    heldout: bool = True
+    swap: bool = True
+
+
+@dataclass
+class Config:
+    """One experiment.
+
+    Args:
+        name: run name; the run dir is `<run_root>/<name>`.
+        run_root: parent of run dirs.
+        logger: wandb | none (wandb runs offline unless WANDB_MODE says otherwise).
+        resume: continue from the newest checkpoint of the run dir.
+    """
+
+    name: str = "default"
+    run_root: str = "runs"
+    logger: str = "wandb"
+    resume: bool = False
+    data: DataConfig = field(default_factory=DataConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def __post_init__(self) -> None:
+        _check(self.logger in ("wandb", "none"), "logger", "must be 'wandb' or 'none'")
+        _check(bool(self.name) and "/" not in self.name, "name", "must be a non-empty name without '/'")
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.run_root) / self.name
+
+
+def _one_line(err: OmegaConfBaseException) -> str:
+    key = getattr(err, "full_key", None)
+    msg = str(err).splitlines()[0]
+    return f"config key '{key}': {msg}" if key else f"config: {msg}"
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Merge schema defaults, the YAML file at `path` and `key=value` overrides into a validated Config."""
+    try:
+        parts = [OmegaConf.structured(Config)]
+        if path is not None:
+            if not Path(path).is_file():
+                raise ConfigError(f"config file not found: {path}")
+            parts.append(OmegaConf.load(path))
+        for item in overrides or []:
+            if "=" not in item:
+                raise ConfigError(f"override '{item}' is not of the form key=value")
+        parts.append(OmegaConf.from_dotlist(list(overrides or [])))
+        merged = OmegaConf.merge(*parts)
+        return OmegaConf.to_object(merged)
+    except OmegaConfBaseException as err:
+        raise ConfigError(_one_line(err)) from None
+
+
+def config_from_dict(data: dict) -> Config:
+    """A Config from a plain dict (e.g. a checkpoint's config.yaml), validated against the schema."""
+    try:
+        return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.create(data)))
+    except OmegaConfBaseException as err:
+        raise ConfigError(_one_line(err)) from None
+
+
+def to_yaml(cfg: Config) -> str:
+    return OmegaConf.to_yaml(OmegaConf.structured(cfg))

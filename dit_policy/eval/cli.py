@@ -1,0 +1,142 @@
+"""`dit-eval`: evaluate a checkpoint (or the scripted experts) on a language-conditioned suite.
+
+    dit-eval --checkpoint runs/mt10/checkpoints/step_1000 --suite metaworld-mt10 --episodes-per-task 10 \
+        --seed 0 --out runs/mt10/eval/step_1000
+    dit-eval --policy expert --suite metaworld-mt10 --out /tmp/eval_expert    # the suite's upper bound
+
+Bad input (missing checkpoint, unknown suite or task, out-of-range counts) exits with one line
+`dit-eval: error: ...` and no traceback. Top-level imports stay light: spawned env workers re-import
+this module when it runs as `python -m dit_policy.eval.cli`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Any
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The dit-eval argument parser."""
+    p = argparse.ArgumentParser(prog="dit-eval", description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--checkpoint", help="checkpoint dir (model.safetensors + config.yaml + normalization.json)"
+    )
+    p.add_argument(
+        "--policy",
+        choices=("checkpoint", "expert"),
+        default="checkpoint",
+        help="'expert' evaluates the scripted MetaWorld experts and needs no checkpoint",
+    )
+    p.add_argument("--suite", default="metaworld-mt10", help="suite name (default: metaworld-mt10)")
+    p.add_argument("--episodes-per-task", type=int, default=10, help="episodes per task and evaluation")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed in [0, 99)")
+    p.add_argument("--out", help="directory for report.json, report.md and success.png (default: print only)")
+    p.add_argument("--workers", type=int, default=2, help="env worker processes (default: 2)")
+    p.add_argument("--max-concurrent", type=int, default=None, help="most episodes in flight (default: all)")
+    p.add_argument("--no-heldout", action="store_true", help="skip the held-out paraphrase evaluation")
+    p.add_argument("--no-swap", action="store_true", help="skip the instruction-swap check")
+    p.add_argument("--tasks", help="comma-separated subset of the suite's tasks, e.g. reach-v3,push-v3")
+    p.add_argument(
+        "--inference-steps",
+        type=int,
+        default=None,
+        help="denoising steps (sets policy.num_inference_steps when the policy has it)",
+    )
+    p.add_argument("--device", default=None, help="torch device for the policy (default: cuda if available)")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    return p
+
+
+def _error(msg: str) -> SystemExit:
+    return SystemExit(f"dit-eval: error: {msg}")
+
+
+def _load_policy(args: argparse.Namespace) -> Any:
+    """The policy to evaluate: the scripted experts or `Policy.from_pretrained(--checkpoint)`."""
+    if args.policy == "expert":
+        from dit_policy.eval.expert import ExpertPolicy
+
+        return ExpertPolicy()
+    import torch
+
+    from dit_policy.models.policy import Policy
+
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        policy = Policy.from_pretrained(args.checkpoint, device=device)
+    except (FileNotFoundError, ValueError, KeyError) as e:
+        raise _error(f"cannot load checkpoint '{args.checkpoint}': {type(e).__name__}: {e}") from None
+    if hasattr(policy, "eval"):
+        policy.eval()
+    return policy
+
+
+def run(argv: list[str] | None = None) -> dict[str, Any]:
+    """Parse args, evaluate, print the per-task table and write the report. Returns the report dict."""
+    args = build_parser().parse_args(argv)
+    from dit_policy.eval.suites import evaluate, format_table, resolve_tasks
+
+    if args.policy == "checkpoint":
+        if not args.checkpoint:
+            raise _error("--checkpoint DIR is required (or use --policy expert)")
+        if not os.path.isdir(args.checkpoint):
+            raise _error(f"checkpoint directory '{args.checkpoint}' does not exist")
+    try:
+        tasks = resolve_tasks(args.suite, args.tasks.split(",") if args.tasks else None)
+    except ValueError as e:
+        raise _error(str(e)) from None
+    if not 1 <= args.episodes_per_task <= 10_000:
+        raise _error(f"--episodes-per-task must be in [1, 10000], got {args.episodes_per_task}")
+    if not 0 <= args.seed < 99:
+        raise _error(f"--seed must be in [0, 99), got {args.seed}")
+    if args.workers < 1:
+        raise _error(f"--workers must be >= 1, got {args.workers}")
+    if args.max_concurrent is not None and args.max_concurrent < 1:
+        raise _error(f"--max-concurrent must be >= 1, got {args.max_concurrent}")
+    if args.inference_steps is not None and args.inference_steps < 1:
+        raise _error(f"--inference-steps must be >= 1, got {args.inference_steps}")
+    if args.out and os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise _error(f"--out '{args.out}' exists and is not a directory")
+
+    policy = _load_policy(args)
+    if args.inference_steps is not None:
+        if hasattr(policy, "num_inference_steps"):
+            policy.num_inference_steps = args.inference_steps
+        else:
+            print(
+                f"dit-eval: warning: {type(policy).__name__} has no num_inference_steps; "
+                f"--inference-steps {args.inference_steps} ignored",
+                file=sys.stderr,
+            )
+    name = "expert" if args.policy == "expert" else args.checkpoint
+    report = evaluate(
+        policy,
+        suite=args.suite,
+        episodes_per_task=args.episodes_per_task,
+        seed=args.seed,
+        out_dir=args.out,
+        workers=args.workers,
+        heldout=not args.no_heldout,
+        swap=not args.no_swap,
+        tasks=tasks,
+        progress=not args.no_progress,
+        checkpoint=name,
+        max_concurrent=args.max_concurrent,
+    )
+    print(format_table(report))
+    print(
+        f"wall time: {report['wall_s']['total']:.1f} s"
+        + (f"; report written to {args.out}" if args.out else "")
+    )
+    return report
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point (`dit-eval`): exits 0 on success, with a one-line message on bad input."""
+    run(argv)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,119 @@
+"""Render an evaluation report dict (see `suites.evaluate`): console table, markdown, JSON, bar chart.
+
+Files are written atomically (to a temporary name, then renamed), so an interrupted write never leaves
+a half-written report in place of an earlier one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
+def _columns(report: dict[str, Any]) -> list[tuple[str, float, float | None, float | None]]:
+    """Rows (task, success, held-out success or None, swap still-does-task rate or None)."""
+    heldout = (report.get("heldout") or {}).get("per_task", {})
+    swap = (report.get("instruction_swap") or {}).get("per_task", {})
+    return [(t, s, heldout.get(t), swap.get(t)) for t, s in report["per_task"].items()]
+
+
+def _mean_row(report: dict[str, Any]) -> tuple[str, float, float | None, float | None]:
+    heldout = report.get("heldout") or {}
+    swap = report.get("instruction_swap") or {}
+    return ("mean", report["mean_success"], heldout.get("mean_success"), swap.get("still_does_scene_task"))
+
+
+def _title(report: dict[str, Any]) -> str:
+    lo, hi = report["ci95"]
+    name = Path(report["checkpoint"]).name if report.get("checkpoint") else "policy"
+    return (
+        f"{name} on {report['suite']} (seed {report['seed']}, {report['episodes_per_task']} ep/task): "
+        f"mean success {report['mean_success']:.3f}, 95% CI [{lo:.3f}, {hi:.3f}]"
+    )
+
+
+def format_table(report: dict[str, Any]) -> str:
+    """Plain-text per-task table for the console: task | success | held-out | swap-still-does-A."""
+    header = ("task", "success", "held-out", "swap-still-does-A")
+    rows = [(t, _fmt(s), _fmt(h), _fmt(w)) for t, s, h, w in [*_columns(report), _mean_row(report)]]
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(4)]
+
+    def line(r: tuple[str, ...]) -> str:
+        return "  ".join([r[0].ljust(widths[0]), *(c.rjust(w) for c, w in zip(r[1:], widths[1:]))])
+
+    sep = "-" * len(line(header))
+    return "\n".join([_title(report), line(header), sep, *map(line, rows[:-1]), sep, line(rows[-1])])
+
+
+def format_markdown(report: dict[str, Any]) -> str:
+    """Markdown report: a title line and the table task | success | held-out | swap-still-does-A."""
+    lines = [
+        f"# {_title(report)}",
+        "",
+        "swap-still-does-A: fraction of episodes in task A's scene, given the next task's instruction, "
+        "that still reach A's success condition (lower is better for a language-following policy).",
+        "",
+        "| task | success | held-out | swap-still-does-A |",
+        "|---|---:|---:|---:|",
+    ]
+    for t, s, h, w in _columns(report):
+        lines.append(f"| {t} | {_fmt(s)} | {_fmt(h)} | {_fmt(w)} |")
+    _, s, h, w = _mean_row(report)
+    lines.append(f"| **mean** | **{_fmt(s)}** | **{_fmt(h)}** | **{_fmt(w)}** |")
+    if report.get("wall_s"):
+        lines += ["", "wall time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in report["wall_s"].items())]
+    return "\n".join(lines) + "\n"
+
+
+def plot_success(report: dict[str, Any], path: str | os.PathLike[str]) -> None:
+    """Per-task success bar chart (main and held-out bars per task, a mean line) saved as PNG via Agg."""
+    import numpy as np
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # no pyplot: no global backend state
+    from matplotlib.figure import Figure
+
+    rows = _columns(report)
+    x = np.arange(len(rows))
+    has_heldout = any(h is not None for _, _, h, _ in rows)
+    width = 0.4 if has_heldout else 0.7
+    fig = Figure(figsize=(max(6.0, 0.8 * len(rows) + 2), 4.5), layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    main_x = x - width / 2 if has_heldout else x
+    ax.bar(main_x, [s for _, s, _, _ in rows], width, label="train instructions", color="tab:blue")
+    if has_heldout:
+        ax.bar(x + width / 2, [h or 0.0 for _, _, h, _ in rows], width, label="held-out", color="tab:orange")
+    ax.axhline(report["mean_success"], color="k", ls="--", lw=1, label=f"mean {report['mean_success']:.2f}")
+    ax.set_xticks(x, [t.removesuffix("-v3") for t, _, _, _ in rows], rotation=35, ha="right", fontsize=8)
+    ax.set_ylim(0, 1.2)  # headroom for the legend above the bars
+    ax.set_ylabel("success rate")
+    ax.set_title(_title(report), fontsize=8)
+    ax.legend(fontsize=8, loc="upper center", ncol=3, frameon=False)
+    _atomic(Path(path), lambda tmp: fig.savefig(tmp, format="png", dpi=120))
+
+
+def _atomic(path: Path, write: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_report(report: dict[str, Any], out_dir: str | os.PathLike[str]) -> dict[str, Path]:
+    """Write report.json, report.md and success.png into `out_dir` (created). Returns their paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"json": out / "report.json", "md": out / "report.md", "png": out / "success.png"}
+    text = json.dumps(report, indent=2) + "\n"
+    _atomic(paths["json"], lambda tmp: tmp.write_text(text))
+    md = format_markdown(report)
+    _atomic(paths["md"], lambda tmp: tmp.write_text(md))
+    plot_success(report, paths["png"])
+    return paths

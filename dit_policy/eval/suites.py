@@ -1,0 +1,204 @@
+"""Language-conditioned evaluation suites on MetaWorld (MT10): per-task success, held-out paraphrases and
+an instruction-swap check.
+
+Three evaluations share one pool of env workers and the same scenes (reset seeds
+`episode_seed("eval", seed, task, i)`, a range disjoint from every training demo):
+  main     task A's scene, A's train paraphrases (round-robin)     -> per-task success, Wilson 95% CI
+  heldout  task A's scene, A's held-out paraphrases (round-robin)  -> generalization to new wording
+  swap     task A's scene, B's train paraphrases, B = next task    -> how often A is done anyway
+A policy that reads the instruction scores high on main/heldout and low on swap; a policy that ignores
+language and infers the task from the scene scores high on all three.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from dit_policy.envs.metaworld_env import INSTRUCTIONS, MAX_EPISODE_STEPS, SUITES, episode_seed, suite_tasks
+from dit_policy.eval.report import format_table, write_report
+from dit_policy.eval.runner import ChunkPolicy, EnvPool, Episode, EpisodeResult, run_episodes
+
+__all__ = [
+    "available_suites",
+    "build_episodes",
+    "evaluate",
+    "format_table",
+    "resolve_tasks",
+    "wilson_interval",
+]
+
+SUITE_PREFIX = "metaworld-"
+
+
+def available_suites() -> list[str]:
+    """Suite names accepted by `evaluate`, e.g. "metaworld-mt10"."""
+    return [SUITE_PREFIX + name for name in sorted(SUITES)]
+
+
+def resolve_tasks(suite: str, tasks: Sequence[str] | None = None) -> tuple[str, ...]:
+    """The suite's tasks, or the given subset of them (in the given order). ValueError names a bad value."""
+    if not suite.startswith(SUITE_PREFIX) or suite.removeprefix(SUITE_PREFIX) not in SUITES:
+        raise ValueError(f"unknown suite '{suite}', expected one of {available_suites()}")
+    all_tasks = suite_tasks(suite.removeprefix(SUITE_PREFIX))
+    if tasks is None:
+        return all_tasks
+    tasks = tuple(tasks)
+    unknown = [t for t in tasks if t not in all_tasks]
+    if unknown:
+        raise ValueError(f"unknown task(s) {unknown} for suite '{suite}', expected some of {list(all_tasks)}")
+    if not tasks or len(set(tasks)) != len(tasks):
+        raise ValueError(f"tasks must be a non-empty list without repeats, got {list(tasks)}")
+    return tasks
+
+
+def _check_counts(episodes_per_task: int, seed: int) -> None:
+    if not 1 <= episodes_per_task <= 10_000:
+        raise ValueError(f"episodes_per_task must be in [1, 10000], got {episodes_per_task}")
+    if not 0 <= seed < 99:
+        raise ValueError(f"seed must be in [0, 99), got {seed}")
+
+
+def build_episodes(
+    tasks: Sequence[str], episodes_per_task: int, seed: int, kind: str = "main"
+) -> list[Episode]:
+    """Episodes of one evaluation: kind "main" (train paraphrases), "heldout" or "swap" (see module doc)."""
+    if kind not in ("main", "heldout", "swap"):
+        raise ValueError(f"kind must be 'main', 'heldout' or 'swap', got '{kind}'")
+    episodes = []
+    for k, scene in enumerate(tasks):
+        asked = tasks[(k + 1) % len(tasks)] if kind == "swap" else scene
+        train, heldout = INSTRUCTIONS[asked]
+        texts = heldout if kind == "heldout" else train
+        for i in range(episodes_per_task):
+            episodes.append(
+                Episode(asked, episode_seed("eval", seed, scene, i), texts[i % len(texts)], scene)
+            )
+    return episodes
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95% for z=1.96); (0, 1) when n = 0."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    center = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, center - half), min(1.0, center + half)
+
+
+def _rates(results: Sequence[EpisodeResult], tasks: Sequence[str]) -> dict[str, float]:
+    """Success rate per scene task, in `tasks` order."""
+    return {t: _mean([r.success for r in results if r.env_task == t]) for t in tasks}
+
+
+def _mean(xs: Sequence[bool | float]) -> float:
+    return float(sum(xs)) / len(xs) if xs else 0.0
+
+
+def evaluate(
+    policy: ChunkPolicy,
+    suite: str = "metaworld-mt10",
+    episodes_per_task: int = 10,
+    seed: int = 0,
+    out_dir: str | os.PathLike[str] | None = None,
+    workers: int = 2,
+    heldout: bool = True,
+    swap: bool = True,
+    tasks: Sequence[str] | None = None,
+    progress: bool = True,
+    checkpoint: str | None = None,
+    max_concurrent: int | None = None,
+    max_steps: int = MAX_EPISODE_STEPS,
+) -> dict[str, Any]:
+    """Run the suite's main, held-out and instruction-swap evaluations; return (and optionally write) a report.
+
+    Args:
+        policy: the policy (runner.ChunkPolicy duck type); ExpertPolicy gives the suite's upper bound.
+        suite: "metaworld-mt10".
+        episodes_per_task: episodes per task in each evaluation.
+        seed: evaluation seed in [0, 99); picks the reset seeds.
+        out_dir: if given, write report.json, report.md and success.png there.
+        workers: env worker processes.
+        heldout: also evaluate with held-out paraphrases.
+        swap: also run the instruction-swap check (needs at least two tasks; skipped otherwise).
+        tasks: a subset of the suite's tasks (default: all).
+        progress: show tqdm progress bars.
+        checkpoint: checkpoint path or name recorded in the report.
+        max_concurrent: the most episodes in flight at once (None: all of one evaluation).
+        max_steps: env step limit per episode.
+
+    Returns:
+        {"suite", "tasks", "mean_success", "ci95", "per_task", "episodes_per_task", "num_episodes",
+         "checkpoint", "seed", "max_steps", "heldout": {"mean_success", "per_task"} | None,
+         "instruction_swap": {"still_does_scene_task", "pairs": {"A<-B": rate}, "per_task"} | None,
+         "wall_s": {"main", "heldout", "swap", "total"}, "episodes": [per-episode dicts]}
+    """
+    task_list = resolve_tasks(suite, tasks)
+    _check_counts(episodes_per_task, seed)
+    do_swap = swap and len(task_list) >= 2
+    t_start = time.perf_counter()
+    wall: dict[str, float] = {}
+    runs: dict[str, list[EpisodeResult]] = {}
+    kinds = ["main"] + (["heldout"] if heldout else []) + (["swap"] if do_swap else [])
+    with EnvPool(workers) as pool:
+        for kind in kinds:
+            t0 = time.perf_counter()
+            runs[kind] = run_episodes(
+                policy,
+                build_episodes(task_list, episodes_per_task, seed, kind),
+                pool=pool,
+                max_concurrent=max_concurrent,
+                max_steps=max_steps,
+                progress=progress,
+                desc=f"{suite} {kind}",
+            )
+            wall[kind] = time.perf_counter() - t0
+    wall["total"] = time.perf_counter() - t_start
+
+    main = runs["main"]
+    n_success = sum(r.success for r in main)
+    report: dict[str, Any] = {
+        "suite": suite,
+        "tasks": list(task_list),
+        "mean_success": n_success / len(main),
+        "ci95": list(wilson_interval(n_success, len(main))),
+        "per_task": _rates(main, task_list),
+        "episodes_per_task": episodes_per_task,
+        "num_episodes": len(main),
+        "checkpoint": checkpoint,
+        "seed": seed,
+        "max_steps": max_steps,
+        "heldout": None,
+        "instruction_swap": None,
+    }
+    if "heldout" in runs:
+        report["heldout"] = {
+            "mean_success": _mean([r.success for r in runs["heldout"]]),
+            "per_task": _rates(runs["heldout"], task_list),
+        }
+    if "swap" in runs:
+        per_scene = _rates(runs["swap"], task_list)
+        report["instruction_swap"] = {
+            "still_does_scene_task": _mean([r.success for r in runs["swap"]]),
+            "pairs": {
+                f"{a}<-{task_list[(k + 1) % len(task_list)]}": per_scene[a] for k, a in enumerate(task_list)
+            },
+            "per_task": per_scene,
+        }
+    report["wall_s"] = wall
+    report["episodes"] = [
+        {
+            "eval": kind,
+            **{f: getattr(r, f) for f in ("task", "env_task", "instruction", "seed", "success", "steps")},
+        }
+        for kind, results in runs.items()
+        for r in results
+    ]
+    if out_dir is not None:
+        write_report(report, out_dir)
+    return report

@@ -1,0 +1,1 @@
+"""Models: the DiT denoiser trunk, encoders, and the one Policy class."""

@@ -1,0 +1,164 @@
+"""The DiT denoiser trunk over action tokens, with AdaLN-Zero conditioning and cross-attention.
+
+Size presets are named factories in a registry (`dit_tiny`, `dit_s`, `dit_b`, `dit_l`); `build_dit` picks
+one by name and applies per-field overrides. A duplicate registration is an error.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+from diffusers.models.embeddings import TimestepEmbedding, Timesteps
+from einops import rearrange
+from timm.layers import Mlp
+from torch import nn
+
+DIT_PRESETS: dict[str, Callable[[], dict]] = {}
+
+
+def register_dit(name: str):
+    def deco(fn: Callable[[], dict]) -> Callable[[], dict]:
+        if name in DIT_PRESETS:
+            raise ValueError(f"DiT preset '{name}' is registered twice")
+        DIT_PRESETS[name] = fn
+        return fn
+
+    return deco
+
+
+@register_dit("tiny")
+def dit_tiny() -> dict:
+    return {"width": 32, "depth": 2, "heads": 2}
+
+
+@register_dit("s")
+def dit_s() -> dict:
+    return {"width": 128, "depth": 4, "heads": 4}
+
+
+@register_dit("b")
+def dit_b() -> dict:
+    return {"width": 256, "depth": 8, "heads": 8}
+
+
+@register_dit("l")
+def dit_l() -> dict:
+    return {"width": 512, "depth": 12, "heads": 8}
+
+
+def dit_dims(size: str, width: int | None = None, depth: int | None = None, heads: int | None = None) -> dict:
+    """Preset dims for `size`, with non-None overrides applied."""
+    if size not in DIT_PRESETS:
+        raise ValueError(f"unknown DiT size '{size}', expected one of {sorted(DIT_PRESETS)}")
+    dims = DIT_PRESETS[size]()
+    dims.update({k: v for k, v in {"width": width, "depth": depth, "heads": heads}.items() if v is not None})
+    if dims["width"] % dims["heads"]:
+        raise ValueError(f"DiT width {dims['width']} is not divisible by heads {dims['heads']}")
+    return dims
+
+
+def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    return x * (1 + scale) + shift  # x (B, N, D), shift/scale (B, 1, D)
+
+
+class Attention(nn.Module):
+    """Multi-head attention (self when `ctx` is None, else cross) on scaled_dot_product_attention."""
+
+    def __init__(self, dim: int, heads: int, dropout: float = 0.0):
+        super().__init__()
+        self.heads, self.dropout = heads, dropout
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor | None = None, mask: torch.Tensor | None = None):
+        ctx = x if ctx is None else ctx
+        q = rearrange(self.q(x), "b n (h d) -> b h n d", h=self.heads)  # (B, h, N, d)
+        k, v = rearrange(self.kv(ctx), "b m (two h d) -> two b h m d", two=2, h=self.heads)  # (B, h, M, d)
+        attn_mask = None if mask is None else mask[:, None, None, :]  # (B, 1, 1, M), True = attend
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
+                                             dropout_p=self.dropout if self.training else 0.0)
+        return self.proj(rearrange(out, "b h n d -> b n (h d)"))  # (B, N, D)
+
+
+class DiTBlock(nn.Module):
+    """Self-attention over action tokens, cross-attention to context tokens, FFN; each AdaLN-Zero gated."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.attn = Attention(dim, heads, dropout)
+        self.norm2 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.ctx_norm = nn.LayerNorm(dim, eps=1e-6)
+        self.cross = Attention(dim, heads, dropout)
+        self.norm3 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio), act_layer=lambda: nn.GELU(approximate="tanh"), drop=dropout)
+        self.adaLN = nn.Sequential(nn.SiLU(), nn.Linear(dim, 9 * dim))
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor | None):
+        # x (B, H, D) action tokens; c (B, D) condition; ctx (B, M, D) context tokens; ctx_mask (B, M)
+        mods = self.adaLN(c)[:, None].chunk(9, dim=-1)  # 9 x (B, 1, D)
+        sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mods
+        x = x + g1 * self.attn(modulate(self.norm1(x), sh1, sc1))
+        x = x + g2 * self.cross(modulate(self.norm2(x), sh2, sc2), self.ctx_norm(ctx), ctx_mask)
+        return x + g3 * self.mlp(modulate(self.norm3(x), sh3, sc3))
+
+
+class DiT(nn.Module):
+    """Diffusion-transformer trunk over H action tokens.
+
+    Token sequence and attention:
+        action tokens  a_1..a_H (B, H, D): embedded noisy actions + learned position embedding;
+                       they self-attend to each other (no causal mask) in every block.
+        context tokens (B, M, D): language tokens and observation tokens, projected to D by the policy;
+                       action tokens cross-attend to them in every block; they are not updated.
+        condition c    (B, D) = timestep embedding + pooled observation/language embedding; it drives the
+                       AdaLN-Zero shift/scale/gate of every sub-layer and of the final norm.
+    Input and output projections belong to the embodiment adapters (in the policy), so the trunk is
+    shared across robots. With AdaLN-Zero init every block is the identity and the output is zero.
+    """
+
+    def __init__(self, width: int, depth: int, heads: int, horizon: int, mlp_ratio: float = 4.0,
+                 dropout: float = 0.0):
+        super().__init__()
+        self.width, self.horizon = width, horizon
+        self.pos = nn.Parameter(torch.zeros(1, horizon, width))
+        self.t_proj = Timesteps(width, flip_sin_to_cos=True, downscale_freq_shift=0)
+        self.t_embed = TimestepEmbedding(width, width)
+        self.blocks = nn.ModuleList(DiTBlock(width, heads, mlp_ratio, dropout) for _ in range(depth))
+        self.final_norm = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
+        self.final_adaLN = nn.Sequential(nn.SiLU(), nn.Linear(width, 2 * width))
+        self.initialize_weights()
+
+    def initialize_weights(self) -> None:
+        """All trunk init in one place."""
+
+        def _basic(m: nn.Module) -> None:
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+
+        self.apply(_basic)
+        nn.init.normal_(self.pos, std=0.02)
+        for lin in (self.t_embed.linear_1, self.t_embed.linear_2):
+            nn.init.normal_(lin.weight, std=0.02)
+        # AdaLN-Zero: modulation starts at zero, so every gate is 0 and each block is the identity at init;
+        # training then opens the residual branches gradually, which keeps deep stacks stable.
+        for block in self.blocks:
+            nn.init.zeros_(block.adaLN[-1].weight)
+            nn.init.zeros_(block.adaLN[-1].bias)
+        nn.init.zeros_(self.final_adaLN[-1].weight)
+        nn.init.zeros_(self.final_adaLN[-1].bias)
+
+    def forward(self, tokens: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, ctx: torch.Tensor,
+                ctx_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """tokens (B, H, D) embedded noisy actions, t (B,) timesteps, cond (B, D), ctx (B, M, D) -> (B, H, D)."""
+        x = tokens + self.pos[:, : tokens.shape[1]]  # (B, H, D)
+        c = self.t_embed(self.t_proj(t).to(cond.dtype)) + cond  # (B, D)
+        for block in self.blocks:
+            x = block(x, c, ctx, ctx_mask)
+        shift, scale = self.final_adaLN(c)[:, None].chunk(2, dim=-1)  # 2 x (B, 1, D)
+        return modulate(self.final_norm(x), shift, scale)  # (B, H, D)

@@ -1,0 +1,248 @@
+"""The one training loop, as small functions, on Accelerate (DDP/FSDP, mixed precision, accumulation).
+
+train(cfg):  run dir + resolved config.yaml (before step 0) → dataset (generated if the config says so)
+             → policy, AdamW, warmup+cosine schedule, EMA → stream → loop of update_policy → atomic
+             checkpoints → optional evaluation of the final EMA weights.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import shutil
+import time
+from pathlib import Path
+
+import torch
+from accelerate import Accelerator
+from accelerate.utils import set_seed
+from diffusers.training_utils import EMAModel
+from torch.optim.lr_scheduler import LambdaLR
+from tqdm.auto import tqdm
+
+from dit_policy.config import Config, to_yaml
+from dit_policy.data.normalize import Normalizer
+from dit_policy.data.stream import EpisodeWindowStream, make_loader, shard_urls
+from dit_policy.models.policy import Policy
+from dit_policy.training.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint, save_checkpoint
+
+log = logging.getLogger(__name__)
+
+
+class TrainingError(RuntimeError):
+    """A run that cannot go on (non-finite loss, refused overwrite); reported as one line."""
+
+
+def lr_lambda(warmup: int, total: int, min_ratio: float):
+    """Linear warm-up to 1, then cosine to `min_ratio` exactly at `total` steps (anneals within the budget)."""
+
+    def f(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        progress = min(1.0, (step - warmup) / max(1, total - warmup))
+        return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+    return f
+
+
+def ensure_dataset(cfg: Config, accelerator: Accelerator) -> dict:
+    """The manifest of `data.root`; generates MetaWorld demos first when absent and `data.generate.enabled`."""
+    from data_tools.shards import load_manifest
+
+    root = Path(cfg.data.root)
+    gen = cfg.data.generate
+    if accelerator.is_main_process and not (root / "manifest.json").is_file() and gen.enabled:
+        from data_tools.metaworld_gen import generate_metaworld
+
+        print(f"No dataset at {root}: generating MetaWorld {gen.suite} demos "
+              f"({gen.episodes_per_task} episodes per task, {gen.workers} workers) ...", flush=True)
+        t0 = time.time()
+        generate_metaworld(root, suite=gen.suite, episodes_per_task=gen.episodes_per_task,
+                           workers=gen.workers, seed=gen.seed, tasks=gen.tasks)
+        print(f"Generated {root} in {time.time() - t0:.1f} s", flush=True)
+    accelerator.wait_for_everyone()
+    return load_manifest(root)
+
+
+def prepare_run_dir(cfg: Config, accelerator: Accelerator) -> Path:
+    """Create the run dir and write the resolved config before step 0; never clobbers saved checkpoints."""
+    run_dir = cfg.run_dir
+    if accelerator.is_main_process:
+        if list_checkpoints(run_dir) and not cfg.resume:
+            raise TrainingError(f"run dir {run_dir} already holds checkpoints; pass resume=true to continue it "
+                                f"or name=<new name> to start a fresh run")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.yaml").write_text(to_yaml(cfg))
+    accelerator.wait_for_everyone()
+    return run_dir
+
+
+def update_policy(policy, batch: dict, optimizer, scheduler, accelerator: Accelerator, grad_clip: float) -> dict:
+    """One micro-batch: forward under autocast, backward, and (on sync steps) clip + optimizer/lr step."""
+    with accelerator.accumulate(policy):
+        with accelerator.autocast():
+            loss, metrics = policy(batch)
+        if not torch.isfinite(loss):
+            raise TrainingError(f"non-finite loss ({loss.item()})")
+        accelerator.backward(loss)
+        if accelerator.sync_gradients and grad_clip > 0:
+            metrics["grad_norm"] = accelerator.clip_grad_norm_(policy.parameters(), grad_clip)
+        optimizer.step()  # a no-op on accumulation micro-steps (accelerate)
+        if accelerator.sync_gradients:
+            scheduler.step()
+        optimizer.zero_grad(set_to_none=True)
+    return metrics
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    out = {}
+    for k, v in batch.items():
+        if isinstance(v, dict):
+            out[k] = to_device(v, device)
+        elif torch.is_tensor(v):
+            out[k] = v.to(device, non_blocking=True)
+        else:
+            out[k] = v
+    return out
+
+
+def make_accelerator(cfg: Config) -> Accelerator:
+    log_with = "wandb" if cfg.logger == "wandb" else None
+    return Accelerator(gradient_accumulation_steps=cfg.train.grad_accum,
+                       mixed_precision=cfg.train.mixed_precision, log_with=log_with)
+
+
+def init_logger(cfg: Config, accelerator: Accelerator, run_dir: Path) -> None:
+    if cfg.logger != "wandb":
+        return
+    os.environ.setdefault("WANDB_MODE", "offline")
+    os.environ.setdefault("WANDB_SILENT", "true")
+    accelerator.init_trackers("dit-policy", config=json.loads(json.dumps(_plain(cfg))),
+                              init_kwargs={"wandb": {"name": cfg.name, "dir": str(run_dir.resolve())}})
+
+
+def _plain(cfg: Config) -> dict:
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(OmegaConf.structured(cfg))
+
+
+def train(cfg: Config) -> dict:
+    """Run one experiment end to end; returns a summary dict (steps, wall time, final loss, report)."""
+    t_start = time.time()
+    if cfg.train.threads > 0:
+        torch.set_num_threads(cfg.train.threads)
+    accelerator = make_accelerator(cfg)
+    run_dir = prepare_run_dir(cfg, accelerator)
+    manifest = ensure_dataset(cfg, accelerator)
+    t_data = time.time()
+    emb = manifest["embodiment"]
+    normalizer = Normalizer(emb["name"], manifest["stats"], cfg.data.state_norm, cfg.data.action_norm)
+
+    set_seed(cfg.train.seed)  # identical init on every rank
+    policy = Policy(cfg.policy, emb, normalizer)
+    if cfg.train.compile and hasattr(policy, "trunk"):
+        policy.trunk.compile()
+    params = [p for p in policy.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
+                                  betas=(0.9, 0.95))
+    scheduler = LambdaLR(optimizer, lr_lambda(cfg.train.warmup_steps, cfg.train.steps, cfg.train.min_lr_ratio))
+    policy, optimizer = accelerator.prepare(policy, optimizer)
+    raw = accelerator.unwrap_model(policy)
+    ema = None
+    if cfg.train.ema_decay > 0:
+        ema = EMAModel(raw.parameters(), decay=cfg.train.ema_decay, use_ema_warmup=True, power=2 / 3)
+        ema.to(accelerator.device)
+        accelerator.register_for_checkpointing(ema)
+    accelerator.register_for_checkpointing(scheduler)
+
+    start_step = 0
+    if cfg.resume:
+        ckpt = latest_checkpoint(run_dir)
+        if ckpt is not None:
+            start_step = load_checkpoint(accelerator, ckpt)
+            accelerator.print(f"Resumed from {ckpt} at step {start_step}")
+        else:
+            accelerator.print(f"resume=true but {run_dir} has no checkpoint yet: starting from step 0")
+    if start_step == 0:  # per-rank noise streams; a resumed run continues the restored RNG state instead
+        set_seed(cfg.train.seed, device_specific=True)
+
+    stream = EpisodeWindowStream(
+        shard_urls(cfg.data.root, manifest), normalizer, emb["state_dim"], emb["action_dim"],
+        cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size, cfg.data.shuffle_buffer,
+        seed=cfg.train.seed, resample=True,
+    )
+    batches = iter(make_loader(stream, cfg.data.num_workers, seed=cfg.train.seed))
+    for _ in range(start_step * cfg.train.grad_accum):  # exact data position on resume
+        next(batches)
+    init_logger(cfg, accelerator, run_dir)
+
+    def write_inference(path: Path) -> None:
+        sd = None
+        if ema is not None:
+            ema.store(raw.parameters())
+            ema.copy_to(raw.parameters())
+            sd = {k: v.detach().clone() for k, v in raw.state_dict().items()}
+            ema.restore(raw.parameters())
+        raw.save_pretrained(path, state_dict=sd)
+
+    samples_per_step = cfg.train.batch_size * cfg.train.grad_accum * accelerator.num_processes
+    bar = tqdm(range(start_step, cfg.train.steps), initial=start_step, total=cfg.train.steps,
+               disable=not accelerator.is_main_process, desc="train", dynamic_ncols=True)
+    t_loop, last_log, metrics, step = time.time(), time.time(), {}, start_step
+    policy.train()
+    for step in bar:
+        for _ in range(cfg.train.grad_accum):
+            batch = to_device(next(batches), accelerator.device)
+            try:
+                metrics = update_policy(policy, batch, optimizer, scheduler, accelerator, cfg.train.grad_clip)
+            except TrainingError as err:
+                raise TrainingError(f"{err} at step {step}") from None
+        if ema is not None:
+            ema.step(raw.parameters())
+        done = step + 1
+        if done % cfg.train.log_every == 0 or done == cfg.train.steps:
+            now = time.time()
+            sps = samples_per_step * cfg.train.log_every / max(now - last_log, 1e-9)
+            last_log = now
+            logs = {"train/loss": float(metrics["loss"]), "train/lr": scheduler.get_last_lr()[0],
+                    "train/samples_per_s": sps, "data/corrupt_samples": int(batch["corrupt"])}
+            if "grad_norm" in metrics:
+                logs["train/grad_norm"] = float(metrics["grad_norm"])
+            bar.set_postfix(loss=f"{logs['train/loss']:.4f}", lr=f"{logs['train/lr']:.1e}", sps=f"{sps:.0f}")
+            accelerator.log(logs, step=done)
+        if done % cfg.train.ckpt_every == 0 or done == cfg.train.steps:
+            save_checkpoint(accelerator, run_dir, done, write_inference, cfg.train.keep_checkpoints)
+    bar.close()
+    t_train = time.time()
+    if start_step >= cfg.train.steps and latest_checkpoint(run_dir) is None:
+        save_checkpoint(accelerator, run_dir, cfg.train.steps, write_inference, cfg.train.keep_checkpoints)
+    summary = {"run_dir": str(run_dir), "steps": cfg.train.steps, "start_step": start_step,
+               "final_loss": float(metrics["loss"]) if metrics else None,
+               "wall_s": {"data": round(t_data - t_start, 1), "train": round(t_train - t_loop, 1)}}
+    accelerator.end_training()
+    if cfg.eval.after_train and accelerator.is_main_process:
+        summary["report"] = evaluate_run(cfg, run_dir)
+        summary["wall_s"]["eval"] = round(time.time() - t_train, 1)
+    if accelerator.is_main_process:
+        (run_dir / "summary.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "report"},
+                                                         indent=1))
+    return summary
+
+
+def evaluate_run(cfg: Config, run_dir: Path) -> dict:
+    """Evaluate the newest checkpoint of `run_dir` into run_dir/eval and print the per-task table."""
+    from dit_policy.eval.suites import evaluate, format_table
+
+    ckpt = latest_checkpoint(run_dir)
+    policy = Policy.from_pretrained(ckpt)
+    out = run_dir / "eval"
+    shutil.rmtree(out, ignore_errors=True)
+    report = evaluate(policy, suite=cfg.eval.suite, episodes_per_task=cfg.eval.episodes_per_task,
+                      seed=cfg.eval.seed, out_dir=out, workers=cfg.eval.workers, heldout=cfg.eval.heldout,
+                      swap=cfg.eval.swap, checkpoint=str(ckpt))
+    print(format_table(report), flush=True)
+    print(f"Evaluation report: {out / 'report.json'}", flush=True)
+    return report
