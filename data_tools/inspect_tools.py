@@ -119,7 +119,7 @@ def validate_dataset(dataset_dir: str | Path) -> ValidationReport:
         report.frames += frames
         for what, got in (("episodes", episodes), ("frames", frames)):
             if what in entry and entry[what] != got:
-                report.problems.append((name, f"manifest lists {entry[what]} {what}, read {got} valid"))
+                report.problems.append((name, f"manifest lists {entry[what]} {what}, read {got}"))
     for what, got in (("num_episodes", report.episodes), ("num_frames", report.frames)):
         if manifest[what] != got:
             report.problems.append(("manifest.json", f"{what} is {manifest[what]}, read {got}"))

@@ -116,8 +116,9 @@ def collect_rollouts(
 ) -> tuple[dict[str, list[Rollout]], dict[str, int]]:
     """The first `episodes_per_task` successful rollouts of each task, and each task's failure count.
 
-    Runs in rounds: each round attempts the missing count plus a 5% margin for every task still short.
-    Failures are counted only below the last kept index, so the counts do not depend on the margin.
+    Runs in rounds: each round attempts, for every task still short, the missing count divided by the
+    task's success rate so far, plus a 5% margin. Failures are counted only below the last kept index,
+    so neither the counts nor the kept episodes depend on the margin or the worker count.
     """
     attempts_cap = min(MAX_EPISODE_INDEX, 2 * episodes_per_task + 20)
     done: dict[str, dict[int, Rollout]] = {t: {} for t in tasks}
@@ -141,7 +142,8 @@ def collect_rollouts(
                         f"{next_index[task]} episodes; need {episodes_per_task}"
                     )
                 missing = episodes_per_task - successes(task)
-                stop = min(attempts_cap, next_index[task] + missing + math.ceil(0.05 * missing))
+                rate = successes(task) / next_index[task] if next_index[task] else 1.0  # observed so far
+                stop = min(attempts_cap, next_index[task] + math.ceil(1.05 * missing / max(rate, 0.25)))
                 work += [
                     (task, s, min(s + CHUNK_EPISODES, stop), seed, extra_steps)
                     for s in range(next_index[task], stop, CHUNK_EPISODES)
