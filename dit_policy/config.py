@@ -139,6 +139,8 @@ class PolicyConfig:
             f"must be in [1, action_horizon={self.action_horizon}]",
         )
         _check(0.0 <= self.lang_dropout < 1.0, "policy.lang_dropout", "must be in [0, 1)")
+        _check(self.guidance_scale == 1.0 or self.lang_dropout > 0, "policy.guidance_scale",
+               "classifier-free guidance needs policy.lang_dropout > 0 in training")
         _check(
             1 <= self.num_inference_steps <= self.num_train_timesteps,
             "policy.num_inference_steps",
@@ -151,7 +153,8 @@ class TrainConfig:
     """The optimisation loop.
 
     Args:
-        steps: optimizer steps.
+        steps: optimizer steps of the whole run (the lr schedule spans them).
+        stop_at: end this invocation early at this step, checkpointed, e.g. for time-sliced jobs (null = run on).
         batch_size: samples per process per micro-batch.
         grad_accum: micro-batches per optimizer step.
         lr: peak learning rate (AdamW).
@@ -170,6 +173,7 @@ class TrainConfig:
     """
 
     steps: int = 3000
+    stop_at: int | None = None
     batch_size: int = 256
     grad_accum: int = 1
     lr: float = 1e-3

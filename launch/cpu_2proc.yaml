@@ -1,7 +1,8 @@
-# 2-process DDP on one CPU machine (gloo). Note: `--cpu --num_processes 2` silently runs ONE process;
-# multi_gpu with use_cpu gives real DDP.
+# 2-process DDP on one CPU machine (gloo backend, chosen by accelerate when no GPU is present).
+# MULTI_GPU is what starts real torchrun workers; `--cpu --num_processes 2` and MULTI_CPU without MPI
+# silently run ONE process (measured).
 compute_environment: LOCAL_MACHINE
-distributed_type: MULTI_CPU
+distributed_type: MULTI_GPU
 num_machines: 1
 num_processes: 2
 machine_rank: 0

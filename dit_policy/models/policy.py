@@ -70,10 +70,12 @@ class Policy(nn.Module):
         dims = dit_dims(cfg.dit.size, cfg.dit.width, cfg.dit.depth, cfg.dit.heads)
         d = dims["width"]
         self.text = get_text_encoder(cfg.text_encoder, cfg.max_tokens)
-        self.lang_proj = nn.Linear(self.text.dim, d)
-        self.lang_pool = nn.Sequential(nn.Linear(self.text.dim, d), nn.SiLU(), nn.Linear(d, d))
-        self.null_lang = nn.Parameter(torch.zeros(d))
         is_dit = cfg.type == "dit"
+        # only parameters that reach the loss exist (DDP requires it): language tokens feed the DiT's
+        # cross-attention, the null instruction only exists when instructions are dropped in training
+        self.lang_proj = nn.Linear(self.text.dim, d) if is_dit else None
+        self.lang_pool = nn.Sequential(nn.Linear(self.text.dim, d), nn.SiLU(), nn.Linear(d, d))
+        self.null_lang = nn.Parameter(torch.zeros(d)) if cfg.lang_dropout > 0 else None
         self.adapters = nn.ModuleDict(
             {name: EmbodimentAdapter(self.state_dim, self.action_dim, cfg.obs_horizon, d, is_dit)}
         )
@@ -131,14 +133,18 @@ class Policy(nn.Module):
         m = lang_mask[..., None].float()
         sentence = (lang * m).sum(1) / m.sum(1).clamp(min=1.0)  # (B, Dt) mean pooling
         lang_pool = self.lang_pool(sentence)  # (B, D)
-        lang_tok = self.lang_proj(lang)  # (B, L, D)
         if drop_lang is not None:
+            if self.null_lang is None:
+                raise ValueError("dropping the instruction (guidance) needs a policy trained with lang_dropout > 0")
             lang_pool = torch.where(drop_lang[:, None], self.null_lang.to(lang_pool.dtype), lang_pool)
             lang_mask = lang_mask & ~drop_lang[:, None]
         cond = obs_pool + lang_pool  # (B, D)
-        ctx = torch.cat([lang_tok, obs_tok], dim=1)  # (B, L + To, D)
+        pooled = torch.cat([obs_pool, lang_pool], dim=-1)  # (B, 2D), the MLP-BC input
+        if self.lang_proj is None:
+            return cond, None, None, pooled
+        ctx = torch.cat([self.lang_proj(lang), obs_tok], dim=1)  # (B, L + To, D)
         ctx_mask = torch.cat([lang_mask, torch.ones(obs_tok.shape[:2], dtype=torch.bool, device=device)], 1)
-        return cond, ctx, ctx_mask, torch.cat([obs_pool, lang_pool], dim=-1)
+        return cond, ctx, ctx_mask, pooled
 
     def _eps(self, x_t, t, cond, ctx, ctx_mask):
         adapter = self.adapters[self.embodiment["name"]]

@@ -51,7 +51,7 @@ def save_checkpoint(accelerator: Accelerator, run_dir: str | Path, step: int, wr
     if accelerator.is_main_process:
         root.mkdir(parents=True, exist_ok=True)
         shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir()
+        (tmp / "train_state").mkdir(parents=True)  # before any rank writes its RNG state into it
     accelerator.wait_for_everyone()
     accelerator.save_state(str(tmp / "train_state"))
     accelerator.wait_for_everyone()

@@ -110,7 +110,10 @@ def to_device(batch: dict, device: torch.device) -> dict:
 
 def make_accelerator(cfg: Config) -> Accelerator:
     log_with = "wandb" if cfg.logger == "wandb" else None
-    return Accelerator(gradient_accumulation_steps=cfg.train.grad_accum,
+    # Launched as several processes on a machine without GPUs: accelerate would otherwise give each process
+    # a private single-process state (silently NOT data-parallel); cpu=True makes it a real gloo DDP group.
+    cpu = not torch.cuda.is_available() and int(os.environ.get("WORLD_SIZE", "1")) > 1
+    return Accelerator(gradient_accumulation_steps=cfg.train.grad_accum, cpu=cpu,
                        mixed_precision=cfg.train.mixed_precision, log_with=log_with)
 
 
@@ -189,7 +192,8 @@ def train(cfg: Config) -> dict:
         raw.save_pretrained(path, state_dict=sd)
 
     samples_per_step = cfg.train.batch_size * cfg.train.grad_accum * accelerator.num_processes
-    bar = tqdm(range(start_step, cfg.train.steps), initial=start_step, total=cfg.train.steps,
+    end_step = min(cfg.train.steps, cfg.train.stop_at or cfg.train.steps)
+    bar = tqdm(range(start_step, end_step), initial=start_step, total=cfg.train.steps,
                disable=not accelerator.is_main_process, desc="train", dynamic_ncols=True)
     t_loop, last_log, metrics, step = time.time(), time.time(), {}, start_step
     policy.train()
@@ -213,17 +217,16 @@ def train(cfg: Config) -> dict:
                 logs["train/grad_norm"] = float(metrics["grad_norm"])
             bar.set_postfix(loss=f"{logs['train/loss']:.4f}", lr=f"{logs['train/lr']:.1e}", sps=f"{sps:.0f}")
             accelerator.log(logs, step=done)
-        if done % cfg.train.ckpt_every == 0 or done == cfg.train.steps:
+        if done % cfg.train.ckpt_every == 0 or done == end_step:
             save_checkpoint(accelerator, run_dir, done, write_inference, cfg.train.keep_checkpoints)
     bar.close()
     t_train = time.time()
-    if start_step >= cfg.train.steps and latest_checkpoint(run_dir) is None:
-        save_checkpoint(accelerator, run_dir, cfg.train.steps, write_inference, cfg.train.keep_checkpoints)
-    summary = {"run_dir": str(run_dir), "steps": cfg.train.steps, "start_step": start_step,
+    summary = {"run_dir": str(run_dir), "steps": cfg.train.steps, "start_step": start_step, "end_step": end_step,
+               "num_processes": accelerator.num_processes,
                "final_loss": float(metrics["loss"]) if metrics else None,
                "wall_s": {"data": round(t_data - t_start, 1), "train": round(t_train - t_loop, 1)}}
     accelerator.end_training()
-    if cfg.eval.after_train and accelerator.is_main_process:
+    if cfg.eval.after_train and accelerator.is_main_process and end_step == cfg.train.steps:
         summary["report"] = evaluate_run(cfg, run_dir)
         summary["wall_s"]["eval"] = round(time.time() - t_train, 1)
     if accelerator.is_main_process:

@@ -1,0 +1,34 @@
+"""Shared fixtures: a tiny MetaWorld dataset generated once per test session, offline and fast."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+os.environ.setdefault("WANDB_MODE", "offline")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+torch.set_num_threads(2)
+
+REPO = Path(__file__).resolve().parents[1]
+DEBUG_TASKS = ["reach-v3", "drawer-close-v3"]
+
+
+@pytest.fixture(scope="session")
+def debug_data(tmp_path_factory) -> Path:
+    """2 tasks x 3 expert episodes of MetaWorld, as shards + manifest (what configs/debug.yaml generates)."""
+    from data_tools.metaworld_gen import generate_metaworld
+
+    root = tmp_path_factory.mktemp("data") / "debug"
+    generate_metaworld(root, suite="mt10", episodes_per_task=3, workers=1, seed=0, tasks=DEBUG_TASKS,
+                       episodes_per_shard=2, progress=False)
+    return root
+
+
+@pytest.fixture
+def debug_overrides(debug_data, tmp_path) -> list[str]:
+    """Overrides that point configs/debug.yaml at the session dataset and a per-test run root."""
+    return [f"data.root={debug_data}", f"run_root={tmp_path / 'runs'}", "data.generate.enabled=false"]

@@ -1,0 +1,121 @@
+"""The training loop end to end on the debug config: checkpoints, exact resume, 2-process DDP, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from dit_policy.config import load_config
+from dit_policy.models.policy import Policy
+from dit_policy.training.checkpoint import latest_checkpoint
+from dit_policy.training.loop import TrainingError, train
+from tests.conftest import DEBUG_TASKS, REPO
+
+DEBUG = REPO / "configs" / "debug.yaml"
+
+
+def _run(args: list[str], **kw) -> subprocess.CompletedProcess:
+    env = {**os.environ, "WANDB_MODE": "offline", "OMP_NUM_THREADS": "1"}
+    return subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=600, **kw)
+
+
+def _weights(ckpt) -> dict:
+    return load_file(str(ckpt / "train_state" / "model.safetensors")) | {
+        f"ema.{k}": v for k, v in load_file(str(ckpt / "model.safetensors")).items()}
+
+
+def test_debug_trains_and_writes_a_run_dir(debug_overrides, tmp_path):
+    cfg = load_config(DEBUG, debug_overrides + ["name=plain"])
+    summary = train(cfg)
+    run = tmp_path / "runs" / "plain"
+    assert (run / "config.yaml").read_text().startswith("name: plain")
+    assert summary["end_step"] == 4 and summary["num_processes"] == 1
+    last = latest_checkpoint(run)
+    assert last.name == "step_4" and (run / "checkpoints" / "last").resolve() == last
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["last", "step_2", "step_4"]
+    for name in ("model.safetensors", "config.yaml", "normalization.json", "trainer.json"):
+        assert (last / name).is_file()
+    assert not list((run / "checkpoints").glob(".tmp*"))
+    policy = Policy.from_pretrained(last)
+    chunk = policy.predict_action_chunk({"state": torch.zeros(2, 2, 39)}, ["close the drawer"] * 2)
+    assert chunk.shape == (2, 8, 4) and torch.isfinite(chunk).all()
+
+
+def test_resume_matches_an_uninterrupted_run(debug_overrides):
+    train(load_config(DEBUG, debug_overrides + ["name=full"]))
+    train(load_config(DEBUG, debug_overrides + ["name=cut", "train.stop_at=2"]))
+    cut = load_config(DEBUG, debug_overrides + ["name=cut", "resume=true"])
+    summary = train(cut)
+    assert summary["start_step"] == 2 and summary["end_step"] == 4
+    full_w, cut_w = _weights(cut.run_dir.parent / "full" / "checkpoints" / "step_4"), _weights(
+        cut.run_dir / "checkpoints" / "step_4")
+    assert full_w.keys() == cut_w.keys()
+    for k in full_w:
+        torch.testing.assert_close(cut_w[k], full_w[k], rtol=0, atol=0, msg=k)
+    # and resuming really restored something: the step-2 weights differ from the step-4 weights
+    step2 = _weights(cut.run_dir / "checkpoints" / "step_2")
+    assert any(not torch.equal(step2[k], cut_w[k]) for k in step2)
+
+
+def test_refuses_to_overwrite_a_run_with_checkpoints(debug_overrides):
+    cfg = load_config(DEBUG, debug_overrides + ["name=keep"])
+    train(cfg)
+    before = (cfg.run_dir / "checkpoints" / "step_4" / "model.safetensors").read_bytes()
+    with pytest.raises(TrainingError, match="resume=true"):
+        train(load_config(DEBUG, debug_overrides + ["name=keep"]))
+    assert (cfg.run_dir / "checkpoints" / "step_4" / "model.safetensors").read_bytes() == before
+
+
+def test_non_finite_loss_stops_with_the_step(debug_overrides, monkeypatch):
+    real_forward = Policy.forward
+
+    def nan_after_one(self, batch):
+        loss, metrics = real_forward(self, batch)
+        nan_after_one.calls += 1
+        return (loss * float("nan") if nan_after_one.calls > 1 else loss), metrics
+
+    nan_after_one.calls = 0
+    monkeypatch.setattr(Policy, "forward", nan_after_one)
+    with pytest.raises(TrainingError, match="non-finite loss .* at step 1"):
+        train(load_config(DEBUG, debug_overrides + ["name=nan"]))
+
+
+def test_two_process_ddp_launch(debug_overrides):
+    proc = _run([sys.executable, "-m", "accelerate.commands.launch", "--config_file", "launch/cpu_2proc.yaml",
+                 "train.py", "--config", str(DEBUG), *debug_overrides, "name=ddp"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    run = [o for o in debug_overrides if o.startswith("run_root=")][0].split("=", 1)[1]
+    summary = json.loads((__import__("pathlib").Path(run) / "ddp" / "summary.json").read_text())
+    assert summary["num_processes"] == 2 and summary["end_step"] == 4
+    ckpt = __import__("pathlib").Path(run) / "ddp" / "checkpoints" / "step_4"
+    assert (ckpt / "train_state" / "random_states_1.pkl").is_file()  # both ranks saved their RNG
+    Policy.from_pretrained(ckpt)
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    missing = _run([sys.executable, "train.py", "--config", str(DEBUG), f"data.root={tmp_path / 'nothing'}",
+                    "data.generate.enabled=false", f"run_root={tmp_path}"])
+    assert missing.returncode == 2
+    assert "dit-data generate" in missing.stderr and len(missing.stderr.strip().splitlines()) == 1
+    unknown = _run([sys.executable, "train.py", "--config", str(DEBUG), "train.stepz=3"])
+    assert unknown.returncode == 2 and "train.stepz" in unknown.stderr
+    assert len(unknown.stderr.strip().splitlines()) == 1
+
+
+def test_eval_harness_on_a_trained_checkpoint(debug_overrides, tmp_path):
+    from dit_policy.eval.suites import evaluate
+
+    cfg = load_config(DEBUG, debug_overrides + ["name=evalme"])
+    train(cfg)
+    policy = Policy.from_pretrained(latest_checkpoint(cfg.run_dir))
+    report = evaluate(policy, episodes_per_task=1, seed=0, out_dir=tmp_path / "eval", workers=1,
+                      tasks=DEBUG_TASKS, progress=False)
+    assert set(report["per_task"]) == set(DEBUG_TASKS)
+    assert 0.0 <= report["mean_success"] <= 1.0 and report["episodes_per_task"] == 1
+    assert (tmp_path / "eval" / "report.json").is_file() and (tmp_path / "eval" / "success.png").stat().st_size
