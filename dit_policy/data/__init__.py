@@ -1,0 +1,1 @@
+"""Episode stream: shards -> episodes -> windows -> normalized, shuffled, collated batches."""

@@ -1,0 +1,205 @@
+"""The WebDataset episode stream that feeds training.
+
+    shard list ─▶ shuffle per epoch (seeded) ─▶ split by node (rank) and DataLoader worker
+      ─▶ tar → raw samples ─▶ decode + check episode ─▶ normalize (per embodiment, whole episode at once)
+      ─▶ cut windows ─▶ shuffle buffer ─▶ collate into batches (in the workers)
+
+When there are fewer shards than (ranks x workers), the split falls back to the sample level, so every rank
+still sees different episodes. Training streams resample forever, one seeded shuffled epoch after another;
+the stream is deterministic for a seed, rank and worker count. A corrupt shard or sample is skipped,
+counted and logged (its count rides along in every batch as `corrupt`), never fatal.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import os
+import random
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import torch
+import webdataset as wds
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from dit_policy.data.normalize import Normalizer
+from dit_policy.data.windows import cut_windows
+
+log = logging.getLogger(__name__)
+
+
+def _rank_world() -> tuple[int, int]:
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+def decode_episode(sample: dict, state_dim: int, action_dim: int) -> dict:
+    """Raw tar sample (bytes per extension) -> {"meta", "state" [T,S], "action" [T,A]}; raises on corruption."""
+    key = sample.get("__key__", "?")
+    for ext in ("meta.json", "state.npy", "action.npy"):
+        if ext not in sample:
+            raise ValueError(f"sample {key} lacks {ext}")
+    meta = json.loads(sample["meta.json"])
+    state = np.load(io.BytesIO(sample["state.npy"]), allow_pickle=False).astype(np.float32)
+    action = np.load(io.BytesIO(sample["action.npy"]), allow_pickle=False).astype(np.float32)
+    if state.ndim != 2 or state.shape[1] != state_dim:
+        raise ValueError(f"sample {key}: state shape {state.shape}, expected [T, {state_dim}]")
+    if action.ndim != 2 or action.shape[1] != action_dim or len(action) != len(state):
+        raise ValueError(f"sample {key}: action shape {action.shape}, expected [{len(state)}, {action_dim}]")
+    if not (np.isfinite(state).all() and np.isfinite(action).all()):
+        raise ValueError(f"sample {key}: non-finite state/action values")
+    if "segments" not in meta:
+        meta["segments"] = [{"start": 0, "end": len(state), "instruction": meta.get("instruction", "")}]
+    return {"key": key, "meta": meta, "state": state, "action": action}
+
+
+class EpisodeWindowStream(IterableDataset):
+    """Iterable of collated window batches from one dataset's shards.
+
+    Args:
+        urls: shard paths.
+        normalizer: the embodiment's normalization (applied in the workers).
+        state_dim, action_dim: the embodiment's dims (episodes that disagree count as corrupt).
+        obs_horizon, action_horizon: To and H (owned by the policy config).
+        batch_size: windows per batch.
+        shuffle_buffer: windows in the shuffle buffer (1 = no shuffling).
+        seed: stream seed.
+        resample: repeat forever (training) instead of a single pass.
+        embodiments: embodiment names in id order, for `embodiment_id`.
+    """
+
+    def __init__(
+        self,
+        urls: list[str],
+        normalizer: Normalizer,
+        state_dim: int,
+        action_dim: int,
+        obs_horizon: int,
+        action_horizon: int,
+        batch_size: int,
+        shuffle_buffer: int = 10000,
+        seed: int = 0,
+        resample: bool = True,
+        embodiments: list[str] | None = None,
+    ):
+        if not urls:
+            raise ValueError("the stream got an empty shard list")
+        self.urls = list(urls)
+        self.normalizer = normalizer
+        self.state_dim, self.action_dim = state_dim, action_dim
+        self.obs_horizon, self.action_horizon = obs_horizon, action_horizon
+        self.batch_size, self.shuffle_buffer = batch_size, shuffle_buffer
+        self.seed, self.resample = seed, resample
+        self.embodiments = embodiments or [normalizer.embodiment]
+        self.corrupt = 0
+
+    def _on_error(self, exn: Exception) -> bool:
+        self.corrupt += 1
+        log.warning("skipping corrupt data (%d so far): %s", self.corrupt, exn)
+        return True  # keep going
+
+    def _split(self) -> tuple[int, int]:
+        rank, world = _rank_world()
+        info = get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info else (0, 1)
+        return rank * nw + wid, world * nw
+
+    def _intact(self, url: str) -> bool:
+        """False (counted as corrupt) for a local tar without its end-of-archive zero blocks: Python's tarfile
+        reads a tar cut at a member boundary as a shorter valid one, which would drop episodes silently."""
+        path = Path(url)
+        if not path.is_file():
+            return True  # not a local file: the opener reports problems
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            f.seek(max(size - 1024, 0))
+            tail = f.read()
+        if size % 512 or len(tail) < 1024 or tail.strip(b"\0"):
+            self._on_error(ValueError(f"truncated shard {url} ({size} bytes, no end-of-archive marker)"))
+            return False
+        return True
+
+    def _shards(self, part: int, parts: int) -> Iterator[dict]:
+        epoch = 0
+        while True:
+            order = list(self.urls)
+            random.Random(self.seed * 100_003 + epoch).shuffle(order)
+            if len(order) >= parts:
+                order = order[part::parts]
+            yield from ({"url": u} for u in order if self._intact(u))
+            epoch += 1
+            if not self.resample:
+                return
+
+    def _episodes(self, part: int, parts: int) -> Iterator[dict]:
+        split_samples = len(self.urls) < parts
+        samples = wds.tarfile_to_samples(handler=self._on_error)(self._shards(part, parts))
+        for i, sample in enumerate(samples):
+            if split_samples and i % parts != part:
+                continue
+            try:
+                ep = decode_episode(sample, self.state_dim, self.action_dim)
+            except Exception as exn:  # noqa: BLE001 - any decode failure means a corrupt sample
+                self._on_error(exn)
+                continue
+            ep["state"] = self.normalizer.state.normalize(ep["state"])
+            ep["action"] = self.normalizer.action.normalize(ep["action"])
+            yield ep
+
+    def _collate(self, items: list[dict]) -> dict:
+        emb_ids = [self.embodiments.index(it["embodiment"]) if it["embodiment"] in self.embodiments else -1
+                   for it in items]
+        return {
+            "obs": {"state": torch.from_numpy(np.stack([it["state"] for it in items]))},  # (B, To, S)
+            "obs_is_pad": torch.from_numpy(np.stack([it["obs_is_pad"] for it in items])),  # (B, To)
+            "action": torch.from_numpy(np.stack([it["action"] for it in items])),  # (B, H, A)
+            "action_is_pad": torch.from_numpy(np.stack([it["action_is_pad"] for it in items])),  # (B, H)
+            "instruction": [it["instruction"] for it in items],
+            "task": [it["task"] for it in items],
+            "embodiment_id": torch.tensor(emb_ids, dtype=torch.long),
+            "corrupt": torch.tensor(self.corrupt),
+        }
+
+    def __iter__(self) -> Iterator[dict]:
+        part, parts = self._split()
+        rng = random.Random((self.seed + 1) * 7919 + part)
+        windows = (w for ep in self._episodes(part, parts) for w in cut_windows(ep, self.obs_horizon,
+                                                                                 self.action_horizon))
+        if self.shuffle_buffer > 1:
+            windows = wds.shuffle(self.shuffle_buffer, self.shuffle_buffer, rng=rng)(windows)
+        batch: list[dict] = []
+        for w in windows:
+            batch.append(w)
+            if len(batch) == self.batch_size:
+                yield self._collate(batch)
+                batch = []
+        if batch and not self.resample:
+            yield self._collate(batch)
+
+
+def shard_urls(root: str | Path, manifest: dict) -> list[str]:
+    """Absolute shard paths listed by a manifest; a missing shard file is an error naming it."""
+    root = Path(root)
+    urls = []
+    for shard in manifest["shards"]:
+        path = root / shard["path"]
+        if not path.is_file():
+            raise FileNotFoundError(f"shard listed in {root / 'manifest.json'} is missing: {path}")
+        urls.append(str(path))
+    return urls
+
+
+def make_loader(stream: EpisodeWindowStream, num_workers: int, seed: int = 0) -> DataLoader:
+    """A DataLoader over pre-collated batches; its own generator keeps the global RNG untouched."""
+    return DataLoader(
+        stream,
+        batch_size=None,
+        num_workers=num_workers,
+        persistent_workers=num_workers > 0,
+        prefetch_factor=4 if num_workers > 0 else None,
+        generator=torch.Generator().manual_seed(seed),
+    )

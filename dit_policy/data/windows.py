@@ -1,0 +1,50 @@
+"""Cut training windows out of one decoded episode (vectorized, no per-step Python loop).
+
+A window at step t of a segment [s, e) holds
+    obs     steps t-To+1 .. t      clamped at the episode start (repeats the first frame; obs_is_pad marks it)
+    action  steps t .. t+H-1       clamped at the segment end (repeats the last action; action_is_pad marks it)
+The segment's instruction labels every window cut from it, CALVIN-style, so actions never run into the
+next subtask's instruction.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def window_indices(start: int, end: int, obs_horizon: int, action_horizon: int):
+    """Index arrays for all windows of a segment [start, end).
+
+    Returns obs_idx [N, To], obs_is_pad [N, To], act_idx [N, H], act_is_pad [N, H] with N = end - start.
+    """
+    t = np.arange(start, end)  # (N,)
+    obs_raw = t[:, None] + np.arange(-obs_horizon + 1, 1)[None]  # (N, To)
+    act_raw = t[:, None] + np.arange(action_horizon)[None]  # (N, H)
+    obs_is_pad = obs_raw < 0
+    act_is_pad = act_raw >= end
+    return np.maximum(obs_raw, 0), obs_is_pad, np.minimum(act_raw, end - 1), act_is_pad
+
+
+def cut_windows(episode: dict, obs_horizon: int, action_horizon: int):
+    """Yield window dicts for every step of every language segment of a decoded episode.
+
+    `episode` has state [T, S], action [T, A], and meta with "segments" [{start, end, instruction}].
+    """
+    state, action, meta = episode["state"], episode["action"], episode["meta"]
+    for seg in meta["segments"]:
+        start, end = int(seg["start"]), int(seg["end"])
+        if end <= start:
+            continue
+        obs_idx, obs_pad, act_idx, act_pad = window_indices(start, end, obs_horizon, action_horizon)
+        states = state[obs_idx]  # (N, To, S)
+        actions = action[act_idx]  # (N, H, A)
+        for i in range(end - start):
+            yield {
+                "state": states[i],
+                "obs_is_pad": obs_pad[i],
+                "action": actions[i],
+                "action_is_pad": act_pad[i],
+                "instruction": seg["instruction"],
+                "task": meta.get("task", ""),
+                "embodiment": meta["embodiment"],
+            }

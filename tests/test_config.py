@@ -1,0 +1,167 @@
+"""Tests of dit_policy.config: schema + YAML + CLI overrides -> validated dataclasses, one-line errors."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import yaml
+from omegaconf import DictConfig
+
+from dit_policy.config import (
+    Config,
+    ConfigError,
+    DataConfig,
+    DiTConfig,
+    PolicyConfig,
+    TrainConfig,
+    config_from_dict,
+    load_config,
+    to_yaml,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+DEBUG_YAML = REPO / "configs" / "debug.yaml"
+DEFAULT_YAML = REPO / "configs" / "default.yaml"
+
+
+def _assert_all_dataclasses(obj) -> None:
+    """Every nested config node is a dataclass instance, never a DictConfig."""
+    assert dataclasses.is_dataclass(obj) and not isinstance(obj, type)
+    assert not isinstance(obj, DictConfig)
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        assert not isinstance(value, DictConfig), f.name
+        if dataclasses.is_dataclass(value):
+            _assert_all_dataclasses(value)
+
+
+def test_overrides_give_dataclasses() -> None:
+    cfg = load_config(DEBUG_YAML, ["train.steps=7", "policy.dit.width=48", "data.generate.tasks=[reach-v3]"])
+    assert type(cfg) is Config
+    assert type(cfg.train) is TrainConfig and type(cfg.policy) is PolicyConfig
+    assert type(cfg.policy.dit) is DiTConfig and type(cfg.data) is DataConfig
+    _assert_all_dataclasses(cfg)
+    assert cfg.train.steps == 7
+    assert cfg.policy.dit.width == 48
+    assert cfg.data.generate.tasks == ["reach-v3"] and type(cfg.data.generate.tasks) is list
+    # YAML values survive where not overridden; schema defaults fill the rest
+    assert cfg.name == "debug" and cfg.policy.obs_horizon == 2 and cfg.policy.action_horizon == 8
+    assert cfg.train.weight_decay == TrainConfig().weight_decay
+
+
+def test_no_path_gives_schema_defaults() -> None:
+    assert load_config() == Config()
+
+
+def test_overrides_beat_yaml() -> None:
+    cfg = load_config(DEBUG_YAML, ["name=other", "policy.action_horizon=12", "policy.action_exec=12"])
+    assert cfg.name == "other"
+    assert (cfg.policy.action_horizon, cfg.policy.action_exec) == (12, 12)
+    assert cfg.run_dir == Path("runs") / "other"
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("train.stepz=3", "train.stepz"),
+        ("policy.dit.sizez=tiny", "policy.dit.sizez"),
+        ("data.generate.episodez=3", "data.generate.episodez"),
+        ("nonsense=1", "nonsense"),
+    ],
+)
+def test_unknown_key_names_full_key(override: str, key: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        load_config(DEBUG_YAML, [override])
+    assert f"'{key}'" in str(info.value)
+    assert "\n" not in str(info.value)
+
+
+def test_unknown_key_in_yaml_names_full_key(tmp_path: Path) -> None:
+    path = tmp_path / "bad.yaml"
+    path.write_text("train:\n  stepz: 3\n")
+    with pytest.raises(ConfigError, match=r"'train\.stepz'"):
+        load_config(path)
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("train.steps=abc", "train.steps"),
+        ("train.lr=fast", "train.lr"),
+        ("policy.obs_horizon=1.5", "policy.obs_horizon"),
+    ],
+)
+def test_wrong_type_names_key(override: str, key: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        load_config(DEBUG_YAML, [override])
+    assert f"'{key}'" in str(info.value)
+
+
+def test_action_exec_beyond_horizon() -> None:
+    with pytest.raises(ConfigError, match=r"'policy\.action_exec'"):
+        load_config(DEBUG_YAML, ["policy.action_exec=9"])  # debug: action_horizon=8
+    with pytest.raises(ConfigError, match=r"'policy\.action_exec'"):
+        load_config(DEBUG_YAML, ["policy.action_horizon=3"])  # debug: action_exec=4
+    assert load_config(DEBUG_YAML, ["policy.action_exec=8"]).policy.action_exec == 8
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("data.state_norm=zscore", "data.state_norm"),
+        ("data.shuffle_buffer=0", "data.shuffle_buffer"),
+        ("policy.type=transformer", "policy.type"),
+        ("policy.lang_dropout=1.0", "policy.lang_dropout"),
+        ("policy.num_inference_steps=101", "policy.num_inference_steps"),
+        ("policy.guidance_scale=2.0", "policy.guidance_scale"),  # guidance needs lang_dropout > 0
+        ("train.lr=0", "train.lr"),
+        ("train.mixed_precision=fp8", "train.mixed_precision"),
+        ("train.ema_decay=1.0", "train.ema_decay"),
+        ("logger=tensorboard", "logger"),
+        ("name=a/b", "name"),
+    ],
+)
+def test_out_of_range_values_name_key(override: str, key: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        load_config(DEBUG_YAML, [override])
+    assert str(info.value).startswith(f"config key '{key}'")
+
+
+def test_config_error_is_value_error() -> None:
+    assert issubclass(ConfigError, ValueError)
+
+
+def test_malformed_override_and_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="train.steps"):
+        load_config(DEBUG_YAML, ["train.steps"])
+    missing = tmp_path / "nope.yaml"
+    with pytest.raises(ConfigError, match="nope.yaml"):
+        load_config(missing)
+
+
+def test_repo_configs_load() -> None:
+    debug = load_config(DEBUG_YAML)
+    assert debug.name == "debug" and debug.logger == "none"
+    assert debug.policy.dit.size == "tiny" and debug.policy.obs_horizon == 2
+    assert debug.policy.action_exec <= debug.policy.action_horizon
+    assert debug.data.generate.tasks == ["reach-v3", "drawer-close-v3"]
+    default = load_config(DEFAULT_YAML)
+    assert default.name == "mt10_default"
+    assert default.policy.dit.size == "s" and default.policy.action_horizon == 16
+    assert default.eval.after_train is True
+    _assert_all_dataclasses(debug)
+    _assert_all_dataclasses(default)
+
+
+def test_yaml_round_trip() -> None:
+    cfg = load_config(DEBUG_YAML, ["train.steps=11", "data.generate.tasks=[reach-v3]"])
+    back = config_from_dict(yaml.safe_load(to_yaml(cfg)))
+    assert back == cfg
+    _assert_all_dataclasses(back)
+
+
+def test_config_from_dict_rejects_unknown_key() -> None:
+    with pytest.raises(ConfigError, match=r"'policy\.horizon'"):
+        config_from_dict({"policy": {"horizon": 3}})
