@@ -21,7 +21,7 @@ policy:
   dit: {size: s}
   num_inference_steps: 10
 train:
-  steps: 3000
+  steps: 2000
   batch_size: 256
   lr: 1.0e-3
   warmup_steps: 100

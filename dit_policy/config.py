@@ -169,7 +169,7 @@ class TrainConfig:
         ckpt_every: steps between checkpoints (a checkpoint is always written at the end).
         keep_checkpoints: newest checkpoints kept on disk (0 = all).
         compile: torch.compile the denoiser.
-        threads: torch intra-op threads per process (0 = leave torch's default).
+        threads: torch intra-op threads per process (0 = CPU cores / local processes on CPU, torch's default on GPU).
     """
 
     steps: int = 3000

@@ -32,3 +32,12 @@ def debug_data(tmp_path_factory) -> Path:
 def debug_overrides(debug_data, tmp_path) -> list[str]:
     """Overrides that point configs/debug.yaml at the session dataset and a per-test run root."""
     return [f"data.root={debug_data}", f"run_root={tmp_path / 'runs'}", "data.generate.enabled=false"]
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Tiny models gain nothing from intra-op threads, and spin-waiting threads crawl on a busy machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -7,13 +7,7 @@ import torch
 
 from dit_policy.diffusion import Diffusion
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _x0(shape=(4, 6, 3), seed: int = 0) -> torch.Tensor:

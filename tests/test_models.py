@@ -24,13 +24,7 @@ ACT_MIN = np.array([100.0, -50.0, 0.0])
 ACT_MAX = np.array([110.0, -40.0, 0.5])
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models gain nothing from intra-op threads, and spin-waiting threads crawl on a busy machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _stats(lo: np.ndarray, hi: np.ndarray) -> dict:

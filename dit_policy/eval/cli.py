@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 from typing import Any
 
 
@@ -110,7 +111,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
                 f"--inference-steps {args.inference_steps} ignored",
                 file=sys.stderr,
             )
-    name = "expert" if args.policy == "expert" else args.checkpoint
+    name = "expert" if args.policy == "expert" else str(Path(args.checkpoint).resolve())
     report = evaluate(
         policy,
         suite=args.suite,

@@ -75,7 +75,9 @@ class TextEncoder:
         if new:
             self._add(new)
         ids = torch.tensor([self._index[t] for t in texts], device=self._table.device)
-        return self._table[ids], self._mask[ids]
+        mask = self._mask[ids]  # (B, max_tokens)
+        length = int(mask.sum(1).max())  # drop columns that are padding for every row: no attention cost
+        return self._table[ids, :length], mask[:, :length]  # (B, L, Dt), (B, L)
 
 
 class StateEncoder(nn.Module):

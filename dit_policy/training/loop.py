@@ -26,7 +26,12 @@ from dit_policy.config import Config, to_yaml
 from dit_policy.data.normalize import Normalizer
 from dit_policy.data.stream import EpisodeWindowStream, make_loader, shard_urls
 from dit_policy.models.policy import Policy
-from dit_policy.training.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint, save_checkpoint
+from dit_policy.training.checkpoint import (
+    latest_checkpoint,
+    list_checkpoints,
+    load_checkpoint,
+    save_checkpoint,
+)
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +122,15 @@ def make_accelerator(cfg: Config) -> Accelerator:
                        mixed_precision=cfg.train.mixed_precision, log_with=log_with)
 
 
+def set_threads(threads: int, accelerator: Accelerator) -> None:
+    """Intra-op threads per process. 0 = the machine's cores split over the local processes on CPU (accelerate
+    launch exports OMP_NUM_THREADS=1, which would halve a 2-core machine's speed); on GPU, torch's default."""
+    if threads <= 0 and accelerator.device.type == "cpu":
+        threads = max(1, (os.cpu_count() or 1) // accelerator.num_processes)  # local processes on 1 node
+    if threads > 0:
+        torch.set_num_threads(threads)
+
+
 def init_logger(cfg: Config, accelerator: Accelerator, run_dir: Path) -> None:
     if cfg.logger != "wandb":
         return
@@ -135,9 +149,8 @@ def _plain(cfg: Config) -> dict:
 def train(cfg: Config) -> dict:
     """Run one experiment end to end; returns a summary dict (steps, wall time, final loss, report)."""
     t_start = time.time()
-    if cfg.train.threads > 0:
-        torch.set_num_threads(cfg.train.threads)
     accelerator = make_accelerator(cfg)
+    set_threads(cfg.train.threads, accelerator)
     run_dir = prepare_run_dir(cfg, accelerator)
     manifest = ensure_dataset(cfg, accelerator)
     t_data = time.time()
