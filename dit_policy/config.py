@@ -46,6 +46,19 @@ class GenerateConfig:
 
 
 @dataclass
+class SourceConfig:
+    """One dataset of a mixture.
+
+    Args:
+        path: dataset directory (manifest.json + shards).
+        weight: relative sampling weight.
+    """
+
+    path: str = ""
+    weight: float = 1.0
+
+
+@dataclass
 class DataConfig:
     """The training data stream.
 
@@ -56,9 +69,13 @@ class DataConfig:
         state_norm: normalization of states: mean_std | min_max | quantile | identity.
         action_norm: normalization of actions (min_max and quantile map to [-1, 1]).
         generate: demo generation used by the default job when `root` is empty.
+        sources: a mixture of datasets (possibly of different robots); when set, `root` is not read.
+        balance: weights | size (multiply each source's weight by its frame count).
     """
 
     root: str = "data/mt10"
+    sources: list[SourceConfig] = field(default_factory=list)
+    balance: str = "weights"
     num_workers: int = 1
     shuffle_buffer: int = 20000
     state_norm: str = "mean_std"
@@ -70,6 +87,12 @@ class DataConfig:
         _check(self.action_norm in NORM_MODES, "data.action_norm", f"must be one of {NORM_MODES}")
         _check(self.num_workers >= 0, "data.num_workers", "must be >= 0")
         _check(self.shuffle_buffer >= 1, "data.shuffle_buffer", "must be >= 1")
+        _check(self.balance in ("weights", "size"), "data.balance", "must be 'weights' or 'size'")
+        for i, src in enumerate(self.sources):
+            _check(bool(src.path), f"data.sources[{i}].path", "must be a dataset directory")
+            _check(src.weight >= 0, f"data.sources[{i}].weight", "must be >= 0")
+        _check(not self.sources or sum(s.weight for s in self.sources) > 0, "data.sources",
+               "weights must have a positive sum")
 
 
 @dataclass

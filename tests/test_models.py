@@ -332,8 +332,9 @@ def test_predict_mlp_bc_matches_manual_pipeline() -> None:
     instr = ["reach the goal", "close the drawer", "reach the goal"]
     out = policy.predict_action_chunk({"state": obs["state"].numpy()}, instr)  # numpy input works too
     with torch.no_grad():
-        _, _, _, pooled = policy.encode(policy.normalizer.state.normalize(obs["state"]), instr)
-        expected = policy.normalizer.action.unnormalize(policy.head(pooled).view(3, 4, A))
+        _, _, _, pooled, _ = policy.encode(policy.normalizer.state.normalize(obs["state"]), instr)
+        head_out = policy.adapters["toy"].head_out
+        expected = policy.normalizer.action.unnormalize(head_out(policy.head(pooled)).view(3, 4, A))
     torch.testing.assert_close(out, expected, rtol=1e-6, atol=1e-5)
 
 
@@ -421,7 +422,9 @@ def test_text_encoder_caches_instructions() -> None:
         b = "cache test: close the window"
         tok, mask = text.encode([a, a, b])
         assert calls.calls == [2]  # one transformer pass over the two unique strings
-        assert tok.shape == (3, policy.cfg.max_tokens, text.dim) and mask.dtype == torch.bool
+        longest = int(mask.sum(1).max())
+        assert tok.shape == (3, longest, text.dim) and mask.dtype == torch.bool
+        assert longest <= policy.cfg.max_tokens and mask[:, -1].any()  # all-padding columns are dropped
         torch.testing.assert_close(tok[0], tok[1], rtol=0, atol=0)
         tok2, mask2 = text.encode([b, a])
         assert calls.calls == [2]  # cached: no transformer pass
@@ -438,8 +441,8 @@ def test_text_encoder_caches_instructions() -> None:
     )
     with torch.no_grad():
         direct = text.model(**enc).last_hidden_state
-    torch.testing.assert_close(tok[0], direct[0], rtol=1e-5, atol=1e-5)
-    assert torch.equal(mask[0], enc["attention_mask"][0].bool())
+    torch.testing.assert_close(tok[0], direct[0, :longest], rtol=1e-5, atol=1e-5)
+    assert torch.equal(mask[0], enc["attention_mask"][0, :longest].bool())
     assert not any(p.requires_grad for p in text.model.parameters())
     assert not any(k.startswith("text") for k in policy.state_dict())  # frozen encoder stays out of ckpts
 

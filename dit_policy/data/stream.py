@@ -102,12 +102,6 @@ class EpisodeWindowStream(IterableDataset):
         log.warning("skipping corrupt data (%d so far): %s", self.corrupt, exn)
         return True  # keep going
 
-    def _split(self) -> tuple[int, int]:
-        rank, world = _rank_world()
-        info = get_worker_info()
-        wid, nw = (info.id, info.num_workers) if info else (0, 1)
-        return rank * nw + wid, world * nw
-
     def _intact(self, url: str) -> bool:
         """False (counted as corrupt) for a local tar without its end-of-archive zero blocks: Python's tarfile
         reads a tar cut at a member boundary as a shorter valid one, which would drop episodes silently."""
@@ -123,62 +117,101 @@ class EpisodeWindowStream(IterableDataset):
             return False
         return True
 
-    def _shards(self, part: int, parts: int) -> Iterator[dict]:
+    def _epoch_shards(self, epoch: int, part: int, parts: int) -> Iterator[dict]:
+        order = list(self.urls)
+        random.Random(self.seed * 100_003 + epoch).shuffle(order)
+        if len(order) >= parts:
+            order = order[part::parts]
+        return ({"url": u} for u in order if self._intact(u))
+
+    def _episodes(self, part: int, parts: int) -> Iterator[dict]:
+        split_samples = len(self.urls) < parts
         epoch = 0
         while True:
-            order = list(self.urls)
-            random.Random(self.seed * 100_003 + epoch).shuffle(order)
-            if len(order) >= parts:
-                order = order[part::parts]
-            yield from ({"url": u} for u in order if self._intact(u))
+            good, seen, errors_before = 0, 0, self.corrupt
+            samples = wds.tarfile_to_samples(handler=self._on_error)(self._epoch_shards(epoch, part, parts))
+            for i, sample in enumerate(samples):
+                seen += 1
+                if split_samples and i % parts != part:
+                    continue
+                try:
+                    ep = decode_episode(sample, self.state_dim, self.action_dim)
+                except Exception as exn:  # noqa: BLE001 - any decode failure means a corrupt sample
+                    self._on_error(exn)
+                    continue
+                good += 1
+                ep["state"] = self.normalizer.state.normalize(ep["state"])
+                ep["action"] = self.normalizer.action.normalize(ep["action"])
+                yield ep
+            if good == 0:  # never spin forever on (or silently drop) an unreadable source
+                where = f"{len(self.urls)} shard(s) starting {self.urls[0]}"
+                if self.corrupt > errors_before:
+                    raise ValueError(f"no readable episode in {where} ({self.corrupt - errors_before} corrupt)")
+                raise ValueError(f"no episode for data part {part}/{parts} of {where} ({seen} episodes): "
+                                 "use fewer DataLoader workers or processes, or more episodes")
             epoch += 1
             if not self.resample:
                 return
 
-    def _episodes(self, part: int, parts: int) -> Iterator[dict]:
-        split_samples = len(self.urls) < parts
-        samples = wds.tarfile_to_samples(handler=self._on_error)(self._shards(part, parts))
-        for i, sample in enumerate(samples):
-            if split_samples and i % parts != part:
-                continue
-            try:
-                ep = decode_episode(sample, self.state_dim, self.action_dim)
-            except Exception as exn:  # noqa: BLE001 - any decode failure means a corrupt sample
-                self._on_error(exn)
-                continue
-            ep["state"] = self.normalizer.state.normalize(ep["state"])
-            ep["action"] = self.normalizer.action.normalize(ep["action"])
-            yield ep
-
-    def _collate(self, items: list[dict]) -> dict:
-        emb_ids = [self.embodiments.index(it["embodiment"]) if it["embodiment"] in self.embodiments else -1
-                   for it in items]
-        return {
-            "obs": {"state": torch.from_numpy(np.stack([it["state"] for it in items]))},  # (B, To, S)
-            "obs_is_pad": torch.from_numpy(np.stack([it["obs_is_pad"] for it in items])),  # (B, To)
-            "action": torch.from_numpy(np.stack([it["action"] for it in items])),  # (B, H, A)
-            "action_is_pad": torch.from_numpy(np.stack([it["action_is_pad"] for it in items])),  # (B, H)
-            "instruction": [it["instruction"] for it in items],
-            "task": [it["task"] for it in items],
-            "embodiment_id": torch.tensor(emb_ids, dtype=torch.long),
-            "corrupt": torch.tensor(self.corrupt),
-        }
-
-    def __iter__(self) -> Iterator[dict]:
-        part, parts = self._split()
+    def windows(self, part: int, parts: int) -> Iterator[dict]:
+        """Shuffled windows of this rank/worker part (normalized, un-collated); endless when resampling."""
         rng = random.Random((self.seed + 1) * 7919 + part)
-        windows = (w for ep in self._episodes(part, parts) for w in cut_windows(ep, self.obs_horizon,
-                                                                                 self.action_horizon))
+        windows = (w for ep in self._episodes(part, parts)
+                   for w in cut_windows(ep, self.obs_horizon, self.action_horizon))
         if self.shuffle_buffer > 1:
             windows = wds.shuffle(self.shuffle_buffer, self.shuffle_buffer, rng=rng)(windows)
+        return windows
+
+    def __iter__(self) -> Iterator[dict]:
+        part, parts = split_part()
         batch: list[dict] = []
-        for w in windows:
+        for w in self.windows(part, parts):
             batch.append(w)
             if len(batch) == self.batch_size:
-                yield self._collate(batch)
+                yield collate_windows(batch, self.embodiments, self.state_dim, self.action_dim, self.corrupt)
                 batch = []
         if batch and not self.resample:
-            yield self._collate(batch)
+            yield collate_windows(batch, self.embodiments, self.state_dim, self.action_dim, self.corrupt)
+
+
+def split_part() -> tuple[int, int]:
+    """(part, parts) of this process and DataLoader worker: rank * workers + worker, world * workers."""
+    rank, world = _rank_world()
+    info = get_worker_info()
+    wid, nw = (info.id, info.num_workers) if info else (0, 1)
+    return rank * nw + wid, world * nw
+
+
+def _pad_last(x: np.ndarray, size: int) -> np.ndarray:
+    if x.shape[-1] == size:
+        return x
+    return np.concatenate([x, np.zeros((*x.shape[:-1], size - x.shape[-1]), dtype=x.dtype)], axis=-1)
+
+
+def collate_windows(items: list[dict], embodiments: list[str], state_dim: int, action_dim: int,
+                    corrupt: int = 0) -> dict:
+    """Windows (possibly of several embodiments) -> one batch, zero-padded to (state_dim, action_dim).
+
+    `state_dim_mask` / `action_dim_mask` (B, S*) / (B, A*) mark each sample's real dims, so padded dims can
+    never reach the loss.
+    """
+    unknown = {it["embodiment"] for it in items} - set(embodiments)
+    if unknown:
+        raise ValueError(f"windows of embodiment(s) {sorted(unknown)} not in {embodiments}")
+    s_real = [it["state"].shape[-1] for it in items]
+    a_real = [it["action"].shape[-1] for it in items]
+    return {
+        "obs": {"state": torch.from_numpy(np.stack([_pad_last(it["state"], state_dim) for it in items]))},
+        "obs_is_pad": torch.from_numpy(np.stack([it["obs_is_pad"] for it in items])),  # (B, To)
+        "action": torch.from_numpy(np.stack([_pad_last(it["action"], action_dim) for it in items])),  # (B,H,A*)
+        "action_is_pad": torch.from_numpy(np.stack([it["action_is_pad"] for it in items])),  # (B, H)
+        "state_dim_mask": torch.arange(state_dim)[None] < torch.tensor(s_real)[:, None],  # (B, S*)
+        "action_dim_mask": torch.arange(action_dim)[None] < torch.tensor(a_real)[:, None],  # (B, A*)
+        "instruction": [it["instruction"] for it in items],
+        "task": [it["task"] for it in items],
+        "embodiment_id": torch.tensor([embodiments.index(it["embodiment"]) for it in items], dtype=torch.long),
+        "corrupt": torch.tensor(corrupt),
+    }
 
 
 def shard_urls(root: str | Path, manifest: dict) -> list[str]:

@@ -35,14 +35,18 @@ def get_text_encoder(name: str, max_tokens: int) -> TextEncoder:
 
 
 class EmbodimentAdapter(nn.Module):
-    """Per-robot input/output layers around the shared trunk: state encoder, action in/out projections."""
+    """Per-robot input/output layers around the shared trunk: state encoder, action in/out projections
+    (dit) or the action read-out of the MLP head (mlp_bc). A new robot adds one; the trunk is untouched."""
 
-    def __init__(self, state_dim: int, action_dim: int, obs_horizon: int, dim: int, diffusion: bool):
+    def __init__(self, state_dim: int, action_dim: int, obs_horizon: int, dim: int, cfg: PolicyConfig):
         super().__init__()
+        self.state_dim, self.action_dim = state_dim, action_dim
         self.state_enc = StateEncoder(state_dim, obs_horizon, dim)
-        if diffusion:
+        if cfg.type == "dit":
             self.action_in = nn.Linear(action_dim, dim)
             self.action_out = nn.Linear(dim, action_dim)
+        else:
+            self.head_out = nn.Linear(cfg.mlp_hidden, cfg.action_horizon * action_dim)
 
 
 class Policy(nn.Module):
@@ -51,22 +55,31 @@ class Policy(nn.Module):
     Per chunk, the condition is computed once:
         language  instruction -> frozen text encoder tokens (B, L, Dt) -> projected to (B, L, D);
                   mean-pooled sentence embedding -> MLP -> (B, D)
-        state     (B, To, S) -> embodiment StateEncoder -> tokens (B, To, D) and pooled (B, D)
+        state     (B, To, S_e) -> the sample's embodiment StateEncoder -> tokens (B, To, D), pooled (B, D)
         cond      pooled state + pooled language (B, D)  -> AdaLN-Zero in every DiT block
         context   [language tokens; state tokens] (B, L + To, D) -> cross-attention keys/values
-    Then `dit`: noisy actions (B, H, A) -> action_in -> DiT trunk -> action_out -> epsilon (B, H, A), sampled
-    with DDIM. `mlp_bc`: [pooled state; pooled language] -> MLP -> actions (B, H, A), trained with MSE.
+    Then `dit`: noisy actions (B, H, A_e) -> action_in_e -> shared DiT trunk -> action_out_e -> epsilon.
+    `mlp_bc`: [pooled state; pooled language] -> shared MLP -> head_out_e -> actions (B, H, A_e), MSE.
+    A batch may mix embodiments (`embodiment_id`); each sample only ever touches its own robot's dims, so
+    padded state/action dims of a mixed batch receive no gradient.
     """
 
-    def __init__(self, cfg: PolicyConfig, embodiment: dict, normalizer: Normalizer):
+    def __init__(self, cfg: PolicyConfig, embodiments: dict | list[dict],
+                 normalizers: Normalizer | dict[str, Normalizer]):
         super().__init__()
         self.cfg = cfg
-        self.embodiment = dict(embodiment)
-        self.normalizer = normalizer
-        name = embodiment["name"]
-        if normalizer.embodiment != name:
-            raise ValueError(f"normalizer is for '{normalizer.embodiment}', embodiment is '{name}'")
-        self.state_dim, self.action_dim = int(embodiment["state_dim"]), int(embodiment["action_dim"])
+        embodiments = [embodiments] if isinstance(embodiments, dict) else list(embodiments)
+        if isinstance(normalizers, Normalizer):
+            normalizers = {normalizers.embodiment: normalizers}
+        self.embodiments = {e["name"]: dict(e) for e in embodiments}
+        self.embodiment_names = list(self.embodiments)
+        if len(self.embodiments) != len(embodiments):
+            raise ValueError(f"embodiment names must be unique, got {[e['name'] for e in embodiments]}")
+        if any(n not in normalizers for n in self.embodiment_names):
+            raise ValueError(f"normalizers are for {sorted(normalizers)} but the embodiments are "
+                             f"{self.embodiment_names}")
+        self.normalizers = {n: normalizers[n] for n in self.embodiment_names}
+        self.active = self.embodiment_names[0]
         dims = dit_dims(cfg.dit.size, cfg.dit.width, cfg.dit.depth, cfg.dit.heads)
         d = dims["width"]
         self.text = get_text_encoder(cfg.text_encoder, cfg.max_tokens)
@@ -76,9 +89,10 @@ class Policy(nn.Module):
         self.lang_proj = nn.Linear(self.text.dim, d) if is_dit else None
         self.lang_pool = nn.Sequential(nn.Linear(self.text.dim, d), nn.SiLU(), nn.Linear(d, d))
         self.null_lang = nn.Parameter(torch.zeros(d)) if cfg.lang_dropout > 0 else None
-        self.adapters = nn.ModuleDict(
-            {name: EmbodimentAdapter(self.state_dim, self.action_dim, cfg.obs_horizon, d, is_dit)}
-        )
+        self.adapters = nn.ModuleDict({
+            n: EmbodimentAdapter(int(e["state_dim"]), int(e["action_dim"]), cfg.obs_horizon, d, cfg)
+            for n, e in self.embodiments.items()
+        })
         if is_dit:
             self.trunk = DiT(d, dims["depth"], dims["heads"], cfg.action_horizon, cfg.dit.mlp_ratio,
                              cfg.dit.dropout)
@@ -89,9 +103,30 @@ class Policy(nn.Module):
             for _ in range(cfg.mlp_layers):
                 layers += [nn.Linear(width, cfg.mlp_hidden), nn.GELU()]
                 width = cfg.mlp_hidden
-            layers.append(nn.Linear(width, cfg.action_horizon * self.action_dim))
-            self.head = nn.Sequential(*layers)
+            self.head = nn.Sequential(*layers)  # shared; each adapter's head_out reads its own actions
         self.initialize_weights()
+
+    # ---- the active embodiment (what predict_action_chunk serves when none is named) -----------------
+    def select_embodiment(self, name: str) -> None:
+        if name not in self.embodiments:
+            raise ValueError(f"unknown embodiment '{name}', this policy serves {self.embodiment_names}")
+        self.active = name
+
+    @property
+    def embodiment(self) -> dict:
+        return self.embodiments[self.active]
+
+    @property
+    def normalizer(self) -> Normalizer:
+        return self.normalizers[self.active]
+
+    @property
+    def state_dim(self) -> int:
+        return int(self.embodiment["state_dim"])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.embodiment["action_dim"])
 
     # ---- contract used by the eval runner -------------------------------------------------------------
     @property
@@ -123,12 +158,43 @@ class Policy(nn.Module):
                 nn.init.zeros_(adapter.action_out.bias)
 
     # ---- encoding (once per chunk) ---------------------------------------------------------------------
-    def encode(self, state: torch.Tensor, instruction: list[str], drop_lang: torch.Tensor | None = None):
-        """Normalized state (B, To, S) + instructions [B] -> cond (B, D), ctx (B, L+To, D), ctx_mask (B, L+To)."""
-        device = state.device
+    def _groups(self, emb_ids: torch.Tensor | None, batch: int) -> list[tuple[str, torch.Tensor | None]]:
+        """(embodiment, sample indices) per embodiment present; indices None when one embodiment has all."""
+        if emb_ids is None:
+            return [(self.active, None)]
+        present = torch.unique(emb_ids).tolist()
+        if len(present) == 1:
+            return [(self.embodiment_names[present[0]], None)]
+        return [(self.embodiment_names[k], (emb_ids == k).nonzero(as_tuple=True)[0]) for k in present]
+
+    @staticmethod
+    def _scatter(parts: list[tuple[torch.Tensor | None, torch.Tensor]], batch: int) -> torch.Tensor:
+        """Per-group rows (n_k, ...) back into batch order (B, ...)."""
+        if parts[0][0] is None:
+            return parts[0][1]
+        out = parts[0][1].new_zeros((batch, *parts[0][1].shape[1:]))
+        for idx, rows in parts:
+            out = out.index_copy(0, idx, rows)
+        return out
+
+    def encode(self, state: torch.Tensor, instruction: list[str], emb_ids: torch.Tensor | None = None,
+               drop_lang: torch.Tensor | None = None):
+        """Normalized state (B, To, S*) + instructions [B] -> cond (B, D), ctx (B, L+To, D), ctx_mask, pooled (B, 2D).
+
+        Each sample's state goes through its own embodiment's encoder, on its own dims only.
+        """
+        device, b = state.device, state.shape[0]
         if self.text._table.device != device:
             self.text.to(device)
-        obs_tok, obs_pool = self.adapters[self.embodiment["name"]].state_enc(state)  # (B, To, D), (B, D)
+        groups = self._groups(emb_ids, b)
+        tok_parts, pool_parts = [], []
+        for name, idx in groups:
+            adapter = self.adapters[name]
+            rows = state if idx is None else state[idx]
+            tok, pool = adapter.state_enc(rows[..., : adapter.state_dim])  # (n, To, D), (n, D)
+            tok_parts.append((idx, tok))
+            pool_parts.append((idx, pool))
+        obs_tok, obs_pool = self._scatter(tok_parts, b), self._scatter(pool_parts, b)  # (B, To, D), (B, D)
         lang, lang_mask = self.text.encode(instruction)  # (B, L, Dt), (B, L)
         m = lang_mask[..., None].float()
         sentence = (lang * m).sum(1) / m.sum(1).clamp(min=1.0)  # (B, Dt) mean pooling
@@ -141,71 +207,109 @@ class Policy(nn.Module):
         cond = obs_pool + lang_pool  # (B, D)
         pooled = torch.cat([obs_pool, lang_pool], dim=-1)  # (B, 2D), the MLP-BC input
         if self.lang_proj is None:
-            return cond, None, None, pooled
+            return cond, None, None, pooled, groups
         ctx = torch.cat([self.lang_proj(lang), obs_tok], dim=1)  # (B, L + To, D)
         ctx_mask = torch.cat([lang_mask, torch.ones(obs_tok.shape[:2], dtype=torch.bool, device=device)], 1)
-        return cond, ctx, ctx_mask, pooled
+        return cond, ctx, ctx_mask, pooled, groups
 
-    def _eps(self, x_t, t, cond, ctx, ctx_mask):
-        adapter = self.adapters[self.embodiment["name"]]
-        feat = self.trunk(adapter.action_in(x_t), t, cond, ctx, ctx_mask)  # (B, H, D)
-        return adapter.action_out(feat)  # (B, H, A)
+    def _predict(self, x_t, t, cond, ctx, ctx_mask, pooled, groups) -> list[torch.Tensor]:
+        """Per group: epsilon (dit, from x_t (B, H, A*)) or actions (mlp_bc), (n_k, H, A_k)."""
+        b = cond.shape[0]
+        if self.cfg.type != "dit":
+            hidden = self.head(pooled)  # (B, hidden)
+            outs = []
+            for name, idx in groups:
+                adapter = self.adapters[name]
+                rows = hidden if idx is None else hidden[idx]
+                outs.append(adapter.head_out(rows).view(rows.shape[0], self.action_horizon, adapter.action_dim))
+            return outs
+        tok_parts = []
+        for name, idx in groups:
+            adapter = self.adapters[name]
+            rows = x_t if idx is None else x_t[idx]
+            tok_parts.append((idx, adapter.action_in(rows[..., : adapter.action_dim])))  # (n, H, D)
+        feat = self.trunk(self._scatter(tok_parts, b), t, cond, ctx, ctx_mask)  # (B, H, D)
+        return [self.adapters[name].action_out(feat if idx is None else feat[idx]) for name, idx in groups]
 
     # ---- training --------------------------------------------------------------------------------------
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
-        state = batch["obs"]["state"]  # (B, To, S), normalized
-        action = batch["action"]  # (B, H, A), normalized
-        valid = (~batch["action_is_pad"]).to(action.dtype)[..., None].expand_as(action)  # (B, H, A)
+        state = batch["obs"]["state"]  # (B, To, S*), normalized
+        action = batch["action"]  # (B, H, A*), normalized, zero-padded beyond each robot's dims
+        b = state.shape[0]
         drop = None
         if self.training and self.cfg.lang_dropout > 0:
-            drop = torch.rand(state.shape[0], device=state.device) < self.cfg.lang_dropout
-        cond, ctx, ctx_mask, pooled = self.encode(state, batch["instruction"], drop)
+            drop = torch.rand(b, device=state.device) < self.cfg.lang_dropout
+        cond, ctx, ctx_mask, pooled, groups = self.encode(state, batch["instruction"],
+                                                          batch.get("embodiment_id"), drop)
+        t = None
+        target = action
         if self.cfg.type == "dit":
-            x_t, noise, t = self.diffusion.add_noise(action)
-            err = (self._eps(x_t, t, cond, ctx, ctx_mask) - noise) ** 2
+            x_t, target, t = self.diffusion.add_noise(action)  # target = the noise (epsilon prediction)
         else:
-            pred = self.head(pooled).view(action.shape)  # (B, H, A)
-            err = (pred - action) ** 2
-        loss = (err * valid).sum() / valid.sum().clamp(min=1.0)
-        return loss, {"loss": loss.detach()}
+            x_t = None
+        preds = self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups)
+        err_sum, count = action.new_zeros(()), action.new_zeros(())
+        metrics = {}
+        for (name, idx), pred in zip(groups, preds):
+            tgt = (target if idx is None else target[idx])[..., : pred.shape[-1]]  # (n, H, A_k)
+            pad = batch["action_is_pad"] if idx is None else batch["action_is_pad"][idx]
+            valid = (~pad).to(pred.dtype)[..., None].expand_as(pred)  # (n, H, A_k)
+            e, c = ((pred - tgt) ** 2 * valid).sum(), valid.sum()
+            err_sum, count = err_sum + e, count + c
+            if len(groups) > 1:
+                metrics[f"loss/{name}"] = (e / c.clamp(min=1.0)).detach()
+        loss = err_sum / count.clamp(min=1.0)
+        metrics["loss"] = loss.detach()
+        return loss, metrics
 
     # ---- inference -------------------------------------------------------------------------------------
     @torch.no_grad()
-    def predict_action_chunk(self, obs: dict, instruction: list[str],
+    def predict_action_chunk(self, obs: dict, instruction: list[str], embodiment: str | None = None,
                              generator: torch.Generator | None = None) -> torch.Tensor:
-        """obs["state"] (B, To, S) in robot units + instructions [B] -> actions (B, H, A) in robot units."""
+        """obs["state"] (B, To, S) in robot units + instructions [B] -> actions (B, H, A) in robot units.
+
+        `embodiment` names the robot (default: the active one, see `select_embodiment`).
+        """
+        name = embodiment or self.active
+        if name not in self.embodiments:
+            raise ValueError(f"unknown embodiment '{name}', this policy serves {self.embodiment_names}")
+        adapter, normalizer = self.adapters[name], self.normalizers[name]
         device = next(self.parameters()).device
-        state = torch.as_tensor(np.asarray(obs["state"]) if not torch.is_tensor(obs["state"]) else obs["state"],
-                                dtype=torch.float32, device=device)
-        if state.ndim != 3 or state.shape[1:] != (self.obs_horizon, self.state_dim):
+        raw = obs["state"]
+        state = torch.as_tensor(raw if torch.is_tensor(raw) else np.asarray(raw), dtype=torch.float32,
+                                device=device)
+        if state.ndim != 3 or state.shape[1:] != (self.obs_horizon, adapter.state_dim):
             raise ValueError(f"obs['state'] has shape {tuple(state.shape)}, expected "
-                             f"[B, {self.obs_horizon}, {self.state_dim}]")
+                             f"[B, {self.obs_horizon}, {adapter.state_dim}] for '{name}'")
         if len(instruction) != state.shape[0]:
             raise ValueError(f"{len(instruction)} instructions for a batch of {state.shape[0]}")
         was_training = self.training
         self.eval()
-        state = self.normalizer.state.normalize(state)
-        b, h, a = state.shape[0], self.action_horizon, self.action_dim
+        state = normalizer.state.normalize(state)
+        b, h, a = state.shape[0], self.action_horizon, adapter.action_dim
         guided = self.cfg.type == "dit" and self.cfg.guidance_scale != 1.0
+        ids = torch.full((b,), self.embodiment_names.index(name), dtype=torch.long, device=device)
         if guided:  # conditional and unconditional halves, encoded once for the whole chunk
             drop = torch.cat([torch.zeros(b, dtype=torch.bool), torch.ones(b, dtype=torch.bool)]).to(device)
-            cond, ctx, ctx_mask, pooled = self.encode(state.repeat(2, 1, 1), list(instruction) * 2, drop)
+            cond, ctx, ctx_mask, pooled, groups = self.encode(state.repeat(2, 1, 1), list(instruction) * 2,
+                                                              ids.repeat(2), drop)
         else:
-            cond, ctx, ctx_mask, pooled = self.encode(state, list(instruction))
+            cond, ctx, ctx_mask, pooled, groups = self.encode(state, list(instruction), ids)
         if self.cfg.type == "dit":
             w = self.cfg.guidance_scale
 
             def eps_fn(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
                 if not guided:
-                    return self._eps(x_t, t, cond, ctx, ctx_mask)
-                e_c, e_u = self._eps(x_t.repeat(2, 1, 1), t.repeat(2), cond, ctx, ctx_mask).chunk(2)
+                    return self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups)[0]
+                e_c, e_u = self._predict(x_t.repeat(2, 1, 1), t.repeat(2), cond, ctx, ctx_mask, pooled,
+                                         groups)[0].chunk(2)
                 return e_u + w * (e_c - e_u)
 
             action = self.diffusion.sample(eps_fn, (b, h, a), device, generator, self.cfg.num_inference_steps)
         else:
-            action = self.head(pooled).view(b, h, a)
+            action = self._predict(None, None, cond, ctx, ctx_mask, pooled, groups)[0]
         self.train(was_training)
-        return self.normalizer.action.unnormalize(action.float())  # (B, H, A), robot units
+        return normalizer.action.unnormalize(action.float())  # (B, H, A), robot units
 
     # ---- persistence -----------------------------------------------------------------------------------
     def save_pretrained(self, path: str | Path, state_dict: dict | None = None) -> None:
@@ -214,10 +318,10 @@ class Policy(nn.Module):
         path.mkdir(parents=True, exist_ok=True)
         sd = state_dict if state_dict is not None else self.state_dict()
         save_file({k: v.detach().cpu().contiguous() for k, v in sd.items()}, str(path / "model.safetensors"))
-        meta = {"policy": asdict(self.cfg), "embodiments": [self.embodiment]}
+        meta = {"policy": asdict(self.cfg), "embodiments": list(self.embodiments.values())}
         (path / "config.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
-        (path / "normalization.json").write_text(json.dumps({self.normalizer.embodiment:
-                                                             self.normalizer.to_dict()}, indent=1))
+        norms = {name: n.to_dict() for name, n in self.normalizers.items()}
+        (path / "normalization.json").write_text(json.dumps(norms, indent=1))
 
     @classmethod
     def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu") -> Policy:
@@ -231,12 +335,12 @@ class Policy(nn.Module):
         try:
             meta = yaml.safe_load((path / "config.yaml").read_text())
             pcfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(PolicyConfig), meta["policy"]))
-            embodiment = meta["embodiments"][0]
+            embodiments = list(meta["embodiments"])
             norms = json.loads((path / "normalization.json").read_text())
-            normalizer = Normalizer.from_dict(norms[embodiment["name"]])
+            normalizers = {e["name"]: Normalizer.from_dict(norms[e["name"]]) for e in embodiments}
         except Exception as err:  # noqa: BLE001 - any parse failure means a corrupt checkpoint
             raise ValueError(f"corrupt checkpoint metadata in {path}: {str(err).splitlines()[0]}") from None
-        policy = cls(pcfg, embodiment, normalizer)
+        policy = cls(pcfg, embodiments, normalizers)
         try:
             sd = load_file(str(path / "model.safetensors"))
         except (SafetensorError, OSError, ValueError) as err:

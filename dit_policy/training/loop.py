@@ -23,8 +23,8 @@ from torch.optim.lr_scheduler import LambdaLR
 from tqdm.auto import tqdm
 
 from dit_policy.config import Config, to_yaml
-from dit_policy.data.normalize import Normalizer
-from dit_policy.data.stream import EpisodeWindowStream, make_loader, shard_urls
+from dit_policy.data.mixture import build_stream, embodiments_and_normalizers
+from dit_policy.data.stream import make_loader
 from dit_policy.models.policy import Policy
 from dit_policy.training.checkpoint import (
     latest_checkpoint,
@@ -52,13 +52,15 @@ def lr_lambda(warmup: int, total: int, min_ratio: float):
     return f
 
 
-def ensure_dataset(cfg: Config, accelerator: Accelerator) -> dict:
-    """The manifest of `data.root`; generates MetaWorld demos first when absent and `data.generate.enabled`."""
+def ensure_datasets(cfg: Config, accelerator: Accelerator) -> tuple[list[str], list[dict], list[float]]:
+    """Roots, manifests and weights of the training data: `data.sources`, else `data.root`, which is
+    generated first (MetaWorld demos) when absent and `data.generate.enabled`."""
     from data_tools.shards import load_manifest
 
     root = Path(cfg.data.root)
     gen = cfg.data.generate
-    if accelerator.is_main_process and not (root / "manifest.json").is_file() and gen.enabled:
+    if not cfg.data.sources and accelerator.is_main_process and not (root / "manifest.json").is_file() \
+            and gen.enabled:
         from data_tools.metaworld_gen import generate_metaworld
 
         print(f"No dataset at {root}: generating MetaWorld {gen.suite} demos "
@@ -68,7 +70,12 @@ def ensure_dataset(cfg: Config, accelerator: Accelerator) -> dict:
                            workers=gen.workers, seed=gen.seed, tasks=gen.tasks)
         print(f"Generated {root} in {time.time() - t0:.1f} s", flush=True)
     accelerator.wait_for_everyone()
-    return load_manifest(root)
+    if cfg.data.sources:
+        roots = [s.path for s in cfg.data.sources]
+        weights = [s.weight for s in cfg.data.sources]
+    else:
+        roots, weights = [str(root)], [1.0]
+    return roots, [load_manifest(r) for r in roots], weights
 
 
 def prepare_run_dir(cfg: Config, accelerator: Accelerator) -> Path:
@@ -152,13 +159,12 @@ def train(cfg: Config) -> dict:
     accelerator = make_accelerator(cfg)
     set_threads(cfg.train.threads, accelerator)
     run_dir = prepare_run_dir(cfg, accelerator)
-    manifest = ensure_dataset(cfg, accelerator)
+    roots, manifests, weights = ensure_datasets(cfg, accelerator)
     t_data = time.time()
-    emb = manifest["embodiment"]
-    normalizer = Normalizer(emb["name"], manifest["stats"], cfg.data.state_norm, cfg.data.action_norm)
+    specs, normalizers = embodiments_and_normalizers(manifests, cfg.data.state_norm, cfg.data.action_norm)
 
     set_seed(cfg.train.seed)  # identical init on every rank
-    policy = Policy(cfg.policy, emb, normalizer)
+    policy = Policy(cfg.policy, specs, normalizers)
     if cfg.train.compile and hasattr(policy, "trunk"):
         policy.trunk.compile()
     params = [p for p in policy.parameters() if p.requires_grad]
@@ -185,11 +191,9 @@ def train(cfg: Config) -> dict:
     if start_step == 0:  # per-rank noise streams; a resumed run continues the restored RNG state instead
         set_seed(cfg.train.seed, device_specific=True)
 
-    stream = EpisodeWindowStream(
-        shard_urls(cfg.data.root, manifest), normalizer, emb["state_dim"], emb["action_dim"],
-        cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size, cfg.data.shuffle_buffer,
-        seed=cfg.train.seed, resample=True,
-    )
+    stream = build_stream(roots, manifests, weights, cfg.data.balance, normalizers, [e["name"] for e in specs],
+                          cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size,
+                          cfg.data.shuffle_buffer, seed=cfg.train.seed)
     batches = iter(make_loader(stream, cfg.data.num_workers, seed=cfg.train.seed))
     for _ in range(start_step * cfg.train.grad_accum):  # exact data position on resume
         next(batches)
