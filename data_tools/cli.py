@@ -1,6 +1,7 @@
 """`dit-data`: generate, inspect and validate episode-shard datasets.
 
     dit-data generate metaworld --suite mt10 --episodes-per-task 50 --out data/mt10 [--workers 4]
+        [--cameras corner2,gripperPOV --image-size 128 --codec h264]
     dit-data inspect data/mt10
     dit-data validate data/mt10
 
@@ -12,6 +13,9 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Sequence
+
+from dit_policy.data.codecs import CODEC_IDS, DEFAULT_CODEC
+from dit_policy.envs.metaworld_env import CAMERAS
 
 
 def _positive(text: str) -> int:
@@ -28,6 +32,13 @@ def _non_negative(text: str) -> int:
     return value
 
 
+def _camera_list(text: str) -> list[str]:
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("expected comma-separated camera names, e.g. corner2,gripperPOV")
+    return names
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser of `dit-data` with its subcommands."""
     parser = argparse.ArgumentParser(prog="dit-data", description=__doc__.split("\n\n")[0])
@@ -35,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     gen = sub.add_parser("generate", help="generate demonstrations from a simulator's scripted experts")
     sources = gen.add_subparsers(dest="source", required=True, metavar="{metaworld}")
-    mw = sources.add_parser("metaworld", help="MetaWorld v3 scripted experts (Sawyer, state only)")
+    mw = sources.add_parser("metaworld", help="MetaWorld v3 scripted experts (Sawyer; state, optional cameras)")
     mw.add_argument("--suite", default="mt10", help="task suite (default: mt10)")
     mw.add_argument("--tasks", nargs="+", default=None, help="only these tasks of the suite")
     mw.add_argument("--episodes-per-task", type=_positive, required=True, help="successful episodes per task")
@@ -44,6 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
     mw.add_argument("--seed", type=_non_negative, default=0, help="dataset seed in [0, 99) (default: 0)")
     mw.add_argument("--episodes-per-shard", type=_positive, default=100, help="episodes per tar shard")
     mw.add_argument("--extra-steps", type=_non_negative, default=5, help="steps recorded after success")
+    mw.add_argument("--cameras", type=_camera_list, default=None,
+                    help=f"render these cameras each step, comma-separated (e.g. corner2,gripperPOV; "
+                         f"all: {','.join(CAMERAS)})")
+    mw.add_argument("--image-size", type=_positive, default=128, help="camera image height=width (default: 128)")
+    mw.add_argument("--codec", choices=sorted(CODEC_IDS), default=DEFAULT_CODEC,
+                    help=f"camera frame codec (default: {DEFAULT_CODEC}; jpeg needs no PyAV, png is lossless)")
     mw.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     mw.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -70,6 +87,9 @@ def _generate(args: argparse.Namespace) -> int:
             overwrite=args.overwrite,
             progress=not args.no_progress,
             tasks=args.tasks,
+            cameras=args.cameras,
+            image_size=args.image_size,
+            codec=args.codec,
         )
     except GenerationError as e:
         raise SystemExit(f"dit-data: error: {e}") from None

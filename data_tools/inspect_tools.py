@@ -1,4 +1,8 @@
-"""Look at a shard dataset: a human summary (`inspect`) and a full integrity check (`validate`)."""
+"""Look at a shard dataset: a human summary (`inspect`) and a full integrity check (`validate`).
+
+Camera files (listed in the manifest's `embodiment.cameras`) are decoded in full by `validate`; inspect only
+reads the manifest and the meta.json files.
+"""
 
 from __future__ import annotations
 
@@ -14,6 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from data_tools.shards import REQUIRED_META_KEYS, iter_tar_samples, load_manifest
+from dit_policy.data import codecs
+
+CAMERA_KEYS = ("name", "height", "width", "codec", "file")
 
 
 @dataclass
@@ -49,8 +56,45 @@ def _load_array(data: bytes | None, name: str, dim: int, length: int | None) -> 
     return array, ""
 
 
+def camera_problems(embodiment: Mapping) -> list[str]:
+    """Problems of the manifest's `embodiment.cameras` list (empty if fine or absent)."""
+    cams = embodiment.get("cameras", [])
+    if not isinstance(cams, list):
+        return [f"embodiment.cameras must be a list, got {type(cams).__name__}"]
+    problems = []
+    for i, cam in enumerate(cams):
+        if not isinstance(cam, dict) or any(k not in cam for k in CAMERA_KEYS):
+            problems.append(f"embodiment.cameras[{i}] must hold {list(CAMERA_KEYS)}, got {cam!r}")
+        elif cam["codec"] not in codecs.CODEC_IDS:
+            problems.append(f"embodiment.cameras[{i}] ({cam['name']}) has unknown codec {cam['codec']!r}")
+        elif not all(isinstance(cam[k], int) and cam[k] > 0 for k in ("height", "width")):
+            problems.append(f"embodiment.cameras[{i}] ({cam['name']}) needs positive integer height/width")
+    files = [c.get("file") for c in cams if isinstance(c, dict)]
+    if len(set(files)) != len(files):
+        problems.append(f"embodiment.cameras list the same file twice: {files}")
+    return problems
+
+
+def _check_camera(data: bytes | None, cam: Mapping, length: int | None) -> str:
+    """Decode one camera file and check it is uint8 [length, height, width, 3]; returns the reason or ''."""
+    name = cam["file"]
+    if data is None:
+        return f"{name} missing"
+    try:
+        frames = codecs.decode_frames(data, cam["codec"])
+    except ValueError as e:
+        return f"{name} does not decode ({e})"
+    want = [length if length is not None else frames.shape[0], cam["height"], cam["width"], 3]
+    if frames.dtype != np.uint8 or list(frames.shape) != want:
+        return f"{name} holds {frames.dtype} {list(frames.shape)}, expected uint8 {want}"
+    return ""
+
+
 def check_sample(files: Mapping[str, bytes], embodiment: Mapping) -> tuple[list[str], dict | None]:
-    """Problems of one sample's files (empty if fine) and its parsed meta.json (None if unreadable)."""
+    """Problems of one sample's files (empty if fine) and its parsed meta.json (None if unreadable).
+
+    Camera files are checked when the embodiment lists cameras (assumed well-formed: see `camera_problems`).
+    """
     reasons: list[str] = []
     meta: dict | None = None
     try:
@@ -77,6 +121,10 @@ def check_sample(files: Mapping[str, bytes], embodiment: Mapping) -> tuple[list[
         _, reason = _load_array(files.get(name), name, int(dim), length)
         if reason:
             reasons.append(reason)
+    for cam in embodiment.get("cameras", []):
+        reason = _check_camera(files.get(cam["file"]), cam, length)
+        if reason:
+            reasons.append(reason)
     return reasons, meta
 
 
@@ -84,13 +132,21 @@ def validate_dataset(dataset_dir: str | Path) -> ValidationReport:
     """Read every sample of every shard in the manifest and check it; never raises for bad shard data.
 
     Checks per sample: meta.json parses and has the required keys; state/action are finite float32
-    [T, state_dim] / [T, action_dim] with T = meta length. Per dataset: keys are unique, per-shard and
-    total episode/frame counts match the manifest, and listed shards exist and are readable tars.
+    [T, state_dim] / [T, action_dim] with T = meta length; each camera the manifest lists has its file,
+    which decodes to uint8 [T, height, width, 3]. Per dataset: keys are unique, per-shard and total
+    episode/frame counts match the manifest, and listed shards exist and are readable tars.
+    Raises ValueError if the manifest lists h264 cameras and PyAV is not installed (nothing can be checked).
     """
     root = Path(dataset_dir)
     manifest = load_manifest(root)  # a missing or broken manifest is an error, not a report
     emb = manifest["embodiment"]
     report = ValidationReport()
+    bad_cameras = camera_problems(emb)
+    if bad_cameras:
+        report.problems += [("manifest.json", p) for p in bad_cameras]
+        emb = {**emb, "cameras": []}  # still check everything else
+    for cam in emb.get("cameras", []):
+        codecs.check_encodable(cam["codec"], cam["height"], cam["width"])  # e.g. h264 without PyAV
     seen: dict[str, str] = {}
     for entry in manifest["shards"]:
         name = entry["path"]
@@ -166,10 +222,15 @@ def inspect_dataset(dataset_dir: str | Path) -> str:
         except Exception as e:  # inspect is best effort; `validate` gives the full diagnosis
             unreadable.append(f"{entry['path']} ({type(e).__name__}: {e})")
     prov = manifest.get("provenance", {})
+    cams = emb.get("cameras", [])
+    cam_text = ", ".join(
+        f"{c.get('name')} {c.get('height')}x{c.get('width')} {c.get('codec')}" if isinstance(c, dict) else str(c)
+        for c in cams
+    ) if isinstance(cams, list) else str(cams)
     out = [
         f"dataset     {manifest['dataset']}  ({root})",
         f"embodiment  {emb['name']}: state_dim={emb['state_dim']} action_dim={emb['action_dim']} "
-        f"action_space={emb.get('action_space', '?')} fps={emb.get('fps', '?')} cameras={emb.get('cameras', [])}",
+        f"action_space={emb.get('action_space', '?')} fps={emb.get('fps', '?')} cameras=[{cam_text}]",
         f"episodes    {manifest['num_episodes']}   frames {manifest['num_frames']}   shards {len(manifest['shards'])}",
     ]
     if prov:

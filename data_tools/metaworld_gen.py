@@ -11,6 +11,13 @@ where there is no forkserver); each worker builds one env per task and reuses it
 in round-robin task order (ordinal 0 of every task, then ordinal 1, ...), so every shard mixes all tasks
 and a streaming shuffle buffer sees all tasks early. Each episode gets one train paraphrase of its task,
 cycling through them; held-out paraphrases never appear in the data.
+
+With `cameras`, every step's frame of each camera is rendered offscreen (`metaworld_env.make_renderer`)
+right before the expert acts, so frame t shows state t. Each camera's frames are encoded by the worker into
+one file per episode (`dit_policy.data.codecs`), stored in the episode sample under
+`codecs.file_name(camera, codec)` (e.g. `corner2.h264s`), and the manifest's embodiment lists
+`cameras: [{name, height, width, codec, file}]`. Without cameras nothing is rendered and the shards are the
+same bytes as a state-only run.
 """
 
 from __future__ import annotations
@@ -18,10 +25,11 @@ from __future__ import annotations
 import importlib.metadata
 import math
 import multiprocessing as mp
+import os
 import signal
 import sys
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -30,6 +38,7 @@ from tqdm import tqdm
 
 import dit_policy
 from data_tools.shards import Episode, check_output_dir, write_dataset
+from dit_policy.data import codecs
 from dit_policy.envs import metaworld_env as mw
 
 CHUNK_EPISODES = 10  # episodes per work item; fixed so scheduling never depends on the worker count
@@ -42,7 +51,9 @@ class GenerationError(RuntimeError):
 
 @dataclass
 class Rollout:
-    """One expert rollout: states [T,39] float32 (observed before each action), actions [T,4] float32."""
+    """One expert rollout: states [T,39] float32 (observed before each action), actions [T,4] float32, and
+    per camera one encoded file of the T frames (frame t rendered with state t; empty without cameras, and
+    for failed rollouts, which are never written)."""
 
     task: str
     episode: int
@@ -51,34 +62,53 @@ class Rollout:
     action: np.ndarray
     success: bool
     success_step: int | None
+    frames: dict[str, bytes] = field(default_factory=dict)
 
 
-def rollout(env, expert, task: str, episode: int, seed: int, extra_steps: int = 5) -> Rollout:
+def rollout(
+    env,
+    expert,
+    task: str,
+    episode: int,
+    seed: int,
+    extra_steps: int = 5,
+    renderer: mw.CameraRenderer | None = None,
+    codec: str = codecs.DEFAULT_CODEC,
+) -> Rollout:
     """Run `expert` in `env` from the reset seed of (train, seed, task, episode) and record it.
 
     Stops `extra_steps` steps after the first success, or after `MAX_EPISODE_STEPS` steps. The recorded
-    actions are the clipped float32 actions actually sent to the env.
+    actions are the clipped float32 actions actually sent to the env. With a `renderer`, its cameras are
+    rendered before every action and, if the rollout succeeded, encoded with `codec`.
     """
     reset_seed = mw.episode_seed("train", seed, task, episode)
     obs = mw.reset(env, reset_seed)
     states: list[np.ndarray] = []
     actions: list[np.ndarray] = []
+    images: dict[str, list[np.ndarray]] = {c: [] for c in (renderer.cameras if renderer else ())}
     success_step: int | None = None
     for t in range(mw.MAX_EPISODE_STEPS):
         action = np.clip(expert.get_action(obs), -1.0, 1.0).astype(np.float32)
         states.append(obs)
         actions.append(action)
+        if renderer is not None:
+            for cam, image in renderer.render().items():
+                images[cam].append(image)
         obs, success = mw.step(env, action)
         if success and success_step is None:
             success_step = t
         if success_step is not None and t >= success_step + extra_steps:
             break
+    success_ok = success_step is not None
+    frames = {c: codecs.encode_frames(np.stack(v), codec) for c, v in images.items()} if success_ok else {}
     return Rollout(
-        task, episode, reset_seed, np.stack(states), np.stack(actions), success_step is not None, success_step
+        task, episode, reset_seed, np.stack(states), np.stack(actions), success_ok, success_step, frames
     )
 
 
 _ENV_CACHE: dict[str, tuple] = {}  # per process: task -> (env, expert), built on first use
+_RENDERER_CACHE: dict[tuple, mw.CameraRenderer] = {}  # per process: (task, cameras, size) -> renderer
+MAX_RENDERERS = 2  # per process; a GL context holds ~70 MB and takes ~0.4 s to make, chunks come task by task
 
 
 def _env_and_expert(task: str) -> tuple:
@@ -87,11 +117,30 @@ def _env_and_expert(task: str) -> tuple:
     return _ENV_CACHE[task]
 
 
-def _run_chunk(work: tuple[str, int, int, int, int]) -> list[Rollout]:
-    """Worker entry point: roll out episodes [start, stop) of `task`."""
-    task, start, stop, seed, extra_steps = work
+def _renderer(task: str, cameras: tuple[str, ...], size: int) -> mw.CameraRenderer | None:
+    if not cameras:
+        return None
+    key = (task, cameras, size)
+    if key not in _RENDERER_CACHE:
+        while len(_RENDERER_CACHE) >= MAX_RENDERERS:  # close the oldest (dicts keep insertion order)
+            _RENDERER_CACHE.pop(next(iter(_RENDERER_CACHE))).close()
+        _RENDERER_CACHE[key] = mw.make_renderer(_env_and_expert(task)[0], list(cameras), size)
+    return _RENDERER_CACHE[key]
+
+
+def _clear_caches() -> None:
+    for renderer in _RENDERER_CACHE.values():
+        renderer.close()
+    _RENDERER_CACHE.clear()
+    _ENV_CACHE.clear()
+
+
+def _run_chunk(work: tuple) -> list[Rollout]:
+    """Worker entry point: roll out episodes [start, stop) of `task` (rendering `cameras`, if any)."""
+    task, start, stop, seed, extra_steps, cameras, size, codec = work
     env, expert = _env_and_expert(task)
-    return [rollout(env, expert, task, ep, seed, extra_steps) for ep in range(start, stop)]
+    renderer = _renderer(task, cameras, size)
+    return [rollout(env, expert, task, ep, seed, extra_steps, renderer, codec) for ep in range(start, stop)]
 
 
 def _worker_init() -> None:
@@ -113,6 +162,9 @@ def collect_rollouts(
     extra_steps: int = 5,
     workers: int = 1,
     progress: bool = True,
+    cameras: Sequence[str] | None = None,
+    image_size: int = 128,
+    codec: str = codecs.DEFAULT_CODEC,
 ) -> tuple[dict[str, list[Rollout]], dict[str, int]]:
     """The first `episodes_per_task` successful rollouts of each task, and each task's failure count.
 
@@ -121,6 +173,7 @@ def collect_rollouts(
     so neither the counts nor the kept episodes depend on the margin or the worker count.
     """
     attempts_cap = min(MAX_EPISODE_INDEX, 2 * episodes_per_task + 20)
+    cams = tuple(cameras or ())
     done: dict[str, dict[int, Rollout]] = {t: {} for t in tasks}
     next_index = dict.fromkeys(tasks, 0)
 
@@ -145,7 +198,7 @@ def collect_rollouts(
                 rate = successes(task) / next_index[task] if next_index[task] else 1.0  # observed so far
                 stop = min(attempts_cap, next_index[task] + math.ceil(1.05 * missing / max(rate, 0.25)))
                 work += [
-                    (task, s, min(s + CHUNK_EPISODES, stop), seed, extra_steps)
+                    (task, s, min(s + CHUNK_EPISODES, stop), seed, extra_steps, cams, image_size, codec)
                     for s in range(next_index[task], stop, CHUNK_EPISODES)
                 ]
                 next_index[task] = stop
@@ -164,7 +217,7 @@ def collect_rollouts(
             pool.terminate()
             pool.join()
         else:
-            _ENV_CACHE.clear()  # don't keep MuJoCo envs alive in a caller's (e.g. the trainer's) process
+            _clear_caches()  # don't keep MuJoCo envs or GL contexts alive in a caller's (trainer's) process
     kept: dict[str, list[Rollout]] = {}
     failures: dict[str, int] = {}
     for task in tasks:
@@ -175,7 +228,9 @@ def collect_rollouts(
     return kept, failures
 
 
-def _episodes(kept: dict[str, list[Rollout]], tasks: Sequence[str], dataset: str) -> Iterator[Episode]:
+def _episodes(
+    kept: dict[str, list[Rollout]], tasks: Sequence[str], dataset: str, codec: str = codecs.DEFAULT_CODEC
+) -> Iterator[Episode]:
     """Shard order: ordinal-major, task-minor (every task's k-th episode, then the (k+1)-th)."""
     n = max(len(v) for v in kept.values())
     for k in range(n):
@@ -198,7 +253,10 @@ def _episodes(kept: dict[str, list[Rollout]], tasks: Sequence[str], dataset: str
                 "episode": r.episode,
                 "success_step": r.success_step,
             }
-            yield Episode(key=f"{task}__{r.episode:05d}", meta=meta, state=r.state, action=r.action)
+            extras = {codecs.file_name(cam, codec): data for cam, data in r.frames.items()}
+            yield Episode(
+                key=f"{task}__{r.episode:05d}", meta=meta, state=r.state, action=r.action, extras=extras
+            )
 
 
 def generate_metaworld(
@@ -212,9 +270,14 @@ def generate_metaworld(
     overwrite: bool = False,
     progress: bool = True,
     tasks: Sequence[str] | None = None,
+    cameras: Sequence[str] | None = None,
+    image_size: int = 128,
+    codec: str = codecs.DEFAULT_CODEC,
 ) -> dict:
     """Generate scripted-expert demos for `suite` (or the `tasks` subset of it) into `out_dir`.
 
+    `cameras` (names from `metaworld_env.CAMERAS`, e.g. ["corner2", "gripperPOV"]) adds each step's
+    `image_size` x `image_size` RGB frames, one `codec` file per camera per episode (see the module doc).
     Returns the manifest that was written to `out_dir/manifest.json`. `workers=None` uses up to 8 CPUs.
     Raises ValueError for bad arguments and FileExistsError if `out_dir` is non-empty and not `overwrite`.
     """
@@ -234,6 +297,15 @@ def generate_metaworld(
     if episodes_per_shard < 1:
         raise ValueError(f"episodes_per_shard must be >= 1, got {episodes_per_shard}")
     mw.episode_seed("train", seed, tasks[0], 0)  # validates the seed range
+    cameras = list(cameras or [])
+    if cameras:
+        unknown = [c for c in cameras if c not in mw.CAMERAS]
+        if unknown or len(set(cameras)) != len(cameras):
+            raise ValueError(f"cameras must be distinct MetaWorld cameras {list(mw.CAMERAS)}, got {cameras}")
+        if not 8 <= image_size <= 1024:
+            raise ValueError(f"image_size must be in [8, 1024] pixels, got {image_size}")
+        codecs.check_encodable(codec, image_size, image_size)
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, inherited by the workers
     if workers is None:
         workers = min(mp.cpu_count(), 8)
     if workers < 1:
@@ -253,15 +325,30 @@ def generate_metaworld(
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "command": list(sys.argv),
     }
-    kept, failures = collect_rollouts(tasks, episodes_per_task, seed, extra_steps, workers, progress)
+    embodiment = dict(mw.EMBODIMENT)
+    if cameras:
+        provenance["render"] = {
+            "renderer": "metaworld_env.CameraRenderer (no multisampling, shadows or reflections)",
+            "mujoco_gl": os.environ["MUJOCO_GL"],
+            "rotated_180": [c for c in cameras if c in mw.UPSIDE_DOWN_CAMERAS],
+            "codec_opts": codecs.DEFAULT_OPTS[codec],
+        }
+        embodiment["cameras"] = [
+            {"name": c, "height": image_size, "width": image_size, "codec": codec}
+            | {"file": codecs.file_name(c, codec)}
+            for c in cameras
+        ]
+    kept, failures = collect_rollouts(
+        tasks, episodes_per_task, seed, extra_steps, workers, progress, cameras, image_size, codec
+    )
     provenance["failed_episodes"] = failures
     instructions = {
         t: {"train": list(mw.INSTRUCTIONS[t][0]), "heldout": list(mw.INSTRUCTIONS[t][1])} for t in tasks
     }
     return write_dataset(
         out_dir,
-        _episodes(kept, tasks, dataset),
-        embodiment=mw.EMBODIMENT,
+        _episodes(kept, tasks, dataset, codec),
+        embodiment=embodiment,
         dataset_name=dataset,
         tasks=tasks,
         instructions=instructions,

@@ -12,6 +12,8 @@ from pathlib import Path
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from dit_policy.models.vision import VisionConfig
+
 NORM_MODES = ("mean_std", "min_max", "quantile", "identity")
 
 
@@ -46,6 +48,28 @@ class GenerateConfig:
 
 
 @dataclass
+class AugmentConfig:
+    """Training-only image augmentation of one camera (never applied in evaluation).
+
+    Args:
+        enabled: augment this camera.
+        crop_scale: min area fraction of the random crop, resized back to full size (1 = no crop).
+        brightness, contrast, saturation, hue: colour-jitter strengths (0 = off).
+    """
+
+    enabled: bool = True
+    crop_scale: float = 0.85
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+    hue: float = 0.02
+
+    def __post_init__(self) -> None:
+        _check(0.1 <= self.crop_scale <= 1.0, "data.augment.crop_scale", "must be in [0.1, 1]")
+        _check(0.0 <= self.hue <= 0.5, "data.augment.hue", "must be in [0, 0.5]")
+
+
+@dataclass
 class SourceConfig:
     """One dataset of a mixture.
 
@@ -71,11 +95,13 @@ class DataConfig:
         generate: demo generation used by the default job when `root` is empty.
         sources: a mixture of datasets (possibly of different robots); when set, `root` is not read.
         balance: weights | size (multiply each source's weight by its frame count).
+        augment: per-camera training augmentation; the "default" entry covers cameras without their own.
     """
 
     root: str = "data/mt10"
     sources: list[SourceConfig] = field(default_factory=list)
     balance: str = "weights"
+    augment: dict[str, AugmentConfig] = field(default_factory=lambda: {"default": AugmentConfig()})
     num_workers: int = 1
     shuffle_buffer: int = 20000
     state_norm: str = "mean_std"
@@ -135,6 +161,7 @@ class PolicyConfig:
         num_inference_steps: DDIM steps at inference.
         mlp_hidden: hidden width of the mlp_bc head.
         mlp_layers: hidden layers of the mlp_bc head.
+        vision: camera encoders (timm); no cameras = state-only.
     """
 
     type: str = "dit"
@@ -151,6 +178,7 @@ class PolicyConfig:
     num_inference_steps: int = 10
     mlp_hidden: int = 512
     mlp_layers: int = 3
+    vision: VisionConfig = field(default_factory=VisionConfig)
 
     def __post_init__(self) -> None:
         _check(self.type in ("dit", "mlp_bc"), "policy.type", "must be 'dit' or 'mlp_bc'")

@@ -15,6 +15,7 @@ from collections.abc import Iterator
 
 from torch.utils.data import IterableDataset
 
+from dit_policy.data.images import Augmenter
 from dit_policy.data.normalize import Normalizer
 from dit_policy.data.stream import EpisodeWindowStream, collate_windows, shard_urls, split_part
 
@@ -99,17 +100,33 @@ def embodiments_and_normalizers(manifests: list[dict], state_mode: str, action_m
     return list(specs.values()), norms
 
 
+def source_cameras(root: str, manifest: dict, cameras: list[str]) -> list[dict]:
+    """The manifest camera entries of `cameras`; a camera the dataset lacks is an error naming it."""
+    have = {c["name"]: c for c in manifest["embodiment"].get("cameras", []) if isinstance(c, dict)}
+    missing = [c for c in cameras if c not in have]
+    if missing:
+        raise ValueError(f"dataset {root} has no camera(s) {missing} (it has {sorted(have)}); generate it with "
+                         f"--cameras {','.join(cameras)} or change policy.vision.cameras")
+    return [have[c] for c in cameras]
+
+
 def build_stream(roots: list[str], manifests: list[dict], weights: list[float], balance: str,
                  normalizers: dict[str, Normalizer], embodiments: list[str], obs_horizon: int,
-                 action_horizon: int, batch_size: int, shuffle_buffer: int, seed: int, resample: bool = True):
-    """The training stream: one EpisodeWindowStream, or a MixtureStream over several sources."""
+                 action_horizon: int, batch_size: int, shuffle_buffer: int, seed: int, resample: bool = True,
+                 cameras: list[str] | None = None, augment: dict | None = None):
+    """The training stream: one EpisodeWindowStream, or a MixtureStream over several sources.
+
+    `cameras` are decoded in the workers; `augment` (per-camera AugmentConfig, None = off) is training-only.
+    """
     streams = []
     for k, (root, m) in enumerate(zip(roots, manifests)):
         emb = m["embodiment"]
+        cams = source_cameras(root, m, list(cameras or []))
+        augmenter = Augmenter(augment, [c["name"] for c in cams]) if (augment and cams) else None
         streams.append(EpisodeWindowStream(
             shard_urls(root, m), normalizers[emb["name"]], emb["state_dim"], emb["action_dim"], obs_horizon,
             action_horizon, batch_size, shuffle_buffer, seed=seed + 7 * k, resample=resample,
-            embodiments=embodiments))
+            embodiments=embodiments, cameras=cams, augment=augmenter))
     if len(streams) == 1:
         return streams[0]
     probs = mixture_weights(weights, [int(m["num_frames"]) for m in manifests], balance)

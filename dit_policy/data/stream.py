@@ -25,6 +25,7 @@ import torch
 import webdataset as wds
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from dit_policy.data.images import Augmenter, decode_cameras, stack_images
 from dit_policy.data.normalize import Normalizer
 from dit_policy.data.windows import cut_windows
 
@@ -70,6 +71,8 @@ class EpisodeWindowStream(IterableDataset):
         seed: stream seed.
         resample: repeat forever (training) instead of a single pass.
         embodiments: embodiment names in id order, for `embodiment_id`.
+        cameras: manifest camera entries to decode ({"name", "file", ...}); empty = state only.
+        augment: training augmentation per camera (None = none, e.g. evaluation).
     """
 
     def __init__(
@@ -85,6 +88,8 @@ class EpisodeWindowStream(IterableDataset):
         seed: int = 0,
         resample: bool = True,
         embodiments: list[str] | None = None,
+        cameras: list[dict] | None = None,
+        augment: Augmenter | None = None,
     ):
         if not urls:
             raise ValueError("the stream got an empty shard list")
@@ -95,6 +100,7 @@ class EpisodeWindowStream(IterableDataset):
         self.batch_size, self.shuffle_buffer = batch_size, shuffle_buffer
         self.seed, self.resample = seed, resample
         self.embodiments = embodiments or [normalizer.embodiment]
+        self.cameras, self.augment = list(cameras or []), augment
         self.corrupt = 0
 
     def _on_error(self, exn: Exception) -> bool:
@@ -136,6 +142,8 @@ class EpisodeWindowStream(IterableDataset):
                     continue
                 try:
                     ep = decode_episode(sample, self.state_dim, self.action_dim)
+                    if self.cameras:
+                        ep["images"] = decode_cameras(sample, self.cameras, len(ep["state"]))
                 except Exception as exn:  # noqa: BLE001 - any decode failure means a corrupt sample
                     self._on_error(exn)
                     continue
@@ -164,14 +172,17 @@ class EpisodeWindowStream(IterableDataset):
 
     def __iter__(self) -> Iterator[dict]:
         part, parts = split_part()
+        rng = random.Random((self.seed + 3) * 104_729 + part)  # augmentation draws
         batch: list[dict] = []
         for w in self.windows(part, parts):
             batch.append(w)
             if len(batch) == self.batch_size:
-                yield collate_windows(batch, self.embodiments, self.state_dim, self.action_dim, self.corrupt)
+                yield collate_windows(batch, self.embodiments, self.state_dim, self.action_dim, self.corrupt,
+                                      self.augment, rng)
                 batch = []
         if batch and not self.resample:
-            yield collate_windows(batch, self.embodiments, self.state_dim, self.action_dim, self.corrupt)
+            yield collate_windows(batch, self.embodiments, self.state_dim, self.action_dim, self.corrupt,
+                                  self.augment, rng)
 
 
 def split_part() -> tuple[int, int]:
@@ -189,7 +200,7 @@ def _pad_last(x: np.ndarray, size: int) -> np.ndarray:
 
 
 def collate_windows(items: list[dict], embodiments: list[str], state_dim: int, action_dim: int,
-                    corrupt: int = 0) -> dict:
+                    corrupt: int = 0, augment: Augmenter | None = None, rng: random.Random | None = None) -> dict:
     """Windows (possibly of several embodiments) -> one batch, zero-padded to (state_dim, action_dim).
 
     `state_dim_mask` / `action_dim_mask` (B, S*) / (B, A*) mark each sample's real dims, so padded dims can
@@ -200,7 +211,7 @@ def collate_windows(items: list[dict], embodiments: list[str], state_dim: int, a
         raise ValueError(f"windows of embodiment(s) {sorted(unknown)} not in {embodiments}")
     s_real = [it["state"].shape[-1] for it in items]
     a_real = [it["action"].shape[-1] for it in items]
-    return {
+    batch = {
         "obs": {"state": torch.from_numpy(np.stack([_pad_last(it["state"], state_dim) for it in items]))},
         "obs_is_pad": torch.from_numpy(np.stack([it["obs_is_pad"] for it in items])),  # (B, To)
         "action": torch.from_numpy(np.stack([_pad_last(it["action"], action_dim) for it in items])),  # (B,H,A*)
@@ -212,6 +223,13 @@ def collate_windows(items: list[dict], embodiments: list[str], state_dim: int, a
         "embodiment_id": torch.tensor([embodiments.index(it["embodiment"]) for it in items], dtype=torch.long),
         "corrupt": torch.tensor(corrupt),
     }
+    with_images = sum("images" in it for it in items)
+    if with_images:
+        if with_images != len(items):
+            raise ValueError("a batch mixes windows with and without camera images")
+        seeds = [(rng or random).randrange(2**31) for _ in items]
+        batch["obs"]["images"] = stack_images(items, augment, seeds)  # {cam: (B, To, 3, h, w) uint8}
+    return batch
 
 
 def shard_urls(root: str | Path, manifest: dict) -> list[str]:

@@ -38,8 +38,9 @@ def cut_windows(episode: dict, obs_horizon: int, action_horizon: int):
         obs_idx, obs_pad, act_idx, act_pad = window_indices(start, end, obs_horizon, action_horizon)
         states = state[obs_idx]  # (N, To, S)
         actions = action[act_idx]  # (N, H, A)
+        images = {cam: frames[obs_idx] for cam, frames in episode.get("images", {}).items()}  # (N, To, h, w, 3)
         for i in range(end - start):
-            yield {
+            window = {
                 "state": states[i],
                 "obs_is_pad": obs_pad[i],
                 "action": actions[i],
@@ -48,3 +49,6 @@ def cut_windows(episode: dict, obs_horizon: int, action_horizon: int):
                 "task": meta.get("task", ""),
                 "embodiment": meta["embodiment"],
             }
+            if images:
+                window["images"] = {cam: frames[i] for cam, frames in images.items()}
+            yield window

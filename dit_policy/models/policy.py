@@ -26,6 +26,7 @@ from dit_policy.data.normalize import Normalizer
 from dit_policy.diffusion import Diffusion
 from dit_policy.models.dit import DiT, dit_dims
 from dit_policy.models.encoders import StateEncoder, TextEncoder
+from dit_policy.models.vision import VisionEncoder
 
 
 @functools.lru_cache(maxsize=4)
@@ -89,6 +90,8 @@ class Policy(nn.Module):
         self.lang_proj = nn.Linear(self.text.dim, d) if is_dit else None
         self.lang_pool = nn.Sequential(nn.Linear(self.text.dim, d), nn.SiLU(), nn.Linear(d, d))
         self.null_lang = nn.Parameter(torch.zeros(d)) if cfg.lang_dropout > 0 else None
+        # cameras: spatial tokens join the cross-attention context, the pooled vector joins the condition
+        self.vision = VisionEncoder(cfg.vision, d, cfg.obs_horizon) if cfg.vision.enabled else None
         self.adapters = nn.ModuleDict({
             n: EmbodimentAdapter(int(e["state_dim"]), int(e["action_dim"]), cfg.obs_horizon, d, cfg)
             for n, e in self.embodiments.items()
@@ -178,7 +181,7 @@ class Policy(nn.Module):
         return out
 
     def encode(self, state: torch.Tensor, instruction: list[str], emb_ids: torch.Tensor | None = None,
-               drop_lang: torch.Tensor | None = None):
+               drop_lang: torch.Tensor | None = None, images: dict[str, torch.Tensor] | None = None):
         """Normalized state (B, To, S*) + instructions [B] -> cond (B, D), ctx (B, L+To, D), ctx_mask, pooled (B, 2D).
 
         Each sample's state goes through its own embodiment's encoder, on its own dims only.
@@ -195,6 +198,11 @@ class Policy(nn.Module):
             tok_parts.append((idx, tok))
             pool_parts.append((idx, pool))
         obs_tok, obs_pool = self._scatter(tok_parts, b), self._scatter(pool_parts, b)  # (B, To, D), (B, D)
+        if self.vision is not None:
+            if not images:
+                raise ValueError(f"this policy needs camera images {self.vision.cameras} in obs['images']")
+            vis_tok, vis_pool = self.vision(images)  # (B, n_cam * To * P, D), (B, D)
+            obs_tok, obs_pool = torch.cat([obs_tok, vis_tok], dim=1), obs_pool + vis_pool
         lang, lang_mask = self.text.encode(instruction)  # (B, L, Dt), (B, L)
         m = lang_mask[..., None].float()
         sentence = (lang * m).sum(1) / m.sum(1).clamp(min=1.0)  # (B, Dt) mean pooling
@@ -240,7 +248,8 @@ class Policy(nn.Module):
         if self.training and self.cfg.lang_dropout > 0:
             drop = torch.rand(b, device=state.device) < self.cfg.lang_dropout
         cond, ctx, ctx_mask, pooled, groups = self.encode(state, batch["instruction"],
-                                                          batch.get("embodiment_id"), drop)
+                                                          batch.get("embodiment_id"), drop,
+                                                          batch["obs"].get("images"))
         t = None
         target = action
         if self.cfg.type == "dit":
@@ -289,12 +298,15 @@ class Policy(nn.Module):
         b, h, a = state.shape[0], self.action_horizon, adapter.action_dim
         guided = self.cfg.type == "dit" and self.cfg.guidance_scale != 1.0
         ids = torch.full((b,), self.embodiment_names.index(name), dtype=torch.long, device=device)
+        images = {cam: torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x, device=device)
+                  for cam, x in (obs.get("images") or {}).items()}  # {cam: (B, To, 3, h, w)}
         if guided:  # conditional and unconditional halves, encoded once for the whole chunk
             drop = torch.cat([torch.zeros(b, dtype=torch.bool), torch.ones(b, dtype=torch.bool)]).to(device)
+            images2 = {cam: torch.cat([x, x]) for cam, x in images.items()}
             cond, ctx, ctx_mask, pooled, groups = self.encode(state.repeat(2, 1, 1), list(instruction) * 2,
-                                                              ids.repeat(2), drop)
+                                                              ids.repeat(2), drop, images2)
         else:
-            cond, ctx, ctx_mask, pooled, groups = self.encode(state, list(instruction), ids)
+            cond, ctx, ctx_mask, pooled, groups = self.encode(state, list(instruction), ids, None, images)
         if self.cfg.type == "dit":
             w = self.cfg.guidance_scale
 
@@ -335,6 +347,7 @@ class Policy(nn.Module):
         try:
             meta = yaml.safe_load((path / "config.yaml").read_text())
             pcfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(PolicyConfig), meta["policy"]))
+            pcfg.vision.pretrained = "false"  # the checkpoint holds the trained backbone
             embodiments = list(meta["embodiments"])
             norms = json.loads((path / "normalization.json").read_text())
             normalizers = {e["name"]: Normalizer.from_dict(norms[e["name"]]) for e in embodiments}

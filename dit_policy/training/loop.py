@@ -193,7 +193,8 @@ def train(cfg: Config) -> dict:
 
     stream = build_stream(roots, manifests, weights, cfg.data.balance, normalizers, [e["name"] for e in specs],
                           cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size,
-                          cfg.data.shuffle_buffer, seed=cfg.train.seed)
+                          cfg.data.shuffle_buffer, seed=cfg.train.seed, cameras=cfg.policy.vision.cameras,
+                          augment=cfg.data.augment)
     batches = iter(make_loader(stream, cfg.data.num_workers, seed=cfg.train.seed))
     for _ in range(start_step * cfg.train.grad_accum):  # exact data position on resume
         next(batches)
