@@ -37,6 +37,9 @@ class GenerateConfig:
         workers: parallel generator processes.
         seed: generation seed (reset seeds are disjoint from evaluation's).
         tasks: a subset of the suite's tasks (null = all).
+        cameras: cameras to render into the demos (empty = state only), e.g. [corner2, gripperPOV].
+        image_size: rendered square image side.
+        codec: frame codec of the cameras (h264 | jpeg | png).
     """
 
     enabled: bool = False
@@ -45,6 +48,9 @@ class GenerateConfig:
     workers: int = 2
     seed: int = 0
     tasks: list[str] | None = None
+    cameras: list[str] = field(default_factory=list)
+    image_size: int = 128
+    codec: str = "h264"
 
 
 @dataclass

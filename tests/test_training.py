@@ -119,3 +119,18 @@ def test_eval_harness_on_a_trained_checkpoint(debug_overrides, tmp_path):
     assert set(report["per_task"]) == set(DEBUG_TASKS)
     assert 0.0 <= report["mean_success"] <= 1.0 and report["episodes_per_task"] == 1
     assert (tmp_path / "eval" / "report.json").is_file() and (tmp_path / "eval" / "success.png").stat().st_size
+
+
+def test_debug_with_cameras_generates_and_trains(tmp_path):
+    """The image path end to end: demos rendered with a camera, decoded in the stream, a timm encoder."""
+    cfg = load_config(DEBUG, [f"data.root={tmp_path / 'cam_data'}", f"run_root={tmp_path / 'runs'}", "name=cams",
+                              "data.generate.episodes_per_task=1", "data.generate.cameras=[corner2]",
+                              "data.generate.image_size=32", "data.generate.codec=jpeg",
+                              "policy.vision.model=test_resnet", "policy.vision.cameras=[corner2]",
+                              "policy.vision.image_size=32", "train.steps=2", "train.ckpt_every=2"])
+    summary = train(cfg)
+    assert summary["end_step"] == 2 and summary["final_loss"] is not None
+    policy = Policy.from_pretrained(latest_checkpoint(cfg.run_dir))
+    assert policy.vision is not None and policy.vision.cameras == ["corner2"]
+    obs = {"state": torch.zeros(1, 2, 39), "images": {"corner2": torch.zeros(1, 2, 3, 32, 32, dtype=torch.uint8)}}
+    assert policy.predict_action_chunk(obs, ["reach the goal"]).shape == (1, 8, 4)

@@ -67,7 +67,8 @@ def ensure_datasets(cfg: Config, accelerator: Accelerator) -> tuple[list[str], l
               f"({gen.episodes_per_task} episodes per task, {gen.workers} workers) ...", flush=True)
         t0 = time.time()
         generate_metaworld(root, suite=gen.suite, episodes_per_task=gen.episodes_per_task,
-                           workers=gen.workers, seed=gen.seed, tasks=gen.tasks)
+                           workers=gen.workers, seed=gen.seed, tasks=gen.tasks, cameras=gen.cameras or None,
+                           image_size=gen.image_size, codec=gen.codec)
         print(f"Generated {root} in {time.time() - t0:.1f} s", flush=True)
     accelerator.wait_for_everyone()
     if cfg.data.sources:
