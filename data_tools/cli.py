@@ -1,6 +1,7 @@
 """`dit-data`: generate, inspect and validate episode-shard datasets.
 
     dit-data generate metaworld --suite mt10 --episodes-per-task 50 --out data/mt10 [--workers 4]
+    dit-data generate ogbench --env scene --episodes 500 --out data/scene [--workers 4]
         [--cameras corner2,gripperPOV --image-size 128 --codec h264]
     dit-data inspect data/mt10
     dit-data validate data/mt10
@@ -45,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="{generate,inspect,validate}")
 
     gen = sub.add_parser("generate", help="generate demonstrations from a simulator's scripted experts")
-    sources = gen.add_subparsers(dest="source", required=True, metavar="{metaworld}")
+    sources = gen.add_subparsers(dest="source", required=True, metavar="{metaworld,ogbench}")
     mw = sources.add_parser("metaworld", help="MetaWorld v3 scripted experts (Sawyer; state, optional cameras)")
     mw.add_argument("--suite", default="mt10", help="task suite (default: mt10)")
     mw.add_argument("--tasks", nargs="+", default=None, help="only these tasks of the suite")
@@ -64,6 +65,19 @@ def build_parser() -> argparse.ArgumentParser:
     mw.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     mw.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+    ogb = sources.add_parser("ogbench", help="OGBench scene-v0 play data: chains of oracle subtasks (UR5e)")
+    ogb.add_argument("--env", default="scene", choices=["scene"], help="OGBench env (default: scene)")
+    ogb.add_argument("--episodes", type=_positive, required=True, help="episodes (subtask chains) to write")
+    ogb.add_argument("--out", required=True, help="output dataset directory")
+    ogb.add_argument("--workers", type=_positive, default=None, help="worker processes (default: CPUs, <= 8)")
+    ogb.add_argument("--seed", type=_non_negative, default=0, help="dataset seed in [0, 99) (default: 0)")
+    ogb.add_argument("--subtasks-per-episode", type=_positive, default=4, help="subtasks chained per episode")
+    ogb.add_argument("--episodes-per-shard", type=_positive, default=100, help="episodes per tar shard")
+    ogb.add_argument("--oracle", choices=["plan", "markov"], default="plan",
+                     help="OGBench oracles: plan (smooth 'play' data, default) or markov (closed-loop)")
+    ogb.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
+    ogb.add_argument("--no-progress", action="store_true", help="no progress bar")
+
     ins = sub.add_parser("inspect", help="print a human summary of a dataset")
     ins.add_argument("dataset", help="dataset directory (holding manifest.json)")
     val = sub.add_parser("validate", help="read every sample and report corrupt samples or shards")
@@ -71,7 +85,31 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _generate_ogbench(args: argparse.Namespace) -> int:
+    from data_tools.ogbench_gen import GenerationError, generate_ogbench
+
+    start = time.perf_counter()
+    try:
+        manifest = generate_ogbench(
+            args.out, env=args.env, episodes=args.episodes, workers=args.workers, seed=args.seed,
+            subtasks_per_episode=args.subtasks_per_episode, episodes_per_shard=args.episodes_per_shard,
+            overwrite=args.overwrite, progress=not args.no_progress, oracle=args.oracle,
+        )
+    except GenerationError as e:
+        raise SystemExit(f"dit-data: error: {e}") from None
+    prov = manifest["provenance"]
+    print(
+        f"wrote {manifest['num_episodes']} episodes ({manifest['num_frames']} frames; "
+        f"{sum(prov['subtask_failures'].values())} failed subtasks: {prov['episodes_truncated']} episodes "
+        f"truncated, {prov['episodes_dropped']} dropped) in {len(manifest['shards'])} shards to {args.out} "
+        f"in {time.perf_counter() - start:.1f} s ({prov['env_steps_per_second_per_worker']} steps/s/worker)"
+    )
+    return 0
+
+
 def _generate(args: argparse.Namespace) -> int:
+    if args.source == "ogbench":
+        return _generate_ogbench(args)
     from data_tools.metaworld_gen import GenerationError, generate_metaworld
 
     start = time.perf_counter()

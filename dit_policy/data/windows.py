@@ -46,7 +46,7 @@ def cut_windows(episode: dict, obs_horizon: int, action_horizon: int):
                 "action": actions[i],
                 "action_is_pad": act_pad[i],
                 "instruction": seg["instruction"],
-                "task": meta.get("task", ""),
+                "task": seg.get("subtask", meta.get("task", "")),  # per-subtask metrics for play data
                 "embodiment": meta["embodiment"],
             }
             if images:

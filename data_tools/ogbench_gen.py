@@ -1,0 +1,341 @@
+"""OGBench `scene-v0` play data: chains of oracle-driven subtasks, as language-segmented episode shards.
+
+Episode index i (0, 1, 2, ...) is one persistent scene reset from `ogbench_env.episode_seed("train", seed, i)`
+(random arm pose, cube pose, button locks, drawer and window positions). Then, K times, a subtask is drawn
+from the subtasks feasible in the current scene (`ogbench_env.feasible_subtasks`, with the odds of
+`SUBTASK_WEIGHTS`, which balance the subtasks) and driven by OGBench's scripted oracle for it until the
+oracle is done (it ends by retracting the arm to a random pose), CALVIN-style. Every subtask becomes one
+language segment [start, end) of the episode with a train paraphrase drawn at random; segments tile the
+episode, so every frame carries an instruction.
+
+A subtask that fails (its success check is false when the oracle is done, the cube leaves the
+table/drawer, or the oracle runs out of steps) ends the episode there: its frames are discarded and the
+successful prefix is kept (the scene after a failure is not a clean start for the next instruction). An
+episode whose first subtask fails is dropped. Attempts and failures per subtask, truncated and dropped
+episodes are recorded in the manifest's provenance. Held-out paraphrases never appear in the data.
+
+Every random draw (scene, subtask choice, paraphrase, cube target, oracle noise) is seeded from the
+episode's reset seed, so episode i is the same for any number of workers; the first `episodes` kept
+indices are written in index order.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import math
+import multiprocessing as mp
+import signal
+import sys
+import time
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+import dit_policy
+from data_tools.shards import Episode, check_output_dir, write_dataset
+from dit_policy.envs import ogbench_env as og
+
+CHUNK_EPISODES = 4  # episode indices per work item; fixed so scheduling never depends on the worker count
+MAX_EPISODE_INDEX = 1_000_000
+
+# Relative odds of drawing each feasible subtask. Uniform odds over-sample the cube moves (two of three
+# spots are almost always feasible; 37% of subtasks) and the buttons, and starve put_cube_in_drawer (4%:
+# it needs an open drawer). These weights give every subtask 7-10% of the draws (Monte Carlo of 20k draws
+# over the scene's state machine with K=4).
+SUBTASK_WEIGHTS: dict[str, float] = {
+    **dict.fromkeys(("open_drawer", "close_drawer", "open_window", "close_window"), 2.0),
+    **dict.fromkeys(("unlock_drawer", "lock_drawer", "unlock_window", "lock_window"), 1.0),
+    "put_cube_in_drawer": 4.0,
+    **dict.fromkeys(("move_cube_left", "move_cube_middle", "move_cube_right"), 0.8),
+}
+
+
+class GenerationError(RuntimeError):
+    """The oracles failed too often to yield the requested number of episodes."""
+
+
+@dataclass
+class ChainRollout:
+    """One play episode: the successful prefix of a chain of subtasks.
+
+    `state` [T,40] float32 is observed before each action; `action` [T,5] float32 is what was executed.
+    `attempted` lists every subtask tried (the last one failed if `failed` is set).
+    """
+
+    episode: int
+    seed: int
+    state: np.ndarray
+    action: np.ndarray
+    segments: list[dict]
+    attempted: list[str]
+    failed: str | None = None
+    failed_unhealthy: bool = False
+    steps: int = 0  # env steps simulated, including those of a discarded failed subtask
+    seconds: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+def rollout_chain(env, oracles: dict, episode: int, seed: int, subtasks_per_episode: int) -> ChainRollout:
+    """Roll out the chain of episode index `episode` (see the module docstring)."""
+    start_time = time.perf_counter()
+    reset_seed = og.episode_seed("train", seed, episode)
+    rng = np.random.default_rng(reset_seed)
+    states: list[np.ndarray] = []
+    actions: list[np.ndarray] = []
+    segments: list[dict] = []
+    attempted: list[str] = []
+    failed, unhealthy, steps = None, False, 0
+    with og.seeded_global_rng(reset_seed):  # the OGBench oracles draw from NumPy's global RNG
+        state, _ = og.reset(env, reset_seed)
+        for _ in range(subtasks_per_episode):
+            feasible = og.feasible_subtasks(env)
+            odds = np.array([SUBTASK_WEIGHTS[t] for t in feasible])
+            subtask = feasible[int(rng.choice(len(feasible), p=odds / odds.sum()))]
+            train = og.instructions(subtask, "train")
+            instruction = train[int(rng.integers(len(train)))]
+            attempted.append(subtask)
+            result, state = og.run_subtask(env, oracles, subtask, state, rng)
+            steps += len(result.actions)
+            if not result.success:
+                failed, unhealthy = subtask, not result.healthy
+                break
+            begin = sum(len(a) for a in actions)
+            segments.append(
+                {
+                    "start": begin,
+                    "end": begin + len(result.actions),
+                    "instruction": instruction,
+                    "subtask": subtask,
+                }
+            )
+            states.append(result.states)
+            actions.append(result.actions)
+    empty_s = np.zeros((0, og.EMBODIMENT["state_dim"]), np.float32)
+    empty_a = np.zeros((0, og.EMBODIMENT["action_dim"]), np.float32)
+    return ChainRollout(
+        episode=episode,
+        seed=reset_seed,
+        state=np.concatenate(states) if states else empty_s,
+        action=np.concatenate(actions) if actions else empty_a,
+        segments=segments,
+        attempted=attempted,
+        failed=failed,
+        failed_unhealthy=unhealthy,
+        steps=steps,
+        seconds=time.perf_counter() - start_time,
+    )
+
+
+_ENV_CACHE: dict[tuple, tuple] = {}  # per process: (env, oracle kind) -> (env, oracles), built on first use
+
+
+def _env_and_oracles(env_name: str, oracle: str) -> tuple:
+    if (env_name, oracle) not in _ENV_CACHE:
+        env = og.make_env(env_name)
+        _ENV_CACHE[(env_name, oracle)] = (env, og.make_oracles(env, oracle))
+    return _ENV_CACHE[(env_name, oracle)]
+
+
+def _run_chunk(work: tuple[str, str, int, int, int, int]) -> list[ChainRollout]:
+    """Worker entry point: roll out episode indices [start, stop)."""
+    env_name, oracle, start, stop, seed, k = work
+    env, oracles = _env_and_oracles(env_name, oracle)
+    return [rollout_chain(env, oracles, ep, seed, k) for ep in range(start, stop)]
+
+
+def _worker_init() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C and stops the pool
+
+
+def _pool(workers: int):
+    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    ctx = mp.get_context(method)
+    if method == "forkserver":
+        ctx.set_forkserver_preload(["ogbench.manipspace.envs.scene_env", "data_tools.ogbench_gen"])
+    return ctx.Pool(workers, initializer=_worker_init)
+
+
+def collect_chains(
+    episodes: int,
+    env: str = "scene",
+    seed: int = 0,
+    subtasks_per_episode: int = 4,
+    workers: int = 1,
+    oracle: str = "plan",
+    progress: bool = True,
+) -> tuple[list[ChainRollout], list[ChainRollout]]:
+    """The first `episodes` kept chains (index order), and every attempted chain below the last kept index.
+
+    Runs in rounds like `metaworld_gen.collect_rollouts`: each round attempts the missing count divided by
+    the keep rate so far, plus a 5% margin; only indices below the last kept one are reported, so neither
+    the kept chains nor the reported failures depend on the margin or the worker count.
+    """
+    attempts_cap = min(MAX_EPISODE_INDEX, 3 * episodes + 20)
+    done: dict[int, ChainRollout] = {}
+    next_index = 0
+
+    def kept() -> int:
+        return sum(bool(r.segments) for r in done.values())
+
+    workers = min(workers, math.ceil(math.ceil(1.05 * episodes) / CHUNK_EPISODES))
+    bar = tqdm(total=0, unit="ep", desc=f"ogbench {env} episodes", disable=not progress, dynamic_ncols=True)
+    pool = _pool(workers) if workers > 1 else None
+    failed = 0
+    try:
+        while kept() < episodes:
+            if next_index >= attempts_cap:
+                raise GenerationError(
+                    f"only {kept()} of {next_index} OGBench {env} chains had a successful first subtask; "
+                    f"need {episodes}"
+                )
+            missing = episodes - kept()
+            rate = kept() / next_index if next_index else 1.0
+            stop = min(attempts_cap, next_index + math.ceil(1.05 * missing / max(rate, 0.25)))
+            work = [
+                (env, oracle, s, min(s + CHUNK_EPISODES, stop), seed, subtasks_per_episode)
+                for s in range(next_index, stop, CHUNK_EPISODES)
+            ]
+            next_index = stop
+            bar.total += sum(w[3] - w[2] for w in work)
+            bar.refresh()
+            results = pool.imap_unordered(_run_chunk, work) if pool else map(_run_chunk, work)
+            for chunk in results:
+                for r in chunk:
+                    done[r.episode] = r
+                    failed += r.failed is not None
+                bar.update(len(chunk))
+                bar.set_postfix(failed_subtasks=failed)
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+        else:
+            _ENV_CACHE.clear()  # don't keep MuJoCo envs alive in a caller's process
+    ordered = [done[i] for i in sorted(done)]
+    keep = [r for r in ordered if r.segments][:episodes]
+    last = keep[-1].episode
+    return keep, [r for r in ordered if r.episode <= last]
+
+
+def _episodes(kept: list[ChainRollout], dataset: str, oracle: str) -> Iterator[Episode]:
+    for r in kept:
+        meta = {
+            "dataset": dataset,
+            "embodiment": og.EMBODIMENT["name"],
+            "task": "scene",
+            "instruction": r.segments[0]["instruction"],
+            "segments": r.segments,
+            "fps": og.EMBODIMENT["fps"],
+            "length": len(r.state),
+            "seed": r.seed,
+            "episode": r.episode,
+            "oracle": oracle,
+            "subtasks_attempted": r.attempted,
+            "truncated_at": r.failed,
+        }
+        yield Episode(key=f"scene__{r.episode:06d}", meta=meta, state=r.state, action=r.action)
+
+
+def _summary(attempted: list[ChainRollout], kept: list[ChainRollout], wall: float) -> dict:
+    tries: Counter = Counter()
+    fails: Counter = Counter()
+    for r in attempted:
+        tries.update(r.attempted)
+        if r.failed is not None:
+            fails[r.failed] += 1
+    steps = sum(r.steps for r in attempted)
+    busy = sum(r.seconds for r in attempted)  # rollout time summed over workers, without env builds
+    return {
+        "subtask_attempts": {t: tries[t] for t in og.SUBTASKS},
+        "subtask_failures": {t: fails[t] for t in og.SUBTASKS},
+        "unhealthy_failures": sum(r.failed_unhealthy for r in attempted),
+        "episodes_attempted": len(attempted),
+        "episodes_truncated": sum(r.failed is not None for r in kept),
+        "episodes_dropped": sum(not r.segments for r in attempted),
+        # the key `dit-data inspect` shows (metaworld: failures per task); here: episodes hit by a failure
+        "failed_episodes": {
+            "truncated": sum(r.failed is not None for r in kept),
+            "dropped": sum(not r.segments for r in attempted),
+        },
+        "env_steps_simulated": steps,
+        "wall_seconds": round(wall, 2),
+        "episodes_per_second": round(len(attempted) / wall, 3) if wall > 0 else None,
+        "env_steps_per_second": round(steps / wall, 1) if wall > 0 else None,
+        "env_steps_per_second_per_worker": round(steps / busy, 1) if busy > 0 else None,
+    }
+
+
+def generate_ogbench(
+    out_dir: str | Path,
+    env: str = "scene",
+    episodes: int = 100,
+    workers: int | None = None,
+    seed: int = 0,
+    subtasks_per_episode: int = 4,
+    episodes_per_shard: int = 100,
+    overwrite: bool = False,
+    progress: bool = True,
+    oracle: str = "plan",
+) -> dict:
+    """Generate `episodes` OGBench play episodes of `env` into `out_dir`; return the written manifest.
+
+    `workers=None` uses up to 8 CPUs. Raises ValueError for bad arguments, FileExistsError if `out_dir` is
+    non-empty and not `overwrite`, and GenerationError if the oracles fail far too often.
+    """
+    if env not in og.ENV_NAMES:
+        raise ValueError(f"unknown OGBench env '{env}', expected one of {list(og.ENV_NAMES)}")
+    if oracle not in og.ORACLE_KINDS:
+        raise ValueError(f"oracle must be one of {list(og.ORACLE_KINDS)}, got '{oracle}'")
+    if episodes < 1 or 3 * episodes + 20 > MAX_EPISODE_INDEX:
+        raise ValueError(f"episodes must be in [1, {(MAX_EPISODE_INDEX - 20) // 3}], got {episodes}")
+    if subtasks_per_episode < 1:
+        raise ValueError(f"subtasks_per_episode must be >= 1, got {subtasks_per_episode}")
+    if episodes_per_shard < 1:
+        raise ValueError(f"episodes_per_shard must be >= 1, got {episodes_per_shard}")
+    og.episode_seed("train", seed, 0)  # validates the seed range
+    if workers is None:
+        workers = min(mp.cpu_count(), 8)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    check_output_dir(out_dir, overwrite)  # fail before spending minutes on rollouts
+
+    dataset = f"ogbench_{env}"
+    start = time.perf_counter()
+    kept, attempted = collect_chains(episodes, env, seed, subtasks_per_episode, workers, oracle, progress)
+    provenance = {
+        "generator": "data_tools.ogbench_gen",
+        "dit_policy_version": dit_policy.__version__,
+        "ogbench_version": importlib.metadata.version("ogbench"),
+        "mujoco_version": importlib.metadata.version("mujoco"),
+        "env": f"{env}-v0",
+        "oracle": oracle,
+        "seed": seed,
+        "episodes": episodes,
+        "subtasks_per_episode": subtasks_per_episode,
+        "max_subtask_steps": og.MAX_SUBTASK_STEPS,
+        "failure_policy": "episodes end before their first failed subtask; empty ones are dropped",
+        **_summary(attempted, kept, time.perf_counter() - start),
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "command": list(sys.argv),
+    }
+    instructions = {
+        t: {"train": list(og.instructions(t, "train")), "heldout": list(og.instructions(t, "heldout"))}
+        for t in og.SUBTASKS
+    }
+    return write_dataset(
+        out_dir,
+        _episodes(kept, dataset, oracle),
+        embodiment=og.EMBODIMENT,
+        dataset_name=dataset,
+        tasks=list(og.SUBTASKS),
+        instructions=instructions,
+        provenance=provenance,
+        episodes_per_shard=episodes_per_shard,
+        overwrite=overwrite,
+    )

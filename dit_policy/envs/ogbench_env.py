@@ -1,0 +1,634 @@
+"""OGBench `scene-v0` (UR5e + Robotiq 2F-85) helpers shared by demo generation and evaluation.
+
+One place defines: how the scene env is built (directly, without `ogbench.make_env_and_datasets`, which
+downloads datasets), how a reset is seeded, the embodiment spec, the subtask vocabulary with its language
+(train and held-out paraphrases), a success check per subtask read from the simulator state, which
+subtasks are feasible in a given scene, how one subtask is driven by OGBench's scripted oracles, and how
+OGBench's five evaluation tasks map onto chains of our subtasks.
+
+The scene: one cube, two buttons, a drawer and a sliding window. Each button toggles a lock: button 0
+(the left one, nearer the drawer) locks/unlocks the drawer, button 1 (the right one) the window; a
+locked drawer or window does not move. "Left" and "right" are as seen from the env's `front` camera
+(image right = world +y), which is also where the drawer (left) and the window (right) are.
+
+Subtasks (12):
+    open_drawer / close_drawer, open_window / close_window      (need the lock released)
+    unlock_drawer / lock_drawer, unlock_window / lock_window    (press the button; it toggles a state)
+    put_cube_in_drawer                                          (drawer open, cube on the table)
+    move_cube_left / move_cube_middle / move_cube_right         (cube to one of three named table spots)
+
+The env runs in OGBench's `data_collection` mode, whose observation info carries the oracle targets
+(`privileged/target_*`); `set_subtask_target` writes those targets for one of our subtasks. The oracles
+draw from NumPy's global RNG, so `seeded_global_rng` wraps every oracle call with a per-episode seed.
+Train and eval reset seeds come from disjoint integer ranges, so an evaluation never replays a demo scene.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+ENV_NAMES: tuple[str, ...] = ("scene",)
+
+# --- subtask vocabulary -------------------------------------------------------------------------------
+
+# Named table spots for the cube (world x, y; resting z = 0.02). Spaced 9 cm apart, so the 4 cm success
+# balls are disjoint; "right" is within 1 cm of the cube goal of OGBench task 3 (0.40, 0.15). The left spot
+# keeps 4 cm from the handle of the open drawer (y = -0.08).
+CUBE_SPOTS: dict[str, tuple[float, float]] = {
+    "left": (0.40, -0.03),
+    "middle": (0.40, 0.06),
+    "right": (0.40, 0.15),
+}
+CUBE_Z = 0.02
+CUBE_TOLERANCE = 0.04  # OGBench's own cube success radius
+# Where the cube is put in the drawer, relative to the drawer handle (world y): -0.14 lands 2.4 cm from
+# OGBench's in-drawer goal (y = -0.356 with the drawer closed) and 2.4 cm from the drawer's front wall.
+DRAWER_CUBE_OFFSET_Y = -0.14
+DRAWER_CUBE_X = 0.33
+DRAWER_CUBE_Z = 0.07  # where the cube's center rests on the drawer floor (the Markov oracle needs 2 cm)
+DRAWER_OPEN, DRAWER_CLOSED = -0.16, 0.0  # drawer_slide joint range
+WINDOW_OPEN, WINDOW_CLOSED = 0.2, 0.0  # window_slide joint range
+SLIDE_TOLERANCE = 0.04  # OGBench's own drawer/window success tolerance
+
+SUBTASKS: tuple[str, ...] = (
+    "open_drawer",
+    "close_drawer",
+    "open_window",
+    "close_window",
+    "unlock_drawer",
+    "lock_drawer",
+    "unlock_window",
+    "lock_window",
+    "put_cube_in_drawer",
+    "move_cube_left",
+    "move_cube_middle",
+    "move_cube_right",
+)
+
+# subtask -> OGBench oracle family ('cube', 'button', 'drawer', 'window')
+ORACLE_FAMILY: dict[str, str] = {
+    "open_drawer": "drawer",
+    "close_drawer": "drawer",
+    "open_window": "window",
+    "close_window": "window",
+    "unlock_drawer": "button",
+    "lock_drawer": "button",
+    "unlock_window": "button",
+    "lock_window": "button",
+    "put_cube_in_drawer": "cube",
+    "move_cube_left": "cube",
+    "move_cube_middle": "cube",
+    "move_cube_right": "cube",
+}
+
+# subtask -> (train paraphrases, held-out paraphrases). Held-out ones never appear in demonstrations.
+INSTRUCTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "open_drawer": (
+        ("open the drawer", "pull the drawer open", "slide the drawer out"),
+        ("pull out the drawer", "draw the drawer open"),
+    ),
+    "close_drawer": (
+        ("close the drawer", "push the drawer shut", "slide the drawer closed"),
+        ("shut the drawer", "push the drawer in"),
+    ),
+    "open_window": (
+        ("open the window", "slide the window open", "push the window open"),
+        ("move the window to open it", "slide open the window"),
+    ),
+    "close_window": (
+        ("close the window", "slide the window closed", "push the window shut"),
+        ("shut the window", "slide the window shut"),
+    ),
+    "unlock_drawer": (
+        ("unlock the drawer", "press the left button to unlock the drawer", "release the drawer lock"),
+        ("push the left button so the drawer can move", "free the drawer by pressing its button"),
+    ),
+    "lock_drawer": (
+        ("lock the drawer", "press the left button to lock the drawer", "engage the drawer lock"),
+        ("push the left button so the drawer stays shut", "secure the drawer with its button"),
+    ),
+    "unlock_window": (
+        ("unlock the window", "press the right button to unlock the window", "release the window lock"),
+        ("push the right button so the window can slide", "free the window by pressing its button"),
+    ),
+    "lock_window": (
+        ("lock the window", "press the right button to lock the window", "engage the window lock"),
+        ("push the right button so the window stays put", "secure the window with its button"),
+    ),
+    "put_cube_in_drawer": (
+        ("put the cube in the drawer", "place the cube inside the drawer", "drop the cube into the drawer"),
+        ("store the cube in the drawer", "move the cube into the open drawer"),
+    ),
+    "move_cube_left": (
+        (
+            "move the cube to the left",
+            "put the cube on the left side of the table",
+            "place the cube on the left",
+        ),
+        ("slide the cube over to the left", "take the cube to the left spot"),
+    ),
+    "move_cube_middle": (
+        (
+            "move the cube to the middle",
+            "put the cube in the middle of the table",
+            "place the cube in the center",
+        ),
+        ("bring the cube to the center spot", "set the cube down in the middle"),
+    ),
+    "move_cube_right": (
+        (
+            "move the cube to the right",
+            "put the cube on the right side of the table",
+            "place the cube on the right",
+        ),
+        ("slide the cube over to the right", "take the cube to the right spot"),
+    ),
+}
+
+# --- embodiment -------------------------------------------------------------------------------------
+
+STATE_NAMES: list[str] = (
+    [f"joint_pos_{i}" for i in range(6)]  # UR5e joint angles (rad)
+    + [f"joint_vel_{i}" for i in range(6)]  # rad/s
+    + [f"eef_{a}_x10" for a in "xyz"]  # (pinch-site position - (0.425, 0, 0)) * 10
+    + ["eef_yaw_cos", "eef_yaw_sin"]
+    + ["gripper_opening_x3", "gripper_contact"]  # opening in [0, 1] * 3; contact force / 50 in [0, 1]
+    + [f"cube_{a}_x10" for a in "xyz"]  # (cube position - (0.425, 0, 0)) * 10
+    + [f"cube_quat_{a}" for a in "wxyz"]
+    + ["cube_yaw_cos", "cube_yaw_sin"]
+    + [
+        name
+        for i in range(2)  # button 0 locks the drawer, button 1 the window; state 1 = unlocked
+        for name in (f"button{i}_state0", f"button{i}_state1", f"button{i}_pos_x120", f"button{i}_vel")
+    ]
+    + ["drawer_pos_x18", "drawer_vel", "window_pos_x15", "window_vel"]
+)
+ACTION_NAMES: list[str] = ["delta_x", "delta_y", "delta_z", "delta_yaw", "delta_gripper"]
+
+EMBODIMENT: dict = {
+    "name": "ur5e_ogbench_scene",
+    "state_dim": 40,
+    "action_dim": 5,
+    "state_names": STATE_NAMES,
+    "action_names": ACTION_NAMES,
+    "fps": 20,  # control_timestep 0.05 s (25 physics steps of 2 ms)
+    # normalized to [-1, 1]; 1 = +5 cm in x/y/z, +0.3 rad yaw, +1.0 gripper opening per step
+    "action_space": "delta_eef_xyz_yaw+delta_gripper",
+    "cameras": [],
+}
+assert len(STATE_NAMES) == EMBODIMENT["state_dim"]
+
+MAX_SUBTASK_STEPS = 300  # the plan oracles finish in ~40-110 steps; this only guards against a stuck one
+_SEED_STRIDE = 10_000_000  # episodes per (split, seed) can never collide below this
+_SEED_OFFSET = {"train": 0, "eval": 1_000_000_000}
+
+
+def instructions(subtask: str, split: str = "train") -> tuple[str, ...]:
+    """The paraphrases of `subtask` of `split` ('train' or 'heldout')."""
+    if subtask not in INSTRUCTIONS:
+        raise ValueError(f"unknown OGBench scene subtask '{subtask}', expected one of {list(SUBTASKS)}")
+    if split not in ("train", "heldout"):
+        raise ValueError(f"split must be 'train' or 'heldout', got '{split}'")
+    return INSTRUCTIONS[subtask][0 if split == "train" else 1]
+
+
+def episode_seed(split: str, seed: int, episode: int) -> int:
+    """Reset seed for (split, seed, episode). Train and eval ranges are disjoint by construction."""
+    if split not in _SEED_OFFSET:
+        raise ValueError(f"split must be 'train' or 'eval', got '{split}'")
+    if not 0 <= episode < _SEED_STRIDE or not 0 <= seed < 99:
+        raise ValueError(
+            f"episode must be in [0, {_SEED_STRIDE}) and seed in [0, 99), got {episode=} {seed=}"
+        )
+    return _SEED_OFFSET[split] + seed * _SEED_STRIDE + episode
+
+
+# --- env ----------------------------------------------------------------------------------------------
+
+
+def make_env(env: str = "scene", mode: str = "data_collection"):
+    """An OGBench scene env (the class behind `scene-v0`), built without downloading any dataset.
+
+    `mode='data_collection'` (default) randomizes the scene at reset and exposes the oracle targets in the
+    info dict; `mode='task'` is OGBench's evaluation mode (`reset(env, seed, task_id=1..5)`). Episodes never
+    terminate or truncate on their own: callers enforce their own step limits.
+    """
+    if env not in ENV_NAMES:
+        raise ValueError(f"unknown OGBench env '{env}', expected one of {list(ENV_NAMES)}")
+    if mode not in ("data_collection", "task"):
+        raise ValueError(f"mode must be 'data_collection' or 'task', got '{mode}'")
+    with warnings.catch_warnings():  # importing mujoco.viewer warns when there is no X display
+        warnings.filterwarnings("ignore", message=".*DISPLAY.*")
+        from ogbench.manipspace.envs.scene_env import SceneEnv
+
+    return SceneEnv(env_type="scene", terminate_at_goal=False, mode=mode, visualize_info=False)
+
+
+def reset(env, seed: int, task_id: int | None = None) -> tuple[np.ndarray, dict]:
+    """Reset `env` to the scene determined by `seed` (and OGBench eval task `task_id` in task mode).
+
+    Returns (state [40] float32, info). In data-collection mode the scene (arm pose, cube pose, button
+    states, drawer and window positions) is random given `seed`.
+    """
+    options = None if task_id is None else {"task_id": int(task_id)}
+    with warnings.catch_warnings():  # task mode samples gymnasium's float64 Box, which warns about it
+        warnings.filterwarnings("ignore", message=".*precision lowered.*")
+        ob, info = env.reset(seed=int(seed), options=options)
+    return ob.astype(np.float32), info
+
+
+def step(env, action: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Step with an action clipped to [-1, 1]. Returns (state [40] float32, info)."""
+    ob, _, _, _, info = env.step(np.clip(action, -1.0, 1.0))
+    return ob.astype(np.float32), info
+
+
+@dataclass(frozen=True)
+class SceneState:
+    """The task-relevant part of the simulator state."""
+
+    cube_pos: np.ndarray  # [3] world xyz
+    button_states: tuple[int, int]  # 1 = unlocked (drawer, window)
+    drawer_pos: float  # drawer_slide qpos in [-0.16 (open), 0 (closed)]
+    window_pos: float  # window_slide qpos in [0 (closed), 0.2 (open)]
+    cube_in_drawer: bool
+
+
+def scene_state(env) -> SceneState:
+    """Read the scene state of an OGBench scene env (any mode)."""
+    u = env.unwrapped
+    cube = u._data.joint("object_joint_0").qpos[:3].copy()
+    in_drawer = bool(u._is_in_drawer(cube)) and cube[2] < 0.1  # resting inside, not held above it
+    return SceneState(
+        cube_pos=cube,
+        button_states=(int(u._cur_button_states[0]), int(u._cur_button_states[1])),
+        drawer_pos=float(u._data.joint("drawer_slide").qpos[0]),
+        window_pos=float(u._data.joint("window_slide").qpos[0]),
+        cube_in_drawer=in_drawer,
+    )
+
+
+def set_scene(
+    env,
+    cube_xyz: np.ndarray | None = None,
+    button_states: tuple[int, int] | None = None,
+    drawer_pos: float | None = None,
+    window_pos: float | None = None,
+) -> tuple[np.ndarray, dict]:
+    """Overwrite parts of the scene (the rest stays); returns the new (state [40] float32, info).
+
+    Velocities of the moved objects are zeroed and the cube keeps its orientation. Used to start a
+    subtask from a chosen configuration, e.g. an OGBench eval task's initial scene in data-collection mode.
+    """
+    import mujoco
+
+    u = env.unwrapped
+    data = u._data
+    if cube_xyz is not None:
+        data.joint("object_joint_0").qpos[:3] = np.asarray(cube_xyz, dtype=np.float64)
+        data.joint("object_joint_0").qvel[:] = 0.0
+    if drawer_pos is not None:
+        data.joint("drawer_slide").qpos[0] = float(np.clip(drawer_pos, DRAWER_OPEN, DRAWER_CLOSED))
+        data.joint("drawer_slide").qvel[0] = 0.0
+    if window_pos is not None:
+        data.joint("window_slide").qpos[0] = float(np.clip(window_pos, WINDOW_CLOSED, WINDOW_OPEN))
+        data.joint("window_slide").qvel[0] = 0.0
+    if button_states is not None:
+        u._cur_button_states = np.array(button_states, dtype=int)
+    u._apply_button_states()  # also runs mj_forward
+    mujoco.mj_forward(u._model, data)
+    u.pre_step()  # refresh the 'previous' info that the button toggling compares against
+    return u.compute_observation().astype(np.float32), u.compute_ob_info()
+
+
+def _cube_at(state: SceneState, spot: str) -> bool:
+    x, y = CUBE_SPOTS[spot]
+    return bool(np.linalg.norm(state.cube_pos - np.array([x, y, CUBE_Z])) <= CUBE_TOLERANCE)
+
+
+def subtask_success(env_or_state, subtask: str) -> bool:
+    """Whether `subtask` is achieved in the current scene (an env, or a `SceneState`)."""
+    s = env_or_state if isinstance(env_or_state, SceneState) else scene_state(env_or_state)
+    checks = {
+        "open_drawer": lambda: s.drawer_pos <= DRAWER_OPEN + SLIDE_TOLERANCE,
+        "close_drawer": lambda: s.drawer_pos >= DRAWER_CLOSED - SLIDE_TOLERANCE,
+        "open_window": lambda: s.window_pos >= WINDOW_OPEN - SLIDE_TOLERANCE,
+        "close_window": lambda: s.window_pos <= WINDOW_CLOSED + SLIDE_TOLERANCE,
+        "unlock_drawer": lambda: s.button_states[0] == 1,
+        "lock_drawer": lambda: s.button_states[0] == 0,
+        "unlock_window": lambda: s.button_states[1] == 1,
+        "lock_window": lambda: s.button_states[1] == 0,
+        "put_cube_in_drawer": lambda: s.cube_in_drawer,
+        "move_cube_left": lambda: _cube_at(s, "left"),
+        "move_cube_middle": lambda: _cube_at(s, "middle"),
+        "move_cube_right": lambda: _cube_at(s, "right"),
+    }
+    if subtask not in checks:
+        raise ValueError(f"unknown OGBench scene subtask '{subtask}', expected one of {list(SUBTASKS)}")
+    return bool(checks[subtask]())
+
+
+def feasible_subtasks(env_or_state) -> list[str]:
+    """Subtasks that can be started now and are not already achieved, in `SUBTASKS` order.
+
+    Drawer/window motion needs its lock released; the cube is only picked from the table (as in OGBench's
+    own data collection, a cube in the drawer stays there); it goes into the drawer only when the drawer is
+    open.
+    """
+    s = env_or_state if isinstance(env_or_state, SceneState) else scene_state(env_or_state)
+    drawer_free, window_free = s.button_states[0] == 1, s.button_states[1] == 1
+    cube_on_table = not s.cube_in_drawer
+    allowed = {
+        "open_drawer": drawer_free,
+        "close_drawer": drawer_free,
+        "open_window": window_free,
+        "close_window": window_free,
+        "unlock_drawer": True,
+        "lock_drawer": True,
+        "unlock_window": True,
+        "lock_window": True,
+        "put_cube_in_drawer": cube_on_table and subtask_success(s, "open_drawer"),
+        "move_cube_left": cube_on_table,
+        "move_cube_middle": cube_on_table,
+        "move_cube_right": cube_on_table,
+    }
+    return [t for t in SUBTASKS if allowed[t] and not subtask_success(s, t)]
+
+
+def is_healthy(env) -> bool:
+    """OGBench's data-collection health check: the cube stays on the table or inside the drawer."""
+    x, y, z = scene_state(env).cube_pos
+    if y >= 0.29 or not 0.0 < x < 0.8:
+        return False
+    return not (y <= -0.3 and (z < 0.06 or z > 0.08))  # far left is only allowed inside the drawer
+
+
+def set_subtask_target(env, subtask: str, rng: np.random.Generator) -> dict:
+    """Point the env's oracle targets (`privileged/target_*`) at `subtask`; return the fresh info dict.
+
+    Mirrors `SceneEnv.set_new_target`, but for a chosen subtask instead of a random one. `rng` draws the
+    cube's target yaw and a +-5 mm jitter of the cube target.
+    """
+    import mujoco
+    from ogbench.manipspace import lie
+
+    u = env.unwrapped
+    if u._mode != "data_collection":
+        raise ValueError("set_subtask_target needs an env in 'data_collection' mode (oracle targets)")
+    family = ORACLE_FAMILY.get(subtask)
+    if family is None:
+        raise ValueError(f"unknown OGBench scene subtask '{subtask}', expected one of {list(SUBTASKS)}")
+    u._target_task = family
+    if family == "cube":
+        u._target_block = 0
+        if subtask == "put_cube_in_drawer":
+            handle_y = u._data.site_xpos[u._drawer_site_id][1]
+            pos = np.array([DRAWER_CUBE_X, handle_y + DRAWER_CUBE_OFFSET_Y, DRAWER_CUBE_Z])
+        else:
+            x, y = CUBE_SPOTS[subtask.removeprefix("move_cube_")]
+            pos = np.array([x, y, CUBE_Z])
+        pos[:2] += rng.uniform(-0.005, 0.005, size=2)
+        yaw = rng.uniform(0, 2 * np.pi)
+        mocap = u._cube_target_mocap_ids[0]
+        u._data.mocap_pos[mocap] = pos
+        u._data.mocap_quat[mocap] = lie.SO3.from_z_radians(yaw).wxyz
+    elif family == "button":
+        button = 0 if subtask.endswith("drawer") else 1
+        u._target_button = button
+        u._target_button_states[button] = 1 if subtask.startswith("unlock") else 0
+    elif family == "drawer":
+        u._target_drawer_pos = DRAWER_OPEN if subtask == "open_drawer" else DRAWER_CLOSED
+        u._model.site("drawer_handle_center_target").pos[1] = u._target_drawer_pos
+    else:
+        u._target_window_pos = WINDOW_OPEN if subtask == "open_window" else WINDOW_CLOSED
+        u._model.site("window_handle_center_target").pos[0] = u._target_window_pos
+    mujoco.mj_kinematics(u._model, u._data)
+    return u.compute_ob_info()
+
+
+# --- oracles ------------------------------------------------------------------------------------------
+
+ORACLE_KINDS = ("plan", "markov")
+# Seconds per keyframe segment of the drawer/window plan oracles. OGBench's default 0.4 s gives the arm too
+# little time to reach a far handle and descend onto it: open_drawer from random arm poses (60 tries)
+# succeeds 68% with 0.4 s, 87% with 0.5 s, 92% with 0.6 s, 95% with 0.7 s.
+PLAN_SLIDE_SEGMENT_DT = 0.7
+
+
+def _wrap_angle(x: float) -> float:
+    return float((x + np.pi) % (2 * np.pi) - np.pi)
+
+
+def _yaw_wrapped(plan_cls: type) -> type:
+    """`plan_cls` with its yaw action computed from the wrapped angle difference.
+
+    OGBench's `PlanOracle.select_action` subtracts the effector yaw from the planned yaw without wrapping,
+    so when the plan's yaw crosses +-pi (e.g. a drawer handle at yaw pi) the action turns the gripper the
+    long way round and it can reach the handle misaligned.
+    """
+
+    class YawWrapped(plan_cls):
+        def select_action(self, ob, info):
+            action = np.array(super().select_action(ob, info), dtype=np.float64)
+            idx = min(int((info["time"][0] - self._t_init + 1e-7) // self._env_dt), len(self._plan) - 1)
+            raw = np.zeros(5)
+            raw[3] = _wrap_angle(self._plan[idx][3] - info["proprio/effector_yaw"][0])
+            action[3] = self._env.unwrapped.normalize_action(raw)[3]
+            return action
+
+    YawWrapped.__name__ = YawWrapped.__qualname__ = f"{plan_cls.__name__}YawWrapped"
+    return YawWrapped
+
+
+def make_oracles(env, kind: str = "plan", noise: float = 0.1) -> dict:
+    """OGBench's scripted oracles, one per family, as its own data collection builds them.
+
+    'plan' (OGBench's `play` datasets): non-Markovian, follows an interpolated keyframe plan with temporally
+    correlated noise (`noise`); its yaw action is fixed to wrap angles (`_yaw_wrapped`). 'markov'
+    (OGBench's `noisy` datasets): closed-loop, saturated actions; no noise is added here.
+    """
+    if kind == "plan":
+        from ogbench.manipspace.oracles.plan.button_plan import ButtonPlanOracle
+        from ogbench.manipspace.oracles.plan.cube_plan import CubePlanOracle
+        from ogbench.manipspace.oracles.plan.drawer_plan import DrawerPlanOracle
+        from ogbench.manipspace.oracles.plan.window_plan import WindowPlanOracle
+
+        kw = {"env": env, "noise": noise, "noise_smoothing": 0.5}
+        return {
+            "cube": _yaw_wrapped(CubePlanOracle)(**kw),
+            "button": _yaw_wrapped(ButtonPlanOracle)(**kw),
+            "drawer": _yaw_wrapped(DrawerPlanOracle)(segment_dt=PLAN_SLIDE_SEGMENT_DT, **kw),
+            "window": _yaw_wrapped(WindowPlanOracle)(segment_dt=PLAN_SLIDE_SEGMENT_DT, **kw),
+        }
+    if kind == "markov":
+        from ogbench.manipspace.oracles.markov.button_markov import ButtonMarkovOracle
+        from ogbench.manipspace.oracles.markov.cube_markov import CubeMarkovOracle
+        from ogbench.manipspace.oracles.markov.drawer_markov import DrawerMarkovOracle
+        from ogbench.manipspace.oracles.markov.window_markov import WindowMarkovOracle
+
+        return {
+            "cube": CubeMarkovOracle(env=env, min_norm=0.4, max_step=100),
+            "button": ButtonMarkovOracle(env=env, min_norm=0.4),
+            "drawer": DrawerMarkovOracle(env=env, min_norm=0.4),
+            "window": WindowMarkovOracle(env=env, min_norm=0.4),
+        }
+    raise ValueError(f"oracle kind must be one of {list(ORACLE_KINDS)}, got '{kind}'")
+
+
+@contextlib.contextmanager
+def seeded_global_rng(seed: int) -> Iterator[None]:
+    """Seed NumPy's global RNG (which OGBench's oracles draw from) and restore the caller's state after."""
+    saved = np.random.get_state()
+    np.random.seed(seed % 2**32)
+    try:
+        yield
+    finally:
+        np.random.set_state(saved)
+
+
+@dataclass
+class SubtaskRollout:
+    """One subtask driven by its oracle: states observed before each action, and the actions executed."""
+
+    subtask: str
+    states: np.ndarray  # [T, 40] float32
+    actions: np.ndarray  # [T, 5] float32
+    success: bool
+    healthy: bool
+
+
+def run_subtask(
+    env,
+    oracles: dict,
+    subtask: str,
+    state: np.ndarray,
+    rng: np.random.Generator,
+    max_steps: int = MAX_SUBTASK_STEPS,
+) -> tuple[SubtaskRollout, np.ndarray]:
+    """Drive `subtask` with its oracle until the oracle is done (it retracts the arm to a random pose).
+
+    Call inside `seeded_global_rng` for reproducibility. Success is judged once the oracle is done, from
+    the scene state; the subtask also fails if the cube leaves the table/drawer (`is_healthy`) or the oracle
+    is not done after `max_steps`. Returns the rollout and the state after its last action.
+    """
+    info = set_subtask_target(env, subtask, rng)
+    oracle = oracles[ORACLE_FAMILY[subtask]]
+    oracle.reset(state, info)
+    states, actions = [], []
+    healthy = True
+    for _ in range(max_steps):
+        action = np.clip(np.asarray(oracle.select_action(state, info)), -1.0, 1.0).astype(np.float32)
+        states.append(state)
+        actions.append(action)
+        state, info = step(env, action)
+        healthy = healthy and is_healthy(env)
+        if oracle.done or not healthy:
+            break
+    success = healthy and oracle.done and subtask_success(env, subtask)
+    rollout = SubtaskRollout(subtask, np.stack(states), np.stack(actions), success, healthy)
+    return rollout, state
+
+
+# --- OGBench's evaluation tasks -----------------------------------------------------------------------
+
+# task_id -> (OGBench task name, what the goal asks, our subtask chain from the task's initial scene).
+# Every chain was checked by driving our oracles from the task's initial state and scoring the final state
+# with OGBench's own success rule (all objects within tolerance of the goal), see tests/test_ogbench.py.
+EVAL_TASKS: dict[int, tuple[str, str, tuple[str, ...] | None]] = {
+    1: (
+        "task1_open",
+        "drawer and window unlocked; open the drawer and the window (cube stays)",
+        ("open_drawer", "open_window"),
+    ),
+    2: (
+        "task2_unlock_and_lock",
+        "both locked, drawer and window open; close both and lock both again",
+        ("unlock_drawer", "close_drawer", "lock_drawer", "unlock_window", "close_window", "lock_window"),
+    ),
+    3: (
+        "task3_rearrange_medium",
+        "cube from (0.40,-0.05) to (0.40,0.15), open the unlocked drawer, unlock and close the window",
+        ("move_cube_right", "open_drawer", "unlock_window", "close_window"),
+    ),
+    4: (
+        "task4_put_in_drawer",
+        "unlock the drawer, put the cube in it, close it; the drawer stays unlocked",
+        ("unlock_drawer", "open_drawer", "put_cube_in_drawer", "close_drawer"),
+    ),
+    5: (
+        "task5_rearrange_hard",
+        "cube into the closed and re-locked drawer, window open and re-locked",
+        (
+            "unlock_drawer",
+            "open_drawer",
+            "put_cube_in_drawer",
+            "close_drawer",
+            "lock_drawer",
+            "unlock_window",
+            "open_window",
+            "lock_window",
+        ),
+    ),
+}
+
+
+def eval_task_subtasks(task_id: int) -> list[str] | None:
+    """The chain of our subtasks that solves OGBench scene task `task_id` (1..5), or None if there is none."""
+    if task_id not in EVAL_TASKS:
+        raise ValueError(f"OGBench scene task_id must be in {sorted(EVAL_TASKS)}, got {task_id}")
+    chain = EVAL_TASKS[task_id][2]
+    return None if chain is None else list(chain)
+
+
+def eval_task_instructions(task_id: int, split: str = "heldout", index: int = 0) -> list[str] | None:
+    """The chain of `eval_task_subtasks(task_id)` as instructions (paraphrase `index` of `split`)."""
+    chain = eval_task_subtasks(task_id)
+    if chain is None:
+        return None
+    return [instructions(t, split)[index % len(instructions(t, split))] for t in chain]
+
+
+def eval_task_info(task_id: int) -> dict:
+    """OGBench's definition of scene task `task_id`: {'task_name', 'init': {...}, 'goal': {...}}.
+
+    `init`/`goal` hold block_xyzs [1, 3], button_states [2], drawer_pos and window_pos.
+    """
+    if task_id not in EVAL_TASKS:
+        raise ValueError(f"OGBench scene task_id must be in {sorted(EVAL_TASKS)}, got {task_id}")
+    from ogbench.manipspace.envs.scene_env import SceneEnv
+
+    holder = type("_TaskHolder", (), {"_reward_task_id": None})()
+    SceneEnv.set_tasks(holder)  # only fills `task_infos`; no simulator needed
+    return holder.task_infos[task_id - 1]
+
+
+def set_eval_task_scene(env, task_id: int) -> tuple[np.ndarray, dict]:
+    """Put a data-collection env into the initial scene of OGBench task `task_id` (arm pose unchanged)."""
+    init = eval_task_info(task_id)["init"]
+    return set_scene(
+        env,
+        cube_xyz=init["block_xyzs"][0],
+        button_states=tuple(int(b) for b in init["button_states"]),
+        drawer_pos=init["drawer_pos"],
+        window_pos=init["window_pos"],
+    )
+
+
+def eval_task_goal_reached(env, task_id: int) -> bool:
+    """OGBench's success rule for task `task_id`, from the scene state of an env in any mode.
+
+    Cube within 4 cm of its goal, both button states equal, drawer and window within 4 cm of their goals.
+    """
+    goal = eval_task_info(task_id)["goal"]
+    s = scene_state(env)
+    return bool(
+        np.linalg.norm(s.cube_pos - goal["block_xyzs"][0]) <= CUBE_TOLERANCE
+        and tuple(int(b) for b in goal["button_states"]) == s.button_states
+        and abs(s.drawer_pos - goal["drawer_pos"]) <= SLIDE_TOLERANCE
+        and abs(s.window_pos - goal["window_pos"]) <= SLIDE_TOLERANCE
+    )

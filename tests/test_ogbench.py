@@ -1,0 +1,237 @@
+"""Tests of the OGBench scene env helpers (dit_policy.envs.ogbench_env) and its play-data generator."""
+
+from __future__ import annotations
+
+import json
+import tarfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("ogbench")
+
+import webdataset as wds  # noqa: E402
+
+from data_tools.ogbench_gen import SUBTASK_WEIGHTS, generate_ogbench  # noqa: E402
+from data_tools.shards import load_manifest, shard_paths  # noqa: E402
+from dit_policy.envs import ogbench_env as og  # noqa: E402
+
+# What each subtask needs before it can start (passed to og.set_scene on top of a fresh reset).
+PREREQUISITES: dict[str, dict] = {
+    "open_drawer": {"button_states": (1, 1), "drawer_pos": 0.0},
+    "close_drawer": {"button_states": (1, 1), "drawer_pos": -0.16},
+    "open_window": {"button_states": (1, 1), "window_pos": 0.0},
+    "close_window": {"button_states": (1, 1), "window_pos": 0.2},
+    "unlock_drawer": {"button_states": (0, 0)},
+    "lock_drawer": {"button_states": (1, 1)},
+    "unlock_window": {"button_states": (0, 0)},
+    "lock_window": {"button_states": (1, 1)},
+    "put_cube_in_drawer": {"drawer_pos": -0.16, "cube_xyz": (0.35, 0.05, 0.02)},
+    "move_cube_left": {"cube_xyz": (0.35, 0.12, 0.02)},
+    "move_cube_middle": {"cube_xyz": (0.35, -0.04, 0.02)},
+    "move_cube_right": {"cube_xyz": (0.35, 0.0, 0.02)},
+}
+TRIES = 3  # the oracles are noisy scripts (~90-100% per subtask); a subtask must succeed in one of these
+
+
+@pytest.fixture(scope="module")
+def env():
+    return og.make_env()
+
+
+@pytest.fixture(scope="module")
+def oracles(env):
+    return og.make_oracles(env, "plan")
+
+
+def test_vocabulary_and_embodiment() -> None:
+    assert set(og.INSTRUCTIONS) == set(og.SUBTASKS) == set(og.ORACLE_FAMILY) == set(SUBTASK_WEIGHTS)
+    train = [s for t in og.SUBTASKS for s in og.instructions(t, "train")]
+    heldout = [s for t in og.SUBTASKS for s in og.instructions(t, "heldout")]
+    assert all(
+        len(og.instructions(t, "train")) >= 3 and len(og.instructions(t, "heldout")) >= 2 for t in og.SUBTASKS
+    )
+    assert len(set(train)) == len(train) and len(set(heldout)) == len(heldout)
+    assert not set(train) & set(heldout)
+    emb = og.EMBODIMENT
+    assert emb["name"] == "ur5e_ogbench_scene" and emb["action_dim"] == 5 and emb["cameras"] == []
+    assert len(emb["state_names"]) == emb["state_dim"] and len(emb["action_names"]) == emb["action_dim"]
+    train_seeds = {og.episode_seed("train", s, e) for s in (0, 98) for e in (0, 9_999_999)}
+    eval_seeds = {og.episode_seed("eval", s, e) for s in (0, 98) for e in (0, 9_999_999)}
+    assert max(train_seeds) < min(eval_seeds)
+    with pytest.raises(ValueError, match="split"):
+        og.episode_seed("test", 0, 0)
+    with pytest.raises(ValueError, match="subtask"):
+        og.subtask_success(og.SceneState(np.zeros(3), (0, 0), 0.0, 0.0, False), "fly")
+
+
+def test_reset_is_deterministic_per_seed(env) -> None:
+    seed_a, seed_b = og.episode_seed("train", 0, 0), og.episode_seed("train", 0, 1)
+    a1, _ = og.reset(env, seed_a)
+    og.step(env, np.ones(5, np.float32))  # state left behind must not leak into the next reset
+    a2, _ = og.reset(env, seed_a)
+    b, _ = og.reset(env, seed_b)
+    assert a1.dtype == np.float32 and a1.shape == (og.EMBODIMENT["state_dim"],)
+    np.testing.assert_array_equal(a1, a2)
+    assert not np.allclose(a1, b)
+
+
+def test_observation_layout_matches_state_names(env) -> None:
+    state, _ = og.reset(env, og.episode_seed("train", 0, 2))
+    state, _ = og.set_scene(
+        env, cube_xyz=(0.4, 0.1, 0.02), button_states=(1, 0), drawer_pos=-0.1, window_pos=0.05
+    )
+    names = og.EMBODIMENT["state_names"]
+    at = {n: state[i] for i, n in enumerate(names)}
+    np.testing.assert_allclose([at["cube_x_x10"], at["cube_y_x10"]], [(0.4 - 0.425) * 10, 1.0], atol=1e-5)
+    assert (at["button0_state1"], at["button1_state0"]) == (1.0, 1.0)
+    np.testing.assert_allclose([at["drawer_pos_x18"], at["window_pos_x15"]], [-1.8, 0.75], atol=1e-5)
+    s = og.scene_state(env)
+    assert s.button_states == (1, 0) and not s.cube_in_drawer
+    feasible = og.feasible_subtasks(s)
+    assert "open_drawer" in feasible and "close_drawer" in feasible and "lock_drawer" in feasible
+    assert "open_window" not in feasible and "close_window" not in feasible  # window locked
+    assert "put_cube_in_drawer" not in feasible  # drawer only half open
+
+
+@pytest.mark.parametrize("subtask", og.SUBTASKS)
+def test_oracle_reaches_success(env, oracles, subtask: str) -> None:
+    for attempt in range(TRIES):
+        seed = og.episode_seed("eval", 1, og.SUBTASKS.index(subtask) * 10 + attempt)
+        with og.seeded_global_rng(seed):
+            og.reset(env, seed)
+            state, _ = og.set_scene(env, **PREREQUISITES[subtask])
+            assert subtask in og.feasible_subtasks(env) and not og.subtask_success(env, subtask)
+            result, _ = og.run_subtask(env, oracles, subtask, state, np.random.default_rng(seed))
+        assert len(result.actions) <= og.MAX_SUBTASK_STEPS
+        assert result.actions.dtype == np.float32 and np.abs(result.actions).max() <= 1.0
+        if result.success:
+            assert og.subtask_success(env, subtask)
+            return
+    pytest.fail(f"{subtask}: oracle failed {TRIES} times in a row")
+
+
+@pytest.mark.parametrize("task_id", [1, 4])
+def test_eval_task_chain_reaches_ogbench_goal(env, oracles, task_id: int) -> None:
+    chain = og.eval_task_subtasks(task_id)
+    for attempt in range(TRIES):
+        seed = og.episode_seed("eval", 2, task_id * 10 + attempt)
+        with og.seeded_global_rng(seed):
+            rng = np.random.default_rng(seed)
+            og.reset(env, seed)
+            state, _ = og.set_eval_task_scene(env, task_id)
+            assert not og.eval_task_goal_reached(env, task_id)
+            for subtask in chain:
+                assert subtask in og.feasible_subtasks(env)
+                result, state = og.run_subtask(env, oracles, subtask, state, rng)
+                if not result.success:
+                    break
+            else:
+                assert og.eval_task_goal_reached(env, task_id)
+                return
+    pytest.fail(f"task {task_id}: chain {chain} failed {TRIES} times in a row")
+
+
+def test_goal_rule_matches_ogbench_task_mode() -> None:
+    env = og.make_env(mode="task")
+    for task_id in range(1, 6):
+        og.reset(env, og.episode_seed("eval", 0, task_id), task_id=task_id)
+        assert env.unwrapped.cur_task_id == task_id
+        assert not og.eval_task_goal_reached(env, task_id)
+        goal = og.eval_task_info(task_id)["goal"]
+        og.set_scene(
+            env,
+            cube_xyz=goal["block_xyzs"][0] + np.array([0.02, -0.02, 0.0]),  # inside OGBench's 4 cm ball
+            button_states=tuple(goal["button_states"]),
+            drawer_pos=goal["drawer_pos"],
+            window_pos=goal["window_pos"],
+        )
+        cube, buttons, drawer, window = env.unwrapped._compute_successes()
+        assert all(cube) and all(buttons) and drawer and window
+        assert og.eval_task_goal_reached(env, task_id)
+
+
+def test_eval_tasks_are_described() -> None:
+    for task_id in range(1, 6):
+        chain = og.eval_task_subtasks(task_id)
+        assert chain is not None and all(t in og.SUBTASKS for t in chain)
+        assert og.eval_task_info(task_id)["task_name"] == og.EVAL_TASKS[task_id][0]
+        words = og.eval_task_instructions(task_id)
+        assert words == [og.instructions(t, "heldout")[0] for t in chain]
+    with pytest.raises(ValueError, match="task_id"):
+        og.eval_task_subtasks(6)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("og") / "scene_tiny"
+    generate_ogbench(
+        out, episodes=2, workers=1, seed=0, subtasks_per_episode=3, episodes_per_shard=1, progress=False
+    )
+    return out
+
+
+def test_generated_shards_read_back(dataset: Path) -> None:
+    manifest = load_manifest(dataset)
+    assert manifest["embodiment"]["action_dim"] == 5 and manifest["embodiment"]["state_dim"] == 40
+    assert manifest["num_episodes"] == 2 and len(manifest["shards"]) == 2
+    assert manifest["tasks"] == list(og.SUBTASKS)
+    assert manifest["provenance"]["ogbench_version"] and manifest["provenance"]["episodes_per_second"] > 0
+    for t in og.SUBTASKS:
+        assert manifest["instructions"][t] == {
+            "train": list(og.instructions(t, "train")),
+            "heldout": list(og.instructions(t, "heldout")),
+        }
+    samples = list(wds.WebDataset(shard_paths(dataset), shardshuffle=False).decode())
+    assert len(samples) == 2 and len({s["__key__"] for s in samples}) == 2
+    frames = 0
+    for s in samples:
+        meta, state, action = s["meta.json"], s["state.npy"], s["action.npy"]
+        T = len(state)
+        frames += T
+        assert state.dtype == np.float32 and state.shape == (T, 40)
+        assert action.dtype == np.float32 and action.shape == (T, 5) and np.abs(action).max() <= 1.0
+        assert meta["length"] == T and meta["task"] == "scene" and meta["fps"] == 20
+        assert meta["embodiment"] == "ur5e_ogbench_scene" and meta["dataset"] == "ogbench_scene"
+        segs = meta["segments"]
+        assert 1 <= len(segs) <= 3 and meta["instruction"] == segs[0]["instruction"]
+        assert segs[0]["start"] == 0 and segs[-1]["end"] == T
+        for a, b in zip(segs, segs[1:]):
+            assert a["end"] == b["start"]
+        for seg in segs:
+            assert 0 <= seg["start"] < seg["end"] <= T
+            assert seg["instruction"] in og.instructions(seg["subtask"], "train")
+    assert frames == manifest["num_frames"]
+
+
+def test_heldout_instructions_never_in_shards(dataset: Path) -> None:
+    heldout = [s.encode() for t in og.SUBTASKS for s in og.instructions(t, "heldout")]
+    for path in shard_paths(dataset):
+        with tarfile.open(path) as tf:
+            for member in tf:
+                data = tf.extractfile(member).read()
+                assert not any(h in data for h in heldout), member.name
+                if member.name.endswith("meta.json"):
+                    assert json.loads(data)["embodiment"] == "ur5e_ogbench_scene"
+
+
+def test_generate_rejects_bad_arguments(tmp_path: Path, dataset: Path) -> None:
+    with pytest.raises(ValueError, match="env"):
+        generate_ogbench(tmp_path / "a", env="kitchen", episodes=1)
+    with pytest.raises(ValueError, match="episodes"):
+        generate_ogbench(tmp_path / "b", episodes=0)
+    with pytest.raises(ValueError, match="subtasks_per_episode"):
+        generate_ogbench(tmp_path / "c", episodes=1, subtasks_per_episode=0)
+    with pytest.raises(FileExistsError):
+        generate_ogbench(dataset, episodes=1, workers=1, progress=False)
+
+
+@pytest.mark.slow
+def test_generation_is_independent_of_worker_count(tmp_path: Path) -> None:
+    kw = {"episodes": 3, "seed": 1, "subtasks_per_episode": 2, "episodes_per_shard": 2, "progress": False}
+    one = generate_ogbench(tmp_path / "w1", workers=1, **kw)
+    two = generate_ogbench(tmp_path / "w2", workers=2, **kw)
+    assert one["shards"] == two["shards"] and one["stats"] == two["stats"]
+    for s in one["shards"]:
+        assert (tmp_path / "w1" / s["path"]).read_bytes() == (tmp_path / "w2" / s["path"]).read_bytes()
