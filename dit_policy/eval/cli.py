@@ -3,6 +3,7 @@
     dit-eval --checkpoint runs/mt10/checkpoints/step_1000 --suite metaworld-mt10 --episodes-per-task 10 \
         --seed 0 --out runs/mt10/eval/step_1000
     dit-eval --policy expert --suite metaworld-mt10 --out /tmp/eval_expert    # the suite's upper bound
+    dit-eval --policy expert --tasks reach-v3 --videos 2 --out /tmp/eval_videos  # + mp4s in OUT/videos/
 
 Bad input (missing checkpoint, unknown suite or task, out-of-range counts) exits with one line
 `dit-eval: error: ...` and no traceback. Top-level imports stay light: spawned env workers re-import
@@ -47,6 +48,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--device", default=None, help="torch device for the policy (default: cuda if available)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.add_argument(
+        "--videos",
+        type=int,
+        default=0,
+        help="record the first K main episodes of each task as mp4 in OUT/videos/ (needs --out)",
+    )
+    p.add_argument(
+        "--video-camera",
+        default=None,
+        help="camera of the videos (default: the policy's first, else corner2)",
+    )
     return p
 
 
@@ -98,6 +110,17 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         raise _error(f"--max-concurrent must be >= 1, got {args.max_concurrent}")
     if args.inference_steps is not None and args.inference_steps < 1:
         raise _error(f"--inference-steps must be >= 1, got {args.inference_steps}")
+    if not 0 <= args.videos <= args.episodes_per_task:
+        raise _error(
+            f"--videos must be in [0, --episodes-per-task={args.episodes_per_task}], got {args.videos}"
+        )
+    if args.videos and not args.out:
+        raise _error("--videos needs --out (videos are written to OUT/videos/)")
+    if args.video_camera is not None:
+        from dit_policy.envs.metaworld_env import CAMERAS
+
+        if args.video_camera not in CAMERAS:
+            raise _error(f"unknown --video-camera '{args.video_camera}', expected one of {list(CAMERAS)}")
     if args.out and os.path.exists(args.out) and not os.path.isdir(args.out):
         raise _error(f"--out '{args.out}' exists and is not a directory")
 
@@ -125,6 +148,8 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         progress=not args.no_progress,
         checkpoint=name,
         max_concurrent=args.max_concurrent,
+        videos=args.videos,
+        video_camera=args.video_camera,
     )
     print(format_table(report))
     print(

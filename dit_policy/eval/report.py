@@ -68,6 +68,13 @@ def format_markdown(report: dict[str, Any]) -> str:
     lines.append(f"| **mean** | **{_fmt(s)}** | **{_fmt(h)}** | **{_fmt(w)}** |")
     if report.get("wall_s"):
         lines += ["", "wall time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in report["wall_s"].items())]
+    if report.get("videos"):
+        lines += ["", "## Videos", ""]
+        for task, paths in report["videos"].items():
+            links = ", ".join(
+                f"[{Path(p).stem.split('__')[1]} {Path(p).stem.rsplit('__', 1)[-1]}]({p})" for p in paths
+            )
+            lines.append(f"- {task}: {links}")
     return "\n".join(lines) + "\n"
 
 

@@ -5,14 +5,23 @@ main process stacks the observation histories of ALL active episodes into one `p
 call, executes the first `Ta` actions of each chunk (one env step per action, all episodes in lock
 step), then replans. An episode ends on success or after `max_steps` env steps.
 
+Cameras: a policy that declares `cameras` (and `image_size`) gets obs["images"] = {cam: uint8
+[B, To, 3, h, w]} (oldest first, padded at the start with the first frame like the states); episodes
+picked for recording keep every frame of one camera (`EpisodeResult.frames`). Only slots that ask for
+views are rendered, and only while they are live; a state-only run renders nothing.
+
 Worker protocol (one `Pipe` per worker, request -> reply, replies are `("ok", payload)` or
 `("error", traceback_text)`):
-  ("reset", [(slot, env_task, seed), ...])   -> states float32 [n, S] in request order
-  ("step",  (slots: list[int], actions [n, A])) -> (states float32 [n, S], success bool [n])
-  ("close", None)                             -> worker exits
+  ("reset", [(slot, env_task, seed, views), ...]) -> (states float32 [n, S], frames) in request order
+  ("step",  (slots: list[int], actions [n, A]))   -> (states float32 [n, S], success bool [n], frames)
+  ("close", None)                                 -> worker exits
+`views` is a tuple of (camera, size) pairs the slot renders after its reset and after every step (empty:
+none; a 3-tuple item means none). `frames` is None when no slot of the request has views, else a list in
+request order of None or {(camera, size): uint8 [size, size, 3]} (upright).
 Slot `i` of a wave lives on worker `i % W`. A worker keeps a pool of envs per task: a reset releases
 every env it holds back into its task's pool and re-assigns, so envs are built once (by `make_env`) and
-reused across episodes, waves and evaluations that share an `EnvPool`.
+reused across episodes, waves and evaluations that share an `EnvPool`; an env's renderers (one OpenGL
+context per size) are built on first use and closed when the env is next assigned without views.
 """
 
 from __future__ import annotations
@@ -21,14 +30,17 @@ import multiprocessing as mp
 import signal
 import traceback
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
 from multiprocessing.process import BaseProcess
 from typing import Any, Protocol
 
 import numpy as np
 
-from dit_policy.envs.metaworld_env import MAX_EPISODE_STEPS, make_env, reset, step
+from dit_policy.envs.metaworld_env import MAX_EPISODE_STEPS, make_env, make_renderer, reset, step
+
+View = tuple[str, int]  # (camera, size)
+Frames = dict[View, np.ndarray]  # (camera, size) -> uint8 [size, size, 3]
 
 
 class ChunkPolicy(Protocol):
@@ -39,7 +51,11 @@ class ChunkPolicy(Protocol):
     action_exec: int  # Ta <= H: actions executed before replanning
 
     def predict_action_chunk(self, obs: dict[str, Any], instruction: list[str]) -> Any:
-        """obs["state"] float32 [B, To, S] (oldest first) -> actions [B, H, A] in robot units."""
+        """obs["state"] float32 [B, To, S] (oldest first) -> actions [B, H, A] in robot units.
+
+        A policy with a non-empty `cameras` attribute (and `image_size`, default 128) also gets
+        obs["images"] = {cam: uint8 [B, To, 3, image_size, image_size]}.
+        """
         ...
 
 
@@ -75,10 +91,40 @@ class EpisodeResult:
     seed: int
     success: bool
     steps: int
+    frames: np.ndarray | None = field(default=None, repr=False, compare=False)  # uint8 [steps+1, h, w, 3]
 
 
 class EnvWorkerError(RuntimeError):
     """An env worker process raised, died, or stopped answering."""
+
+
+class _Views:
+    """The renderers of one env, one per image size, and the views its slot asked for."""
+
+    def __init__(self) -> None:
+        self.renderers: dict[tuple[int, tuple[str, ...]], Any] = {}  # (size, cameras) -> CameraRenderer
+        self.views: tuple[View, ...] = ()
+
+    def set(self, env: Any, views: tuple[View, ...]) -> None:
+        self.views = tuple((str(c), int(s)) for c, s in views)
+        wanted: dict[int, list[str]] = {}
+        for cam, size in self.views:
+            wanted.setdefault(size, []).append(cam)
+        keys = {(size, tuple(cams)) for size, cams in wanted.items()}
+        for key in [k for k in self.renderers if k not in keys]:
+            self.renderers.pop(key).close()
+        for size, cams in keys:
+            if (size, cams) not in self.renderers:
+                self.renderers[(size, cams)] = make_renderer(env, list(cams), size)
+
+    def render(self) -> Frames | None:
+        if not self.views:
+            return None
+        out: Frames = {}
+        for (size, _), renderer in self.renderers.items():
+            for cam, img in renderer.render().items():
+                out[(cam, size)] = img
+        return out
 
 
 def _worker_main(conn: Connection) -> None:
@@ -86,6 +132,12 @@ def _worker_main(conn: Connection) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C and shuts us down
     free: dict[str, list[Any]] = {}  # task -> idle envs
     held: dict[int, tuple[str, Any]] = {}  # slot -> (task, env)
+    views: dict[int, _Views] = {}  # id(env) -> its renderers (envs live as long as the worker)
+
+    def frames_of(slots: list[int]) -> list[Frames | None] | None:
+        out = [views[id(held[s][1])].render() if id(held[s][1]) in views else None for s in slots]
+        return out if any(f is not None for f in out) else None
+
     try:
         while True:
             try:
@@ -99,17 +151,22 @@ def _worker_main(conn: Connection) -> None:
                     free.setdefault(task, []).append(env)
                 held.clear()
                 states = []
-                for slot, task, seed in payload:
+                for slot, task, seed, *rest in payload:
                     idle = free.get(task)
                     env = idle.pop() if idle else make_env(task)
                     held[slot] = (task, env)
                     states.append(reset(env, seed))
-                conn.send(("ok", np.stack(states) if states else np.zeros((0, 0), np.float32)))
+                    slot_views = tuple(rest[0]) if rest else ()
+                    if slot_views or id(env) in views:
+                        views.setdefault(id(env), _Views()).set(env, slot_views)
+                frames = frames_of([item[0] for item in payload])
+                conn.send(("ok", (np.stack(states) if states else np.zeros((0, 0), np.float32), frames)))
             elif cmd == "step":
                 slots, actions = payload
                 out = [step(held[s][1], a) for s, a in zip(slots, actions)]
                 states = np.stack([o[0] for o in out]) if out else np.zeros((0, 0), np.float32)
-                conn.send(("ok", (states, np.array([o[1] for o in out], dtype=bool))))
+                success = np.array([o[1] for o in out], dtype=bool)
+                conn.send(("ok", (states, success, frames_of(list(slots)))))
             else:
                 raise ValueError(f"unknown env worker command '{cmd}'")
     except BaseException:
@@ -202,33 +259,50 @@ class EnvPool:
                 raise EnvWorkerError(f"env worker {i} died (exit code {self._procs[i].exitcode})") from None
         return [self._recv(i) for i in range(len(parts))]
 
-    def reset(self, scenes: Sequence[tuple[str, int]]) -> np.ndarray:
-        """Reset slot i to scene `scenes[i] = (env_task, seed)`. Returns states float32 [N, S]."""
+    def reset(self, scenes: Sequence[tuple[str, int]], views: Sequence[Sequence[View]] | None = None) -> Any:
+        """Reset slot i to scene `scenes[i] = (env_task, seed)`. Returns states float32 [N, S].
+
+        With `views` (per slot, (camera, size) pairs; empty for none) slot i renders `views[i]` after this
+        reset and after every step until its next reset, and the return is (states, frames): frames[i] is
+        None or {(camera, size): uint8 [size, size, 3]}.
+        """
         w = self.workers
-        parts = [[(s, *scenes[s]) for s in range(i, len(scenes), w)] for i in range(w)]
+        slot_views = [tuple(v) for v in views] if views is not None else [()] * len(scenes)
+        if len(slot_views) != len(scenes):
+            raise ValueError(f"{len(slot_views)} views for {len(scenes)} scenes")
+        parts = [[(s, *scenes[s], slot_views[s]) for s in range(i, len(scenes), w)] for i in range(w)]
         replies = self._request("reset", parts)
         states: list[np.ndarray] = [np.empty(0)] * len(scenes)
-        for part, reply in zip(parts, replies):
-            for (slot, _, _), state in zip(part, reply):
-                states[slot] = state
-        return np.stack(states)  # (N, S)
+        frames: list[Frames | None] = [None] * len(scenes)
+        for part, (st, fr) in zip(parts, replies):
+            for j, item in enumerate(part):
+                states[item[0]] = st[j]
+                frames[item[0]] = fr[j] if fr is not None else None
+        return (np.stack(states), frames) if views is not None else np.stack(states)  # (N, S)
 
-    def step(self, slots: Sequence[int], actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Step slots[j] with actions[j] ([n, A]). Returns (states float32 [n, S], success bool [n])."""
+    def step(self, slots: Sequence[int], actions: np.ndarray, frames: bool = False) -> Any:
+        """Step slots[j] with actions[j] ([n, A]). Returns (states float32 [n, S], success bool [n]).
+
+        With `frames=True` also the rendered views of each slot (see `reset`): (states, success, frames).
+        """
         w = self.workers
         idx = [[j for j, s in enumerate(slots) if s % w == i] for i in range(w)]
         parts = [([slots[j] for j in js], actions[js]) for js in idx]
         replies = self._request("step", parts)
         states = np.empty((len(slots), 0), np.float32)
         success = np.zeros(len(slots), dtype=bool)
-        for js, (st, ok) in zip(idx, replies):
+        out_frames: list[Frames | None] = [None] * len(slots)
+        for js, (st, ok, fr) in zip(idx, replies):
             if not js:
                 continue
             if states.shape[1] == 0:
                 states = np.empty((len(slots), st.shape[1]), np.float32)
             states[js] = st
             success[js] = ok
-        return states, success
+            if fr is not None:
+                for j, f in zip(js, fr):
+                    out_frames[j] = f
+        return (states, success, out_frames) if frames else (states, success)
 
 
 def _check_horizons(policy: ChunkPolicy) -> tuple[int, int, int]:
@@ -248,21 +322,47 @@ def _chunk_to_numpy(chunk: Any, batch: int, ta: int) -> np.ndarray:
     return arr[:, :ta]
 
 
+def policy_views(policy: ChunkPolicy) -> tuple[View, ...]:
+    """The (camera, size) views a policy sees: `policy.cameras` at `policy.image_size` (empty: state only)."""
+    cams = list(getattr(policy, "cameras", None) or [])
+    if not cams:
+        return ()
+    size = int(getattr(policy, "image_size", 128))
+    return tuple((str(c), size) for c in cams)
+
+
 def _run_wave(
     policy: ChunkPolicy,
     pool: EnvPool,
     wave: Sequence[Episode],
     max_steps: int,
-    on_done: Callable[[int, bool, int], None],
+    on_done: Callable[[int, bool, int, np.ndarray | None], None],
+    record: Sequence[bool] | None = None,
+    video_view: View | None = None,
 ) -> None:
-    """Roll out `wave` concurrently, all episodes in lock step; call on_done(i, success, steps) per end."""
+    """Roll out `wave` concurrently, all episodes in lock step; call on_done(i, success, steps, frames) per
+    end, frames the recorded uint8 [steps + 1, h, w, 3] video of `video_view` where `record[i]`, else None."""
     import torch
 
     to, _, ta = _check_horizons(policy)
     device = getattr(policy, "device", None)
     n = len(wave)
-    states = pool.reset([(ep.env_task, ep.seed) for ep in wave])  # (n, S)
+    pviews = policy_views(policy)
+    rec = [bool(record[i]) if record is not None and video_view is not None else False for i in range(n)]
+    rendering = bool(pviews) or any(rec)
+    scenes = [(ep.env_task, ep.seed) for ep in wave]
+    if rendering:
+        slot_views = [tuple(dict.fromkeys(pviews + ((video_view,) if r else ()))) for r in rec]
+        states, frames = pool.reset(scenes, slot_views)  # (n, S), per slot {(cam, size): [h, w, 3]}
+    else:
+        states, frames = pool.reset(scenes), None
     history = np.repeat(states[:, None], to, axis=1)  # (n, To, S): the first obs repeated To times
+    images: dict[str, np.ndarray] = {}  # cam -> (n, To, 3, h, w), padded like the states
+    if pviews:
+        for cam, size in pviews:
+            first = np.stack([f[(cam, size)] for f in frames]).transpose(0, 3, 1, 2)  # (n, 3, h, w)
+            images[cam] = np.repeat(first[:, None], to, axis=1)
+    videos: dict[int, list[np.ndarray]] = {i: [frames[i][video_view]] for i in range(n) if rec[i]}
     steps = np.zeros(n, dtype=np.int64)
     active = np.arange(n)
     chunk_slots, chunk = active, np.empty((0, ta, 0), np.float32)
@@ -270,18 +370,36 @@ def _run_wave(
     while active.size:
         if t % ta == 0:  # replan: one batched call for every active episode
             obs_state = torch.from_numpy(np.ascontiguousarray(history[active]))  # (B, To, S)
+            obs_images = {cam: torch.from_numpy(np.ascontiguousarray(x[active])) for cam, x in images.items()}
             if isinstance(device, (str, torch.device)):
                 obs_state = obs_state.to(device)
+                obs_images = {cam: x.to(device) for cam, x in obs_images.items()}
+            obs: dict[str, Any] = {"state": obs_state}
+            if obs_images:
+                obs["images"] = obs_images  # {cam: uint8 (B, To, 3, h, w)}
             with torch.inference_mode():
-                out = policy.predict_action_chunk({"state": obs_state}, [wave[i].instruction for i in active])
+                out = policy.predict_action_chunk(obs, [wave[i].instruction for i in active])
             chunk_slots, chunk = active, _chunk_to_numpy(out, active.size, ta)  # (B, Ta, A)
         rows = np.searchsorted(chunk_slots, active)  # active is an ordered subset of chunk_slots
-        new_states, success = pool.step(active.tolist(), chunk[rows, t % ta])  # (n_active, S), (n_active,)
+        if rendering:
+            new_states, success, frames = pool.step(active.tolist(), chunk[rows, t % ta], frames=True)
+        else:
+            new_states, success = pool.step(
+                active.tolist(), chunk[rows, t % ta]
+            )  # (n_active, S), (n_active,)
         history[active] = np.concatenate([history[active, 1:], new_states[:, None]], axis=1)  # (n_a, To, S)
+        for cam, size in pviews:
+            new = np.stack([f[(cam, size)] for f in frames]).transpose(0, 3, 1, 2)  # (n_a, 3, h, w)
+            images[cam][active] = np.concatenate([images[cam][active, 1:], new[:, None]], axis=1)
+        if videos:
+            for j, i in enumerate(active):
+                if i in videos:
+                    videos[i].append(frames[j][video_view])
         steps[active] += 1
         done = success | (steps[active] >= max_steps)
         for i, ok in zip(active[done], success[done]):
-            on_done(int(i), bool(ok), int(steps[i]))
+            video = videos.pop(int(i), None)
+            on_done(int(i), bool(ok), int(steps[i]), np.stack(video) if video is not None else None)
         active = active[~done]
         t += 1
 
@@ -296,6 +414,8 @@ def run_episodes(
     max_steps: int = MAX_EPISODE_STEPS,
     progress: bool = False,
     desc: str = "episodes",
+    record: Sequence[bool] | None = None,
+    video_view: View | None = None,
 ) -> list[EpisodeResult]:
     """Evaluate `policy` on `episodes` with receding-horizon control. Results are in `episodes` order.
 
@@ -308,12 +428,18 @@ def run_episodes(
         max_steps: env steps after which an unsuccessful episode ends.
         progress: show a tqdm bar of finished episodes.
         desc: label of the progress bar.
+        record: per episode, whether to keep its video (`EpisodeResult.frames`, uint8 [steps + 1, h, w, 3]).
+        video_view: (camera, size) of the recorded videos; needed when `record` marks any episode.
     """
     _check_horizons(policy)
     if max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     if max_concurrent is not None and max_concurrent < 1:
         raise ValueError(f"max_concurrent must be >= 1 or None, got {max_concurrent}")
+    if record is not None and len(record) != len(episodes):
+        raise ValueError(f"record has {len(record)} entries for {len(episodes)} episodes")
+    if record is not None and any(record) and video_view is None:
+        raise ValueError("video_view (camera, size) is needed to record episodes")
     if pool is None:
         with EnvPool(workers) as own_pool:
             return run_episodes(
@@ -324,6 +450,8 @@ def run_episodes(
                 max_steps=max_steps,
                 progress=progress,
                 desc=desc,
+                record=record,
+                video_view=video_view,
             )
     from tqdm.auto import tqdm
 
@@ -334,11 +462,19 @@ def run_episodes(
             wave = episodes[start : start + size]
 
             def on_done(
-                i: int, ok: bool, n_steps: int, wave: Sequence[Episode] = wave, start: int = start
+                i: int,
+                ok: bool,
+                n_steps: int,
+                frames: np.ndarray | None,
+                wave: Sequence[Episode] = wave,
+                start: int = start,
             ) -> None:
                 ep = wave[i]
-                results[start + i] = EpisodeResult(ep.task, ep.env_task, ep.instruction, ep.seed, ok, n_steps)
+                results[start + i] = EpisodeResult(
+                    ep.task, ep.env_task, ep.instruction, ep.seed, ok, n_steps, frames
+                )
                 bar.update(1)
 
-            _run_wave(policy, pool, wave, max_steps, on_done)
+            wave_record = record[start : start + size] if record is not None else None
+            _run_wave(policy, pool, wave, max_steps, on_done, wave_record, video_view)
     return [r for r in results if r is not None]

@@ -20,7 +20,8 @@ from typing import Any
 
 from dit_policy.envs.metaworld_env import INSTRUCTIONS, MAX_EPISODE_STEPS, SUITES, episode_seed, suite_tasks
 from dit_policy.eval.report import format_table, write_report
-from dit_policy.eval.runner import ChunkPolicy, EnvPool, Episode, EpisodeResult, run_episodes
+from dit_policy.eval.runner import ChunkPolicy, EnvPool, Episode, EpisodeResult, policy_views, run_episodes
+from dit_policy.eval.video import video_name, write_video
 
 __all__ = [
     "available_suites",
@@ -32,6 +33,8 @@ __all__ = [
 ]
 
 SUITE_PREFIX = "metaworld-"
+DEFAULT_VIDEO_CAMERA = "corner2"  # videos of state-only policies
+DEFAULT_VIDEO_SIZE = 224
 
 
 def available_suites() -> list[str]:
@@ -114,6 +117,10 @@ def evaluate(
     checkpoint: str | None = None,
     max_concurrent: int | None = None,
     max_steps: int = MAX_EPISODE_STEPS,
+    videos: int = 0,
+    video_camera: str | None = None,
+    video_size: int | None = None,
+    video_fps: int = 30,
 ) -> dict[str, Any]:
     """Run the suite's main, held-out and instruction-swap evaluations; return (and optionally write) a report.
 
@@ -131,15 +138,30 @@ def evaluate(
         checkpoint: checkpoint path or name recorded in the report.
         max_concurrent: the most episodes in flight at once (None: all of one evaluation).
         max_steps: env step limit per episode.
+        videos: record the first `videos` episodes of each task of the main evaluation as mp4 files in
+            out_dir/videos/ (needs out_dir); 0 renders nothing extra.
+        video_camera: camera of the videos (default: the policy's first camera, else "corner2").
+        video_size: video frame size in pixels (default: the policy's image size, else 224).
+        video_fps: frame rate of the videos (the env runs at 80 steps/s).
 
     Returns:
         {"suite", "tasks", "mean_success", "ci95", "per_task", "episodes_per_task", "num_episodes",
          "checkpoint", "seed", "max_steps", "heldout": {"mean_success", "per_task"} | None,
          "instruction_swap": {"still_does_scene_task", "pairs": {"A<-B": rate}, "per_task"} | None,
-         "wall_s": {"main", "heldout", "swap", "total"}, "episodes": [per-episode dicts]}
+         "wall_s": {"main", "heldout", "swap", "total"}, "episodes": [per-episode dicts],
+         "videos": {task: [paths relative to out_dir]}}
     """
     task_list = resolve_tasks(suite, tasks)
     _check_counts(episodes_per_task, seed)
+    if videos < 0:
+        raise ValueError(f"videos must be >= 0, got {videos}")
+    if videos and out_dir is None:
+        raise ValueError("videos > 0 needs out_dir (the videos are written to out_dir/videos/)")
+    views = policy_views(policy)
+    video_view = (
+        video_camera or (views[0][0] if views else DEFAULT_VIDEO_CAMERA),
+        int(video_size or (views[0][1] if views else DEFAULT_VIDEO_SIZE)),
+    )
     do_swap = swap and len(task_list) >= 2
     t_start = time.perf_counter()
     wall: dict[str, float] = {}
@@ -148,14 +170,21 @@ def evaluate(
     with EnvPool(workers) as pool:
         for kind in kinds:
             t0 = time.perf_counter()
+            episodes = build_episodes(task_list, episodes_per_task, seed, kind)
+            # build_episodes is task-major: episode i of a task sits at k * episodes_per_task + i
+            record = (
+                [j % episodes_per_task < videos for j in range(len(episodes))] if kind == "main" else None
+            )
             runs[kind] = run_episodes(
                 policy,
-                build_episodes(task_list, episodes_per_task, seed, kind),
+                episodes,
                 pool=pool,
                 max_concurrent=max_concurrent,
                 max_steps=max_steps,
                 progress=progress,
                 desc=f"{suite} {kind}",
+                record=record if videos else None,
+                video_view=video_view if videos else None,
             )
             wall[kind] = time.perf_counter() - t0
     wall["total"] = time.perf_counter() - t_start
@@ -191,6 +220,14 @@ def evaluate(
             "per_task": per_scene,
         }
     report["wall_s"] = wall
+    report["videos"] = {}
+    if videos and out_dir is not None:
+        for j, r in enumerate(main):
+            if r.frames is None:
+                continue
+            rel = f"videos/{video_name(r.env_task, j % episodes_per_task, r.instruction, r.success)}"
+            write_video(os.path.join(out_dir, rel), r.frames, video_fps)
+            report["videos"].setdefault(r.env_task, []).append(rel)
     report["episodes"] = [
         {
             "eval": kind,

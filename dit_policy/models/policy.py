@@ -145,6 +145,14 @@ class Policy(nn.Module):
         return self.cfg.action_exec
 
     @property
+    def cameras(self) -> list[str]:
+        return list(self.cfg.vision.cameras)
+
+    @property
+    def image_size(self) -> int:
+        return self.cfg.vision.image_size
+
+    @property
     def num_inference_steps(self) -> int:
         return self.cfg.num_inference_steps
 
