@@ -134,3 +134,19 @@ def test_debug_with_cameras_generates_and_trains(tmp_path):
     assert policy.vision is not None and policy.vision.cameras == ["corner2"]
     obs = {"state": torch.zeros(1, 2, 39), "images": {"corner2": torch.zeros(1, 2, 3, 32, 32, dtype=torch.uint8)}}
     assert policy.predict_action_chunk(obs, ["reach the goal"]).shape == (1, 8, 4)
+
+
+def test_two_robot_mixture_trains_one_checkpoint(debug_data, tmp_path):
+    from tests.test_mixture import _dataset
+
+    other = _dataset(tmp_path, "arm_b", 6, seed=3)
+    cfg = load_config(DEBUG, [f"run_root={tmp_path / 'runs'}", "name=mix", "data.generate.enabled=false",
+                              f"data.sources=[{{path: {debug_data}, weight: 0.7}}, {{path: {other}, weight: 0.3}}]",
+                              "train.steps=2", "train.ckpt_every=2"])
+    summary = train(cfg)
+    assert summary["end_step"] == 2
+    policy = Policy.from_pretrained(latest_checkpoint(cfg.run_dir))
+    assert policy.embodiment_names == ["sawyer_metaworld", "arm_b"]
+    sawyer = policy.predict_action_chunk({"state": torch.zeros(1, 2, 39)}, ["reach the goal"])
+    arm_b = policy.predict_action_chunk({"state": torch.zeros(1, 2, 7)}, ["move arm_b"], embodiment="arm_b")
+    assert sawyer.shape == (1, 8, 4) and arm_b.shape == (1, 8, 2)
