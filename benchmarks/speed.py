@@ -22,8 +22,9 @@ import torch  # noqa: E402
 
 from data_tools.shards import load_manifest  # noqa: E402
 from dit_policy.config import load_config  # noqa: E402
+from dit_policy.data.mixture import build_stream  # noqa: E402
 from dit_policy.data.normalize import Normalizer  # noqa: E402
-from dit_policy.data.stream import EpisodeWindowStream, make_loader, shard_urls  # noqa: E402
+from dit_policy.data.stream import make_loader  # noqa: E402
 from dit_policy.models.policy import Policy  # noqa: E402
 
 
@@ -31,11 +32,16 @@ def count(module: torch.nn.Module | None) -> int:
     return 0 if module is None else sum(p.numel() for p in module.parameters())
 
 
+def make_stream(cfg, root: Path, manifest: dict, normalizer: Normalizer, shuffle_buffer: int):
+    """The training stream of the config: cameras decoded and augmented in the workers when it has any."""
+    return build_stream([str(root)], [manifest], [1.0], "weights", {normalizer.embodiment: normalizer},
+                        [normalizer.embodiment], cfg.policy.obs_horizon, cfg.policy.action_horizon,
+                        cfg.train.batch_size, shuffle_buffer, seed=0, cameras=cfg.policy.vision.cameras,
+                        augment=cfg.data.augment)
+
+
 def stream_rate(cfg, root: Path, manifest: dict, normalizer: Normalizer, batches: int) -> float:
-    emb = manifest["embodiment"]
-    stream = EpisodeWindowStream(shard_urls(root, manifest), normalizer, emb["state_dim"], emb["action_dim"],
-                                 cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size,
-                                 cfg.data.shuffle_buffer, seed=0, resample=True)
+    stream = make_stream(cfg, root, manifest, normalizer, cfg.data.shuffle_buffer)
     it = iter(make_loader(stream, cfg.data.num_workers))
     for _ in range(3):  # shuffle-buffer fill and worker start-up are not throughput
         next(it)
@@ -51,6 +57,8 @@ def main() -> None:
     parser.add_argument("--data", default=None, help="dataset dir (default: the config's data.root)")
     parser.add_argument("--train-steps", type=int, default=30)
     parser.add_argument("--latency-calls", type=int, default=100)
+    parser.add_argument("--gen-episodes", type=int, default=10,
+                        help="episodes per task generated (with the config's cameras) when no dataset exists")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
     cfg = load_config(args.config, args.overrides)
@@ -60,8 +68,10 @@ def main() -> None:
     if not (root / "manifest.json").is_file():
         from data_tools.metaworld_gen import generate_metaworld
 
+        gen = cfg.data.generate
         root = Path(tempfile.mkdtemp()) / "mt10_small"
-        generate_metaworld(root, suite="mt10", episodes_per_task=10, workers=2, progress=False)
+        generate_metaworld(root, suite="mt10", episodes_per_task=args.gen_episodes, workers=2, progress=False,
+                           cameras=gen.cameras or None, image_size=gen.image_size, codec=gen.codec)
     manifest = load_manifest(root)
     emb = manifest["embodiment"]
     normalizer = Normalizer(emb["name"], manifest["stats"], cfg.data.state_norm, cfg.data.action_norm)
@@ -73,10 +83,7 @@ def main() -> None:
     if cfg.train.compile and hasattr(policy, "trunk"):
         policy.trunk.compile()
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
-    stream = EpisodeWindowStream(shard_urls(root, manifest), normalizer, emb["state_dim"], emb["action_dim"],
-                                 cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size,
-                                 1000, seed=0, resample=True)
-    it = iter(make_loader(stream, cfg.data.num_workers))
+    it = iter(make_loader(make_stream(cfg, root, manifest, normalizer, 1000), cfg.data.num_workers))
     batch = next(it)
     autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.train.mixed_precision == "bf16")
     times = []
@@ -94,6 +101,8 @@ def main() -> None:
 
     policy.eval()
     obs = {"state": torch.zeros(1, cfg.policy.obs_horizon, emb["state_dim"])}
+    if cfg.policy.vision.cameras:
+        obs["images"] = {c: batch["obs"]["images"][c][:1] for c in cfg.policy.vision.cameras}
     instr = [manifest["instructions"][manifest["tasks"][0]]["train"][0]]
     lat = []
     for i in range(args.latency_calls + 5):
@@ -118,6 +127,8 @@ def main() -> None:
         "num_inference_steps": cfg.policy.num_inference_steps,
         "data_stream_samples_per_s": round(data_sps, 1),
         "data_num_workers": cfg.data.num_workers,
+        "cameras": cfg.policy.vision.cameras,
+        "vision_model": cfg.policy.vision.model if cfg.policy.vision.cameras else None,
         "data_over_train_ratio": round(data_sps / (cfg.train.batch_size / step_s), 2),
         "params": {
             "total_trainable": count(policy),
@@ -125,6 +136,7 @@ def main() -> None:
             "mlp_head": count(getattr(policy, "head", None)),
             "adapters": count(policy.adapters),
             "language_projection": count(policy.lang_proj) + count(policy.lang_pool),
+            "vision": count(policy.vision),
             "text_encoder_frozen": sum(p.numel() for p in policy.text.model.parameters()),
         },
     }
