@@ -4,6 +4,7 @@
         --seed 0 --out runs/mt10/eval/step_1000
     dit-eval --policy expert --suite metaworld-mt10 --out /tmp/eval_expert    # the suite's upper bound
     dit-eval --policy expert --tasks reach-v3 --videos 2 --out /tmp/eval_videos  # + mp4s in OUT/videos/
+    dit-eval --policy expert --suite ogbench-scene --tasks open_drawer,lock_window --episodes-per-task 5
 
 Bad input (missing checkpoint, unknown suite or task, out-of-range counts) exits with one line
 `dit-eval: error: ...` and no traceback. Top-level imports stay light: spawned env workers re-import
@@ -29,9 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--policy",
         choices=("checkpoint", "expert"),
         default="checkpoint",
-        help="'expert' evaluates the scripted MetaWorld experts and needs no checkpoint",
+        help="'expert' evaluates the scripted experts (OGBench oracles on ogbench-scene); needs no checkpoint",
     )
-    p.add_argument("--suite", default="metaworld-mt10", help="suite name (default: metaworld-mt10)")
+    p.add_argument("--suite", default="metaworld-mt10", help="metaworld-mt10 (default) or ogbench-scene")
     p.add_argument("--episodes-per-task", type=int, default=10, help="episodes per task and evaluation")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed in [0, 99)")
     p.add_argument("--out", help="directory for report.json, report.md and success.png (default: print only)")
@@ -39,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-concurrent", type=int, default=None, help="most episodes in flight (default: all)")
     p.add_argument("--no-heldout", action="store_true", help="skip the held-out paraphrase evaluation")
     p.add_argument("--no-swap", action="store_true", help="skip the instruction-swap check")
+    p.add_argument("--no-chains", action="store_true", help="ogbench-scene: skip the eval-task chains")
     p.add_argument("--tasks", help="comma-separated subset of the suite's tasks, e.g. reach-v3,push-v3")
     p.add_argument(
         "--inference-steps",
@@ -68,6 +70,10 @@ def _error(msg: str) -> SystemExit:
 
 def _load_policy(args: argparse.Namespace) -> Any:
     """The policy to evaluate: the scripted experts or `Policy.from_pretrained(--checkpoint)`."""
+    if args.policy == "expert" and args.suite == "ogbench-scene":
+        from dit_policy.eval.ogbench_suite import OGBenchOraclePolicy
+
+        return OGBenchOraclePolicy()
     if args.policy == "expert":
         from dit_policy.eval.expert import ExpertPolicy
 
@@ -114,6 +120,8 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         raise _error(
             f"--videos must be in [0, --episodes-per-task={args.episodes_per_task}], got {args.videos}"
         )
+    if args.videos and args.suite == "ogbench-scene":
+        raise _error("--videos is not supported on ogbench-scene (state-only)")
     if args.videos and not args.out:
         raise _error("--videos needs --out (videos are written to OUT/videos/)")
     if args.video_camera is not None:
@@ -134,6 +142,14 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
                 f"--inference-steps {args.inference_steps} ignored",
                 file=sys.stderr,
             )
+    if args.suite == "ogbench-scene":
+        from dit_policy.eval.ogbench_suite import use_embodiment
+
+        try:
+            with use_embodiment(policy):
+                pass
+        except ValueError as e:
+            raise _error(str(e)) from None
     name = "expert" if args.policy == "expert" else str(Path(args.checkpoint).resolve())
     report = evaluate(
         policy,
@@ -144,6 +160,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         workers=args.workers,
         heldout=not args.no_heldout,
         swap=not args.no_swap,
+        chains=not args.no_chains,
         tasks=tasks,
         progress=not args.no_progress,
         checkpoint=name,

@@ -48,7 +48,24 @@ def format_table(report: dict[str, Any]) -> str:
         return "  ".join([r[0].ljust(widths[0]), *(c.rjust(w) for c, w in zip(r[1:], widths[1:]))])
 
     sep = "-" * len(line(header))
-    return "\n".join([_title(report), line(header), sep, *map(line, rows[:-1]), sep, line(rows[-1])])
+    out = [_title(report), line(header), sep, *map(line, rows[:-1]), sep, line(rows[-1])]
+    return "\n".join(out + _chain_lines(report, markdown=False))
+
+
+def _chain_lines(report: dict[str, Any], markdown: bool) -> list[str]:
+    """Chain results (ogbench-scene): per task the mean subtasks completed in a row and task success."""
+    chains = report.get("chains")
+    if not chains:
+        return []
+    rows = [
+        (t, f"{c['avg_len']:.2f}/{len(c['subtasks'])}", _fmt(c["success"]))
+        for t, c in chains["per_task"].items()
+    ]
+    rows.append(("mean", f"{chains['avg_len']:.2f}", _fmt(chains["success"])))
+    if markdown:
+        lines = ["", "## Chains", "", "| task | avg_len | success |", "|---|---:|---:|"]
+        return lines + [f"| {t} | {a} | {s} |" for t, a, s in rows]
+    return ["", "chains: task  avg_len  success", *(f"  {t}  {a}  {s}" for t, a, s in rows)]
 
 
 def format_markdown(report: dict[str, Any]) -> str:
@@ -66,6 +83,7 @@ def format_markdown(report: dict[str, Any]) -> str:
         lines.append(f"| {t} | {_fmt(s)} | {_fmt(h)} | {_fmt(w)} |")
     _, s, h, w = _mean_row(report)
     lines.append(f"| **mean** | **{_fmt(s)}** | **{_fmt(h)}** | **{_fmt(w)}** |")
+    lines += _chain_lines(report, markdown=True)
     if report.get("wall_s"):
         lines += ["", "wall time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in report["wall_s"].items())]
     if report.get("videos"):

@@ -1,9 +1,16 @@
-"""Receding-horizon rollouts of one batched policy across parallel MetaWorld env worker processes.
+"""Receding-horizon rollouts of one batched policy across parallel env worker processes (MetaWorld or OGBench).
 
 The main process owns the policy; `W` worker processes own the environments. Every replanning step the
 main process stacks the observation histories of ALL active episodes into one `predict_action_chunk`
 call, executes the first `Ta` actions of each chunk (one env step per action, all episodes in lock
 step), then replans. An episode ends on success or after `max_steps` env steps.
+
+Backends: the workers' envs come from a backend named when the pool is made ("metaworld", the default,
+or "ogbench", see `dit_policy.eval.ogbench_suite`). A backend provides make_env(task), reset(env, seed) ->
+state, step(env, action) -> (state, success), success being the episode's current goal, and
+make_renderer(env, cameras, size). Chains: an Episode with `chain` instructions continues after each
+success with the next instruction (its own `max_steps` budget each), ending at the first failure; the
+backend advances its goal on the same successes.
 
 Cameras: a policy that declares `cameras` (and `image_size`) gets obs["images"] = {cam: uint8
 [B, To, 3, h, w]} (oldest first, padded at the start with the first frame like the states); episodes
@@ -37,7 +44,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from dit_policy.envs.metaworld_env import MAX_EPISODE_STEPS, make_env, make_renderer, reset, step
+from dit_policy.envs.metaworld_env import MAX_EPISODE_STEPS
+
+BACKENDS = ("metaworld", "ogbench")
 
 View = tuple[str, int]  # (camera, size)
 Frames = dict[View, np.ndarray]  # (camera, size) -> uint8 [size, size, 3]
@@ -69,12 +78,15 @@ class Episode:
         instruction: the language instruction given to the policy.
         env_task: the task whose scene is reset and whose success condition ends the episode. Equal to
             `task` except for the instruction-swap check; empty means `task`.
+        chain: instructions given after `instruction`, one per further success (a chain of goals, which
+            the backend's `env_task` must define); empty for a single goal.
     """
 
     task: str
     seed: int
     instruction: str
     env_task: str = ""
+    chain: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.env_task:
@@ -83,7 +95,8 @@ class Episode:
 
 @dataclass(frozen=True)
 class EpisodeResult:
-    """Outcome of one episode: `success` is the success condition of `env_task`'s scene."""
+    """Outcome of one episode: `success` is the success condition of `env_task`'s scene (for a chain: every
+    goal reached in turn); `completed` counts the goals reached in a row."""
 
     task: str
     env_task: str
@@ -92,6 +105,7 @@ class EpisodeResult:
     success: bool
     steps: int
     frames: np.ndarray | None = field(default=None, repr=False, compare=False)  # uint8 [steps+1, h, w, 3]
+    completed: int = 0
 
 
 class EnvWorkerError(RuntimeError):
@@ -105,7 +119,7 @@ class _Views:
         self.renderers: dict[tuple[int, tuple[str, ...]], Any] = {}  # (size, cameras) -> CameraRenderer
         self.views: tuple[View, ...] = ()
 
-    def set(self, env: Any, views: tuple[View, ...]) -> None:
+    def set(self, env: Any, views: tuple[View, ...], make_renderer: Callable[..., Any]) -> None:
         self.views = tuple((str(c), int(s)) for c, s in views)
         wanted: dict[int, list[str]] = {}
         for cam, size in self.views:
@@ -127,7 +141,20 @@ class _Views:
         return out
 
 
-def _worker_main(conn: Connection) -> None:
+def load_backend(name: str) -> Any:
+    """The module-like backend `name` (see the module doc): metaworld_env itself, or the OGBench one."""
+    if name == "metaworld":
+        from dit_policy.envs import metaworld_env
+
+        return metaworld_env
+    if name == "ogbench":
+        from dit_policy.eval import ogbench_suite
+
+        return ogbench_suite.BACKEND
+    raise ValueError(f"unknown env backend '{name}', expected one of {list(BACKENDS)}")
+
+
+def _worker_main(conn: Connection, backend: str = "metaworld") -> None:
     """Env worker loop: serve reset/step requests until "close", EOF, or an error (reported, then exit)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C and shuts us down
     free: dict[str, list[Any]] = {}  # task -> idle envs
@@ -139,6 +166,8 @@ def _worker_main(conn: Connection) -> None:
         return out if any(f is not None for f in out) else None
 
     try:
+        be = load_backend(backend)
+        make_env, reset, step = be.make_env, be.reset, be.step
         while True:
             try:
                 cmd, payload = conn.recv()
@@ -158,7 +187,7 @@ def _worker_main(conn: Connection) -> None:
                     states.append(reset(env, seed))
                     slot_views = tuple(rest[0]) if rest else ()
                     if slot_views or id(env) in views:
-                        views.setdefault(id(env), _Views()).set(env, slot_views)
+                        views.setdefault(id(env), _Views()).set(env, slot_views, be.make_renderer)
                 frames = frames_of([item[0] for item in payload])
                 conn.send(("ok", (np.stack(states) if states else np.zeros((0, 0), np.float32), frames)))
             elif cmd == "step":
@@ -185,9 +214,19 @@ class EnvPool:
         workers: number of worker processes (>= 1).
         start_method: "spawn" or "forkserver" (never fork: the main process may hold torch threads).
         timeout_s: how long to wait for one reply before declaring a worker hung.
+        backend: the envs the workers build, "metaworld" or "ogbench".
     """
 
-    def __init__(self, workers: int = 2, start_method: str = "spawn", timeout_s: float = 600.0) -> None:
+    def __init__(
+        self,
+        workers: int = 2,
+        start_method: str = "spawn",
+        timeout_s: float = 600.0,
+        backend: str = "metaworld",
+    ) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown env backend '{backend}', expected one of {list(BACKENDS)}")
+        self.backend = backend
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         if start_method not in ("spawn", "forkserver"):
@@ -199,7 +238,9 @@ class EnvPool:
         try:
             for i in range(workers):
                 parent, child = ctx.Pipe()
-                proc = ctx.Process(target=_worker_main, args=(child,), name=f"dit-eval-env-{i}", daemon=True)
+                proc = ctx.Process(
+                    target=_worker_main, args=(child, backend), name=f"dit-eval-env-{i}", daemon=True
+                )
                 proc.start()
                 child.close()
                 self._conns.append(parent)
@@ -336,12 +377,13 @@ def _run_wave(
     pool: EnvPool,
     wave: Sequence[Episode],
     max_steps: int,
-    on_done: Callable[[int, bool, int, np.ndarray | None], None],
+    on_done: Callable[[int, bool, int, np.ndarray | None, int], None],
     record: Sequence[bool] | None = None,
     video_view: View | None = None,
 ) -> None:
-    """Roll out `wave` concurrently, all episodes in lock step; call on_done(i, success, steps, frames) per
-    end, frames the recorded uint8 [steps + 1, h, w, 3] video of `video_view` where `record[i]`, else None."""
+    """Roll out `wave` concurrently, all episodes in lock step; call on_done(i, success, steps, frames, completed)
+    per end, frames the recorded uint8 [steps + 1, h, w, 3] video of `video_view` where `record[i]`, else None,
+    completed the goals reached in a row."""
     import torch
 
     to, _, ta = _check_horizons(policy)
@@ -364,6 +406,9 @@ def _run_wave(
             images[cam] = np.repeat(first[:, None], to, axis=1)
     videos: dict[int, list[np.ndarray]] = {i: [frames[i][video_view]] for i in range(n) if rec[i]}
     steps = np.zeros(n, dtype=np.int64)
+    texts = [(ep.instruction, *ep.chain) for ep in wave]
+    stage = np.zeros(n, dtype=np.int64)  # goals reached so far (index of the current instruction)
+    stage_start = np.zeros(n, dtype=np.int64)  # steps[i] when the current goal was given
     active = np.arange(n)
     chunk_slots, chunk = active, np.empty((0, ta, 0), np.float32)
     t = 0
@@ -378,7 +423,7 @@ def _run_wave(
             if obs_images:
                 obs["images"] = obs_images  # {cam: uint8 (B, To, 3, h, w)}
             with torch.inference_mode():
-                out = policy.predict_action_chunk(obs, [wave[i].instruction for i in active])
+                out = policy.predict_action_chunk(obs, [texts[i][stage[i]] for i in active])
             chunk_slots, chunk = active, _chunk_to_numpy(out, active.size, ta)  # (B, Ta, A)
         rows = np.searchsorted(chunk_slots, active)  # active is an ordered subset of chunk_slots
         if rendering:
@@ -396,10 +441,15 @@ def _run_wave(
                 if i in videos:
                     videos[i].append(frames[j][video_view])
         steps[active] += 1
-        done = success | (steps[active] >= max_steps)
+        stage[active] += success
+        final = stage[active] >= np.array([len(texts[i]) for i in active])
+        stage_start[active[success & ~final]] = steps[active[success & ~final]]
+        done = (success & final) | (steps[active] - stage_start[active] >= max_steps)
         for i, ok in zip(active[done], success[done]):
             video = videos.pop(int(i), None)
-            on_done(int(i), bool(ok), int(steps[i]), np.stack(video) if video is not None else None)
+            on_done(
+                int(i), bool(ok), int(steps[i]), np.stack(video) if video is not None else None, int(stage[i])
+            )
         active = active[~done]
         t += 1
 
@@ -416,6 +466,7 @@ def run_episodes(
     desc: str = "episodes",
     record: Sequence[bool] | None = None,
     video_view: View | None = None,
+    backend: str = "metaworld",
 ) -> list[EpisodeResult]:
     """Evaluate `policy` on `episodes` with receding-horizon control. Results are in `episodes` order.
 
@@ -430,6 +481,7 @@ def run_episodes(
         desc: label of the progress bar.
         record: per episode, whether to keep its video (`EpisodeResult.frames`, uint8 [steps + 1, h, w, 3]).
         video_view: (camera, size) of the recorded videos; needed when `record` marks any episode.
+        backend: env backend of the pool made when `pool` is None ("metaworld" or "ogbench").
     """
     _check_horizons(policy)
     if max_steps < 1:
@@ -441,7 +493,7 @@ def run_episodes(
     if record is not None and any(record) and video_view is None:
         raise ValueError("video_view (camera, size) is needed to record episodes")
     if pool is None:
-        with EnvPool(workers) as own_pool:
+        with EnvPool(workers, backend=backend) as own_pool:
             return run_episodes(
                 policy,
                 episodes,
@@ -466,12 +518,13 @@ def run_episodes(
                 ok: bool,
                 n_steps: int,
                 frames: np.ndarray | None,
+                completed: int,
                 wave: Sequence[Episode] = wave,
                 start: int = start,
             ) -> None:
                 ep = wave[i]
                 results[start + i] = EpisodeResult(
-                    ep.task, ep.env_task, ep.instruction, ep.seed, ok, n_steps, frames
+                    ep.task, ep.env_task, ep.instruction, ep.seed, ok, n_steps, frames, completed
                 )
                 bar.update(1)
 

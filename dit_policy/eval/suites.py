@@ -1,5 +1,6 @@
 """Language-conditioned evaluation suites on MetaWorld (MT10): per-task success, held-out paraphrases and
-an instruction-swap check.
+an instruction-swap check. The suite "ogbench-scene" (OGBench scene-v0 subtasks and chains) lives in
+`dit_policy.eval.ogbench_suite`; `evaluate` and `resolve_tasks` hand it over.
 
 Three evaluations share one pool of env workers and the same scenes (reset seeds
 `episode_seed("eval", seed, task, i)`, a range disjoint from every training demo):
@@ -33,17 +34,22 @@ __all__ = [
 ]
 
 SUITE_PREFIX = "metaworld-"
+OGBENCH_SUITE = "ogbench-scene"
 DEFAULT_VIDEO_CAMERA = "corner2"  # videos of state-only policies
 DEFAULT_VIDEO_SIZE = 224
 
 
 def available_suites() -> list[str]:
     """Suite names accepted by `evaluate`, e.g. "metaworld-mt10"."""
-    return [SUITE_PREFIX + name for name in sorted(SUITES)]
+    return [SUITE_PREFIX + name for name in sorted(SUITES)] + [OGBENCH_SUITE]
 
 
 def resolve_tasks(suite: str, tasks: Sequence[str] | None = None) -> tuple[str, ...]:
     """The suite's tasks, or the given subset of them (in the given order). ValueError names a bad value."""
+    if suite == OGBENCH_SUITE:
+        from dit_policy.eval.ogbench_suite import resolve_subtasks
+
+        return resolve_subtasks(tasks)
     if not suite.startswith(SUITE_PREFIX) or suite.removeprefix(SUITE_PREFIX) not in SUITES:
         raise ValueError(f"unknown suite '{suite}', expected one of {available_suites()}")
     all_tasks = suite_tasks(suite.removeprefix(SUITE_PREFIX))
@@ -116,17 +122,19 @@ def evaluate(
     progress: bool = True,
     checkpoint: str | None = None,
     max_concurrent: int | None = None,
-    max_steps: int = MAX_EPISODE_STEPS,
+    max_steps: int | None = None,
     videos: int = 0,
     video_camera: str | None = None,
     video_size: int | None = None,
     video_fps: int = 30,
+    chains: bool = True,
 ) -> dict[str, Any]:
     """Run the suite's main, held-out and instruction-swap evaluations; return (and optionally write) a report.
 
     Args:
         policy: the policy (runner.ChunkPolicy duck type); ExpertPolicy gives the suite's upper bound.
-        suite: "metaworld-mt10".
+        suite: "metaworld-mt10", or "ogbench-scene" (see `ogbench_suite.evaluate_ogbench`; `swap` and the
+            video options do not apply there).
         episodes_per_task: episodes per task in each evaluation.
         seed: evaluation seed in [0, 99); picks the reset seeds.
         out_dir: if given, write report.json, report.md and success.png there.
@@ -137,12 +145,13 @@ def evaluate(
         progress: show tqdm progress bars.
         checkpoint: checkpoint path or name recorded in the report.
         max_concurrent: the most episodes in flight at once (None: all of one evaluation).
-        max_steps: env step limit per episode.
+        max_steps: env step limit per episode (default: the suite's; per subtask for ogbench-scene).
         videos: record the first `videos` episodes of each task of the main evaluation as mp4 files in
             out_dir/videos/ (needs out_dir); 0 renders nothing extra.
         video_camera: camera of the videos (default: the policy's first camera, else "corner2").
         video_size: video frame size in pixels (default: the policy's image size, else 224).
         video_fps: frame rate of the videos (the env runs at 80 steps/s).
+        chains: ogbench-scene only: also run the chains of OGBench's five eval tasks.
 
     Returns:
         {"suite", "tasks", "mean_success", "ci95", "per_task", "episodes_per_task", "num_episodes",
@@ -151,8 +160,28 @@ def evaluate(
          "wall_s": {"main", "heldout", "swap", "total"}, "episodes": [per-episode dicts],
          "videos": {task: [paths relative to out_dir]}}
     """
+    if suite == OGBENCH_SUITE:
+        from dit_policy.eval.ogbench_suite import evaluate_ogbench
+
+        if videos:
+            raise ValueError(f"videos are not supported on '{suite}' (state-only)")
+        return evaluate_ogbench(
+            policy,
+            episodes_per_task=episodes_per_task,
+            seed=seed,
+            out_dir=out_dir,
+            workers=workers,
+            heldout=heldout,
+            chains=chains,
+            tasks=tasks,
+            progress=progress,
+            checkpoint=checkpoint,
+            max_concurrent=max_concurrent,
+            max_steps=max_steps,
+        )
     task_list = resolve_tasks(suite, tasks)
     _check_counts(episodes_per_task, seed)
+    max_steps = MAX_EPISODE_STEPS if max_steps is None else max_steps
     if videos < 0:
         raise ValueError(f"videos must be >= 0, got {videos}")
     if videos and out_dir is None:

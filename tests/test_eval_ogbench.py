@@ -1,0 +1,132 @@
+"""Tests of the ogbench-scene suite: OGBench env backend of the runner, oracle policy, chains, report, CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+pytest.importorskip("ogbench")
+
+from dit_policy.eval import cli  # noqa: E402
+from dit_policy.eval.expert import ExpertPolicy  # noqa: E402
+from dit_policy.eval.ogbench_suite import OGBenchOraclePolicy, evaluate_ogbench  # noqa: E402
+from dit_policy.eval.suites import available_suites, resolve_tasks  # noqa: E402
+
+torch.set_num_threads(1)
+SUBTASKS = ["open_drawer", "lock_window"]
+
+
+@pytest.fixture(scope="module")
+def oracle_report(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path]:
+    out = tmp_path_factory.mktemp("eval_ogbench")
+    report = evaluate_ogbench(
+        OGBenchOraclePolicy(),
+        tasks=SUBTASKS,
+        chain_tasks=[1],
+        episodes_per_task=2,
+        workers=2,
+        out_dir=out,
+        progress=False,
+    )
+    return report, out
+
+
+def test_oracle_subtasks_and_report(oracle_report: tuple[dict[str, Any], Path]) -> None:
+    report, out = oracle_report
+    for key in (
+        "suite",
+        "mean_success",
+        "ci95",
+        "per_task",
+        "episodes_per_task",
+        "seed",
+        "heldout",
+        "chains",
+    ):
+        assert key in report
+    assert report["suite"] == "ogbench-scene" and report["tasks"] == SUBTASKS
+    assert set(report["per_task"]) == set(SUBTASKS) and report["mean_success"] >= 0.75
+    assert report["heldout"]["mean_success"] >= 0.75
+    assert report["num_episodes"] == 4 and report["max_steps"] == 200
+    seeds = {r["seed"] for r in report["episodes"] if r["eval"] == "main"}
+    assert len(seeds) == 4 and min(seeds) >= 1_000_000_000  # eval seed range, disjoint from training
+    assert json.loads((out / "report.json").read_text())["suite"] == "ogbench-scene"
+    assert (out / "success.png").stat().st_size > 1000
+    assert "| open_drawer |" in (out / "report.md").read_text()
+
+
+def test_oracle_chains(oracle_report: tuple[dict[str, Any], Path]) -> None:
+    chains = oracle_report[0]["chains"]
+    assert set(chains["per_task"]) == {"task1"}
+    task1 = chains["per_task"]["task1"]
+    assert task1["subtasks"] == ["open_drawer", "open_window"]
+    assert task1["avg_len"] == 2.0 and task1["success"] == 1.0
+    for name, c in chains["per_task"].items():
+        assert all(0 <= n <= len(c["subtasks"]) for n in c["completed"]), name
+
+
+def test_policy_without_the_embodiment_is_refused() -> None:
+    with pytest.raises(ValueError, match="ur5e_ogbench_scene"):
+        evaluate_ogbench(ExpertPolicy(), tasks=["open_drawer"], episodes_per_task=1, progress=False)
+
+
+def test_embodiment_is_selected_and_restored() -> None:
+    class TwoRobots(OGBenchOraclePolicy):
+        def __init__(self) -> None:
+            super().__init__()
+            self.embodiment_names = ["sawyer_metaworld", "ur5e_ogbench_scene"]
+            self.active = "sawyer_metaworld"
+            self.seen: list[str] = []
+
+        def predict_action_chunk(self, obs, instruction, embodiment=None):
+            self.seen.append(self.active)
+            return super().predict_action_chunk(obs, instruction, embodiment="ur5e_ogbench_scene")
+
+    policy = TwoRobots()
+    report = evaluate_ogbench(
+        policy,
+        tasks=["lock_window"],
+        episodes_per_task=1,
+        workers=1,
+        heldout=False,
+        chains=False,
+        progress=False,
+    )
+    assert report["per_task"] == {"lock_window": 1.0} and report["chains"] is None
+    assert set(policy.seen) == {"ur5e_ogbench_scene"} and policy.active == "sawyer_metaworld"
+
+
+def test_suite_names_and_task_filter() -> None:
+    assert "ogbench-scene" in available_suites()
+    assert resolve_tasks("ogbench-scene", ["lock_window"]) == ("lock_window",)
+    with pytest.raises(ValueError, match="unknown task"):
+        resolve_tasks("ogbench-scene", ["reach-v3"])
+
+
+def test_cli_ogbench(capsys: pytest.CaptureFixture[str]) -> None:
+    report = cli.run(
+        [
+            "--policy",
+            "expert",
+            "--suite",
+            "ogbench-scene",
+            "--tasks",
+            "lock_window",
+            "--episodes-per-task",
+            "1",
+            "--workers",
+            "1",
+            "--no-heldout",
+            "--no-chains",
+            "--no-progress",
+        ]
+    )
+    assert report["suite"] == "ogbench-scene" and list(report["per_task"]) == ["lock_window"]
+    assert report["chains"] is None
+    assert "lock_window" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="unknown task"):
+        cli.run(["--policy", "expert", "--suite", "ogbench-scene", "--tasks", "fly"])
