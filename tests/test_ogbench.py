@@ -17,21 +17,7 @@ from data_tools.ogbench_gen import SUBTASK_WEIGHTS, generate_ogbench  # noqa: E4
 from data_tools.shards import load_manifest, shard_paths  # noqa: E402
 from dit_policy.envs import ogbench_env as og  # noqa: E402
 
-# What each subtask needs before it can start (passed to og.set_scene on top of a fresh reset).
-PREREQUISITES: dict[str, dict] = {
-    "open_drawer": {"button_states": (1, 1), "drawer_pos": 0.0},
-    "close_drawer": {"button_states": (1, 1), "drawer_pos": -0.16},
-    "open_window": {"button_states": (1, 1), "window_pos": 0.0},
-    "close_window": {"button_states": (1, 1), "window_pos": 0.2},
-    "unlock_drawer": {"button_states": (0, 0)},
-    "lock_drawer": {"button_states": (1, 1)},
-    "unlock_window": {"button_states": (0, 0)},
-    "lock_window": {"button_states": (1, 1)},
-    "put_cube_in_drawer": {"drawer_pos": -0.16, "cube_xyz": (0.35, 0.05, 0.02)},
-    "move_cube_left": {"cube_xyz": (0.35, 0.12, 0.02)},
-    "move_cube_middle": {"cube_xyz": (0.35, -0.04, 0.02)},
-    "move_cube_right": {"cube_xyz": (0.35, 0.0, 0.02)},
-}
+PREREQUISITES = og.PREREQUISITES
 TRIES = 3  # the oracles are noisy scripts (~90-100% per subtask); a subtask must succeed in one of these
 
 

@@ -632,3 +632,21 @@ def eval_task_goal_reached(env, task_id: int) -> bool:
         and abs(s.drawer_pos - goal["drawer_pos"]) <= SLIDE_TOLERANCE
         and abs(s.window_pos - goal["window_pos"]) <= SLIDE_TOLERANCE
     )
+
+
+# Scene changes after the reset that make each subtask feasible and not yet achieved (the rest of the
+# random scene stays); shared by the oracle tests and the ogbench-scene evaluation suite.
+PREREQUISITES: dict[str, dict] = {
+    "open_drawer": {"button_states": (1, 1), "drawer_pos": 0.0},
+    "close_drawer": {"button_states": (1, 1), "drawer_pos": -0.16},
+    "open_window": {"button_states": (1, 1), "window_pos": 0.0},
+    "close_window": {"button_states": (1, 1), "window_pos": 0.2},
+    "unlock_drawer": {"button_states": (0, 0)},
+    "lock_drawer": {"button_states": (1, 1)},
+    "unlock_window": {"button_states": (0, 0)},
+    "lock_window": {"button_states": (1, 1)},
+    "put_cube_in_drawer": {"drawer_pos": -0.16, "cube_xyz": (0.35, 0.05, 0.02)},
+    "move_cube_left": {"cube_xyz": (0.35, 0.12, 0.02)},
+    "move_cube_middle": {"cube_xyz": (0.35, -0.04, 0.02)},
+    "move_cube_right": {"cube_xyz": (0.35, 0.0, 0.02)},
+}

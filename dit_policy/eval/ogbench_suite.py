@@ -34,22 +34,7 @@ DEFAULT_MAX_STEPS = 200  # per subtask; the oracles need ~40-110
 CHAIN_TASK_IDS: tuple[int, ...] = tuple(sorted(og.EVAL_TASKS))
 _CHAIN_SEED_OFFSET = 5_000_000  # chain episodes draw eval seeds far from the subtask episodes
 
-# Scene changes after the reset that make each subtask feasible and not yet achieved (the rest of the
-# random scene stays), as in the oracle measurements of tests/test_ogbench.py.
-PREREQUISITES: dict[str, dict[str, Any]] = {
-    "open_drawer": {"button_states": (1, 1), "drawer_pos": 0.0},
-    "close_drawer": {"button_states": (1, 1), "drawer_pos": -0.16},
-    "open_window": {"button_states": (1, 1), "window_pos": 0.0},
-    "close_window": {"button_states": (1, 1), "window_pos": 0.2},
-    "unlock_drawer": {"button_states": (0, 0)},
-    "lock_drawer": {"button_states": (1, 1)},
-    "unlock_window": {"button_states": (0, 0)},
-    "lock_window": {"button_states": (1, 1)},
-    "put_cube_in_drawer": {"drawer_pos": -0.16, "cube_xyz": (0.35, 0.05, 0.02)},
-    "move_cube_left": {"cube_xyz": (0.35, 0.12, 0.02)},
-    "move_cube_middle": {"cube_xyz": (0.35, -0.04, 0.02)},
-    "move_cube_right": {"cube_xyz": (0.35, 0.0, 0.02)},
-}
+PREREQUISITES = og.PREREQUISITES
 
 
 def chain_env_task(task_id: int) -> str:
