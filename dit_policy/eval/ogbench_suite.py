@@ -291,7 +291,7 @@ def evaluate_ogbench(
     """
     from dit_policy.eval.report import write_report
     from dit_policy.eval.runner import EnvPool, run_episodes
-    from dit_policy.eval.suites import _check_counts, _mean, _rates, wilson_interval
+    from dit_policy.eval.suites import _check_counts, _mean, base_report
 
     subtasks = resolve_subtasks(tasks)
     _check_counts(episodes_per_task, seed)
@@ -326,29 +326,9 @@ def evaluate_ogbench(
             wall[kind] = time.perf_counter() - t0
     wall["total"] = time.perf_counter() - t_start
 
-    main = runs["main"]
-    n_success = sum(r.success for r in main)
-    report: dict[str, Any] = {
-        "suite": SUITE,
-        "tasks": list(subtasks),
-        "mean_success": n_success / len(main),
-        "ci95": list(wilson_interval(n_success, len(main))),
-        "per_task": _rates(main, subtasks),
-        "episodes_per_task": episodes_per_task,
-        "num_episodes": len(main),
-        "checkpoint": checkpoint,
-        "seed": seed,
-        "max_steps": max_steps,
-        "embodiment": EMBODIMENT_NAME,
-        "heldout": None,
-        "instruction_swap": None,
-        "chains": None,
-    }
-    if "heldout" in runs:
-        report["heldout"] = {
-            "mean_success": _mean([r.success for r in runs["heldout"]]),
-            "per_task": _rates(runs["heldout"], subtasks),
-        }
+    report = base_report(SUITE, subtasks, runs, episodes_per_task, checkpoint, seed, max_steps)
+    report["embodiment"] = EMBODIMENT_NAME
+    report["chains"] = None
     if "chains" in runs:
         per_task: dict[str, Any] = {}
         for task_id in task_ids:

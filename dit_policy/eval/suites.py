@@ -109,6 +109,33 @@ def _mean(xs: Sequence[bool | float]) -> float:
     return float(sum(xs)) / len(xs) if xs else 0.0
 
 
+def base_report(suite: str, tasks: Sequence[str], runs: dict[str, list[EpisodeResult]], episodes_per_task: int,
+                checkpoint: str | None, seed: int, max_steps: int) -> dict[str, Any]:
+    """The report fields every suite shares: main success with its Wilson CI, per task, and held-out."""
+    main = runs["main"]
+    n_success = sum(r.success for r in main)
+    report: dict[str, Any] = {
+        "suite": suite,
+        "tasks": list(tasks),
+        "mean_success": n_success / len(main),
+        "ci95": list(wilson_interval(n_success, len(main))),
+        "per_task": _rates(main, tasks),
+        "episodes_per_task": episodes_per_task,
+        "num_episodes": len(main),
+        "checkpoint": checkpoint,
+        "seed": seed,
+        "max_steps": max_steps,
+        "heldout": None,
+        "instruction_swap": None,
+    }
+    if "heldout" in runs:
+        report["heldout"] = {
+            "mean_success": _mean([r.success for r in runs["heldout"]]),
+            "per_task": _rates(runs["heldout"], tasks),
+        }
+    return report
+
+
 def evaluate(
     policy: ChunkPolicy,
     suite: str = "metaworld-mt10",
@@ -219,26 +246,7 @@ def evaluate(
     wall["total"] = time.perf_counter() - t_start
 
     main = runs["main"]
-    n_success = sum(r.success for r in main)
-    report: dict[str, Any] = {
-        "suite": suite,
-        "tasks": list(task_list),
-        "mean_success": n_success / len(main),
-        "ci95": list(wilson_interval(n_success, len(main))),
-        "per_task": _rates(main, task_list),
-        "episodes_per_task": episodes_per_task,
-        "num_episodes": len(main),
-        "checkpoint": checkpoint,
-        "seed": seed,
-        "max_steps": max_steps,
-        "heldout": None,
-        "instruction_swap": None,
-    }
-    if "heldout" in runs:
-        report["heldout"] = {
-            "mean_success": _mean([r.success for r in runs["heldout"]]),
-            "per_task": _rates(runs["heldout"], task_list),
-        }
+    report = base_report(suite, task_list, runs, episodes_per_task, checkpoint, seed, max_steps)
     if "swap" in runs:
         per_scene = _rates(runs["swap"], task_list)
         report["instruction_swap"] = {
