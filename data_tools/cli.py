@@ -1,8 +1,10 @@
-"""`dit-data`: generate, inspect and validate episode-shard datasets.
+"""`dit-data`: generate, convert, inspect and validate episode-shard datasets.
 
     dit-data generate metaworld --suite mt10 --episodes-per-task 50 --out data/mt10 [--workers 4]
     dit-data generate ogbench --env scene --episodes 500 --out data/scene [--workers 4]
         [--cameras corner2,gripperPOV --image-size 128 --codec h264]
+    dit-data convert lerobot path/to/lerobot_dataset --out data/mine [--key state=observation.state]
+        [--embodiment NAME --instruction TEXT --codec h264|jpeg|png --limit N]   (also hdf5, zarr, calvin)
     dit-data inspect data/mt10
     dit-data validate data/mt10
 
@@ -15,6 +17,7 @@ import argparse
 import time
 from collections.abc import Sequence
 
+from data_tools.convert import FORMATS
 from dit_policy.data.codecs import CODEC_IDS, DEFAULT_CODEC
 from dit_policy.envs.metaworld_env import CAMERAS
 
@@ -33,6 +36,13 @@ def _non_negative(text: str) -> int:
     return value
 
 
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
 def _camera_list(text: str) -> list[str]:
     names = [c.strip() for c in text.split(",") if c.strip()]
     if not names:
@@ -43,7 +53,7 @@ def _camera_list(text: str) -> list[str]:
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser of `dit-data` with its subcommands."""
     parser = argparse.ArgumentParser(prog="dit-data", description=__doc__.split("\n\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{generate,inspect,validate}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{generate,convert,inspect,validate}")
 
     gen = sub.add_parser("generate", help="generate demonstrations from a simulator's scripted experts")
     sources = gen.add_subparsers(dest="source", required=True, metavar="{metaworld,ogbench}")
@@ -77,6 +87,24 @@ def build_parser() -> argparse.ArgumentParser:
                      help="OGBench oracles: plan (smooth 'play' data, default) or markov (closed-loop)")
     ogb.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     ogb.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    conv = sub.add_parser("convert", help="convert a LeRobot, HDF5, zarr or CALVIN dataset to shards")
+    conv.add_argument("format", choices=FORMATS, help="source format")
+    conv.add_argument("src", help="source dataset (directory or file)")
+    conv.add_argument("--out", required=True, help="output dataset directory")
+    conv.add_argument("--embodiment", default=None, help="embodiment name (default: the source's robot type)")
+    conv.add_argument("--key", action="append", default=[], metavar="ROLE=SOURCE_KEY",
+                      help="map a role (state, action, cameras, instruction) to a source key; repeatable")
+    conv.add_argument("--instruction", default=None, help="one instruction for every episode")
+    conv.add_argument("--instruction-key", default=None, metavar="KEY",
+                      help="shorthand for --key instruction=KEY")
+    conv.add_argument("--codec", choices=sorted(CODEC_IDS), default=DEFAULT_CODEC,
+                      help=f"camera frame codec (default: {DEFAULT_CODEC}; png is lossless)")
+    conv.add_argument("--fps", type=_positive_float, default=None, help="control rate (sources without one)")
+    conv.add_argument("--limit", type=_non_negative, default=0, help="convert the first N episodes (0 = all)")
+    conv.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
+    conv.add_argument("--episodes-per-shard", type=_positive, default=100, help="episodes per tar shard")
+    conv.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     ins = sub.add_parser("inspect", help="print a human summary of a dataset")
     ins.add_argument("dataset", help="dataset directory (holding manifest.json)")
@@ -140,6 +168,30 @@ def _generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _convert(args: argparse.Namespace) -> int:
+    from data_tools.convert import convert
+    from data_tools.convert.common import ConvertOptions, parse_key_overrides
+
+    keys = parse_key_overrides(args.key)
+    if args.instruction_key is not None:
+        if keys.get("instruction", args.instruction_key) != args.instruction_key:
+            raise ValueError(f"--instruction-key {args.instruction_key} contradicts --key "
+                             f"instruction={keys['instruction']}")
+        keys["instruction"] = args.instruction_key
+    opts = ConvertOptions(embodiment=args.embodiment, keys=keys, instruction=args.instruction,
+                          codec=args.codec, fps=args.fps, limit=args.limit)
+    start = time.perf_counter()
+    manifest = convert(args.format, args.src, args.out, opts, overwrite=args.overwrite,
+                       progress=not args.no_progress, episodes_per_shard=args.episodes_per_shard)
+    prov = manifest["provenance"]
+    print(
+        f"converted {manifest['num_episodes']} {args.format} episodes ({manifest['num_frames']} frames) "
+        f"from {args.src} into {len(manifest['shards'])} shards at {args.out} in "
+        f"{time.perf_counter() - start:.1f} s ({prov.get('episodes_per_second', '?')} episodes/s)"
+    )
+    return 0
+
+
 def _inspect(args: argparse.Namespace) -> int:
     from data_tools.inspect_tools import inspect_dataset
 
@@ -161,7 +213,7 @@ def _validate(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `dit-data` console script."""
     args = build_parser().parse_args(argv)
-    handlers = {"generate": _generate, "inspect": _inspect, "validate": _validate}
+    handlers = {"generate": _generate, "convert": _convert, "inspect": _inspect, "validate": _validate}
     try:
         code = handlers[args.command](args)
     except (ValueError, FileNotFoundError, FileExistsError) as e:

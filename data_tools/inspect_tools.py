@@ -233,7 +233,12 @@ def inspect_dataset(dataset_dir: str | Path) -> str:
         f"action_space={emb.get('action_space', '?')} fps={emb.get('fps', '?')} cameras=[{cam_text}]",
         f"episodes    {manifest['num_episodes']}   frames {manifest['num_frames']}   shards {len(manifest['shards'])}",
     ]
-    if prov:
+    if prov and "converter" in prov:  # written by `dit-data convert`
+        out.append(
+            f"provenance  {prov.get('converter')} format={prov.get('format', '?')} "
+            f"source={prov.get('source', '?')} created={prov.get('created', '?')}"
+        )
+    elif prov:
         out.append(
             f"provenance  {prov.get('generator', '?')} seed={prov.get('seed', '?')} "
             f"created={prov.get('created', '?')} failed_episodes={prov.get('failed_episodes', {})}"

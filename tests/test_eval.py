@@ -198,3 +198,28 @@ def test_cli_expert_writes_report(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert "reach-v3" in capsys.readouterr().out
     assert json.loads((tmp_path / "report.json").read_text())["checkpoint"] == "expert"
     assert np.isclose(report["mean_success"], 1.0)
+
+
+def test_metaworld_suite_selects_the_sawyer_on_a_multi_robot_policy() -> None:
+    class TwoRobots(ExpertPolicy):
+        def __init__(self) -> None:
+            super().__init__()
+            self.embodiment_names = ["ur5e_ogbench_scene", "sawyer_metaworld"]
+            self.active = "ur5e_ogbench_scene"  # the last robot used, as after an ogbench-scene evaluation
+            self.seen: list[str] = []
+
+        def select_embodiment(self, name: str) -> None:
+            self.active = name
+
+        def predict_action_chunk(self, obs, instruction):
+            self.seen.append(self.active)
+            return super().predict_action_chunk(obs, instruction)
+
+    policy = TwoRobots()
+    report = evaluate(policy, tasks=["reach-v3"], episodes_per_task=1, workers=1, heldout=False, swap=False,
+                      progress=False)
+    assert report["per_task"] == {"reach-v3": 1.0}
+    assert set(policy.seen) == {"sawyer_metaworld"} and policy.active == "ur5e_ogbench_scene"
+    policy.embodiment_names = ["ur5e_ogbench_scene"]
+    with pytest.raises(ValueError, match="does not serve the embodiment 'sawyer_metaworld'"):
+        evaluate(policy, tasks=["reach-v3"], episodes_per_task=1, workers=1, progress=False)

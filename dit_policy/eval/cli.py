@@ -142,14 +142,16 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
                 f"--inference-steps {args.inference_steps} ignored",
                 file=sys.stderr,
             )
-    if args.suite == "ogbench-scene":
-        from dit_policy.eval.ogbench_suite import use_embodiment
+    from dit_policy.envs.metaworld_env import EMBODIMENT as MW_EMBODIMENT
+    from dit_policy.eval.ogbench_suite import EMBODIMENT_NAME as OGBENCH_ROBOT
+    from dit_policy.eval.runner import use_embodiment
 
-        try:
-            with use_embodiment(policy):
-                pass
-        except ValueError as e:
-            raise _error(str(e)) from None
+    robot = OGBENCH_ROBOT if args.suite == "ogbench-scene" else MW_EMBODIMENT["name"]
+    try:
+        with use_embodiment(policy, robot):
+            pass
+    except ValueError as e:
+        raise _error(str(e)) from None
     name = "expert" if args.policy == "expert" else str(Path(args.checkpoint).resolve())
     report = evaluate(
         policy,

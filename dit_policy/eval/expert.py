@@ -43,6 +43,7 @@ class ExpertPolicy:
         self._task_of = instruction_to_task(tasks)
         self._experts: dict[str, Any] = {}  # task -> metaworld.policies expert, built on first use
         self.action_dim = int(EMBODIMENT["action_dim"])
+        self.embodiment_names = [EMBODIMENT["name"]]
 
     def task_of(self, instruction: str) -> str:
         """The task an instruction names; ValueError for an instruction it does not know."""

@@ -7,8 +7,11 @@ Two evaluations share one pool of OGBench env workers (runner backend "ogbench")
             per-subtask success, Wilson 95% CI (and the same episodes with held-out paraphrases)
   chains    OGBench's five evaluation tasks: the task's initial scene (`set_eval_task_scene`), then the
             instructions of `eval_task_subtasks(task_id)` (train paraphrases) one after the other; each
-            subtask gets `max_steps` steps, the chain stops at the first failure (CALVIN-style). The chain's
-            last goal also needs OGBench's own goal rule (`eval_task_goal_reached`). Reported per task:
+            subtask gets `max_steps` steps, the chain stops at the first failure (CALVIN-style). A goal
+            before the last counts once its check has held for `HOLD_STEPS` steps in a row (a drawer
+            pushed to within tolerance is still moving; switching instructions at the first step inside
+            the tolerance let the next subtask's motion drag it open again). The chain's last goal also
+            needs OGBench's own goal rule (`eval_task_goal_reached`). Reported per task:
             subtasks completed in a row, their mean ("avg_len"), and task success.
 
 Env tasks of the backend: a subtask name (one goal, its prerequisites set after the reset) or "task<k>"
@@ -18,15 +21,15 @@ Env tasks of the backend: a subtask name (one goal, its prerequisites set after 
 
 from __future__ import annotations
 
-import contextlib
 import os
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from dit_policy.envs import ogbench_env as og
+from dit_policy.eval.runner import use_embodiment
 
 SUITE = "ogbench-scene"
 EMBODIMENT_NAME: str = og.EMBODIMENT["name"]  # "ur5e_ogbench_scene"
@@ -35,6 +38,7 @@ CHAIN_TASK_IDS: tuple[int, ...] = tuple(sorted(og.EVAL_TASKS))
 _CHAIN_SEED_OFFSET = 5_000_000  # chain episodes draw eval seeds far from the subtask episodes
 
 PREREQUISITES = og.PREREQUISITES
+HOLD_STEPS = 10  # chain goals but the last must hold this many env steps in a row before the next instruction
 
 
 def chain_env_task(task_id: int) -> str:
@@ -64,6 +68,7 @@ class _SceneSlot:
         self.goals, self.task_id = _goals(env_task)
         self.env = og.make_env()
         self.stage = 0
+        self.held = 0  # consecutive steps the current goal's check has held
 
 
 class _Backend:
@@ -76,7 +81,7 @@ class _Backend:
     @staticmethod
     def reset(slot: _SceneSlot, seed: int) -> np.ndarray:
         og.reset(slot.env, seed)
-        slot.stage = 0
+        slot.stage = slot.held = 0
         if slot.task_id is None:
             state, _ = og.set_scene(slot.env, **PREREQUISITES[slot.goals[0]])
         else:
@@ -91,9 +96,15 @@ class _Backend:
         if slot.stage >= len(slot.goals):
             return state, False
         ok = og.subtask_success(slot.env, slot.goals[slot.stage])
-        if ok and slot.task_id is not None and slot.stage == len(slot.goals) - 1:
-            ok = og.eval_task_goal_reached(slot.env, slot.task_id)
-        slot.stage += int(ok)
+        if slot.task_id is not None:
+            if slot.stage == len(slot.goals) - 1:
+                ok = ok and og.eval_task_goal_reached(slot.env, slot.task_id)
+            else:
+                slot.held = slot.held + 1 if ok else 0
+                ok = slot.held >= HOLD_STEPS
+        if ok:
+            slot.stage += 1
+            slot.held = 0
         return state, ok
 
     @staticmethod
@@ -216,29 +227,6 @@ def resolve_subtasks(tasks: Sequence[str] | None = None) -> tuple[str, ...]:
     return tasks
 
 
-@contextlib.contextmanager
-def use_embodiment(policy: Any, name: str = EMBODIMENT_NAME) -> Iterator[None]:
-    """Select embodiment `name` on a multi-robot policy for the block (restored after); ValueError if the
-    policy does not serve it."""
-    names = getattr(policy, "embodiment_names", None)
-    if names is None:
-        emb = getattr(policy, "embodiment", None)
-        names = [emb["name"]] if isinstance(emb, dict) and "name" in emb else []
-    if name not in list(names):
-        raise ValueError(
-            f"{type(policy).__name__} does not serve the embodiment '{name}' (it serves {list(names)})"
-        )
-    select = getattr(policy, "select_embodiment", None)
-    previous = getattr(policy, "active", None)
-    if select is not None:
-        select(name)
-    try:
-        yield
-    finally:
-        if select is not None and previous is not None and previous != name:
-            select(previous)
-
-
 def build_subtask_episodes(subtasks: Sequence[str], episodes_per_task: int, seed: int, split: str = "train"):
     """Single-subtask episodes: eval seeds per subtask, paraphrases of `split` round-robin."""
     from dit_policy.eval.runner import Episode
@@ -306,7 +294,7 @@ def evaluate_ogbench(
     t_start = time.perf_counter()
     wall: dict[str, float] = {}
     runs: dict[str, list] = {}
-    with use_embodiment(policy), EnvPool(workers, backend="ogbench") as pool:
+    with use_embodiment(policy, EMBODIMENT_NAME), EnvPool(workers, backend="ogbench") as pool:
         for kind in kinds:
             t0 = time.perf_counter()
             if kind == "chains":

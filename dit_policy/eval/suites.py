@@ -19,9 +19,24 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from dit_policy.envs.metaworld_env import INSTRUCTIONS, MAX_EPISODE_STEPS, SUITES, episode_seed, suite_tasks
+from dit_policy.envs.metaworld_env import (
+    EMBODIMENT,
+    INSTRUCTIONS,
+    MAX_EPISODE_STEPS,
+    SUITES,
+    episode_seed,
+    suite_tasks,
+)
 from dit_policy.eval.report import format_table, write_report
-from dit_policy.eval.runner import ChunkPolicy, EnvPool, Episode, EpisodeResult, policy_views, run_episodes
+from dit_policy.eval.runner import (
+    ChunkPolicy,
+    EnvPool,
+    Episode,
+    EpisodeResult,
+    policy_views,
+    run_episodes,
+    use_embodiment,
+)
 from dit_policy.eval.video import video_name, write_video
 
 __all__ = [
@@ -223,7 +238,7 @@ def evaluate(
     wall: dict[str, float] = {}
     runs: dict[str, list[EpisodeResult]] = {}
     kinds = ["main"] + (["heldout"] if heldout else []) + (["swap"] if do_swap else [])
-    with EnvPool(workers) as pool:
+    with use_embodiment(policy, EMBODIMENT["name"]), EnvPool(workers) as pool:
         for kind in kinds:
             t0 = time.perf_counter()
             episodes = build_episodes(task_list, episodes_per_task, seed, kind)
