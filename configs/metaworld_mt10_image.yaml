@@ -1,6 +1,8 @@
-# MT10 from 128 px images + state: two cameras through one shared ResNet-18 (GroupNorm, from scratch), with
-# train-only crop/colour augmentation. Generates its own demos with cameras (h264) if data/mt10_img is empty.
-# On the 2-core CPU a step costs far more than the state-only job: use a GPU (launch/gpu_1.yaml) for real runs.
+# MT10 from 128 px images + state: two cameras (corner2, gripperPOV) through one shared timm MobileNetV3-Small
+# (GroupNorm, trained from scratch, nothing frozen), with train-only crop/colour augmentation. Generates its
+# own demos with cameras (h264) if data/mt10_img is empty (100 per task: about 25 min on 2 cores).
+# Sized for a 2-core CPU: 1500 steps of 128 samples, about 55 min of training. On a GPU, try
+# policy.vision.model=resnet18 train.batch_size=256 train.steps=20000 (launch/gpu_1.yaml).
 name: mt10_image
 logger: wandb
 data:
@@ -10,7 +12,7 @@ data:
   generate:
     enabled: true
     suite: mt10
-    episodes_per_task: 50
+    episodes_per_task: 100
     workers: 2
     cameras: [corner2, gripperPOV]
     image_size: 128
@@ -24,21 +26,21 @@ policy:
   action_exec: 8
   dit: {size: s}
   vision:
-    model: resnet18
-    pretrained: "false"     # or a local .safetensors file of resnet18 weights, or "true" for the hub
+    model: mobilenetv3_small_100
+    pretrained: "false"     # or a local .safetensors file of its weights, or "true" for the hub
     freeze: none
     norm: auto
     shared: true
     image_size: 128
     cameras: [corner2, gripperPOV]
 train:
-  steps: 20000
-  batch_size: 64
-  lr: 3.0e-4
-  warmup_steps: 500
-  ema_decay: 0.999
+  steps: 1500
+  batch_size: 128
+  lr: 1.0e-3
+  warmup_steps: 100
+  ema_decay: 0.995
   log_every: 50
-  ckpt_every: 2000
+  ckpt_every: 500
 eval:
   after_train: true
   suite: metaworld-mt10

@@ -15,6 +15,8 @@ from omegaconf.errors import OmegaConfBaseException
 from dit_policy.models.vision import VisionConfig
 
 NORM_MODES = ("mean_std", "min_max", "quantile", "identity")
+FINETUNE_MODES = ("full", "adapters", "adapters_and_head", "lora")
+GENERATE_SOURCES = ("metaworld", "ogbench")
 
 
 class ConfigError(ValueError):
@@ -31,7 +33,8 @@ class GenerateConfig:
     """How the default job generates demonstrations when `data.root` has none.
 
     Args:
-        enabled: generate MetaWorld demos into `data.root` if it holds no manifest.json.
+        enabled: generate demos into `data.root` if it holds no manifest.json.
+        source: metaworld (scripted experts per task) | ogbench (scene-v0 chains of oracle subtasks).
         suite: MetaWorld suite name (e.g. mt10).
         episodes_per_task: successful expert episodes per task.
         workers: parallel generator processes.
@@ -40,9 +43,12 @@ class GenerateConfig:
         cameras: cameras to render into the demos (empty = state only), e.g. [corner2, gripperPOV].
         image_size: rendered square image side.
         codec: frame codec of the cameras (h264 | jpeg | png).
+        episodes: ogbench: play episodes (chains of `subtasks_per_episode` subtasks) to write.
+        subtasks_per_episode: ogbench: subtasks chained per episode.
     """
 
     enabled: bool = False
+    source: str = "metaworld"
     suite: str = "mt10"
     episodes_per_task: int = 50
     workers: int = 2
@@ -51,6 +57,13 @@ class GenerateConfig:
     cameras: list[str] = field(default_factory=list)
     image_size: int = 128
     codec: str = "h264"
+    episodes: int = 100
+    subtasks_per_episode: int = 4
+
+    def __post_init__(self) -> None:
+        _check(self.source in GENERATE_SOURCES, "data.generate.source", f"must be one of {GENERATE_SOURCES}")
+        _check(self.episodes >= 1, "data.generate.episodes", "must be >= 1")
+        _check(self.subtasks_per_episode >= 1, "data.generate.subtasks_per_episode", "must be >= 1")
 
 
 @dataclass
@@ -282,6 +295,28 @@ class EvalConfig:
 
 
 @dataclass
+class FinetuneConfig:
+    """What trains when a run starts from a pretrained checkpoint (`init_from`); see dit_policy.models.finetune.
+
+    Args:
+        mode: full (everything) | adapters (only the new robots' adapters) | adapters_and_head (those plus the
+            trunk's final AdaLN modulation, `trunk.final_adaLN`) | lora (peft LoRA on the trunk's attention and
+            FFN Linear layers plus the new adapters; merged into plain weights in every saved checkpoint).
+        lora_rank: LoRA rank r (mode lora).
+        lora_alpha: LoRA alpha (the update is scaled by alpha / r).
+    """
+
+    mode: str = "full"
+    lora_rank: int = 8
+    lora_alpha: float = 16.0
+
+    def __post_init__(self) -> None:
+        _check(self.mode in FINETUNE_MODES, "finetune.mode", f"must be one of {FINETUNE_MODES}")
+        _check(self.lora_rank >= 1, "finetune.lora_rank", "must be >= 1")
+        _check(self.lora_alpha > 0, "finetune.lora_alpha", "must be > 0")
+
+
+@dataclass
 class Config:
     """One experiment.
 
@@ -290,12 +325,17 @@ class Config:
         run_root: parent of run dirs.
         logger: wandb | none (wandb runs offline unless WANDB_MODE says otherwise).
         resume: continue from the newest checkpoint of the run dir.
+        init_from: start from this pretrained checkpoint (a checkpoint dir such as runs/X/checkpoints/last, an
+            exported save_pretrained dir, or a run dir = its newest checkpoint); "" = train from scratch.
+        finetune: what trains when `init_from` is set.
     """
 
     name: str = "default"
     run_root: str = "runs"
     logger: str = "wandb"
     resume: bool = False
+    init_from: str = ""
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
     data: DataConfig = field(default_factory=DataConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
@@ -304,6 +344,10 @@ class Config:
     def __post_init__(self) -> None:
         _check(self.logger in ("wandb", "none"), "logger", "must be 'wandb' or 'none'")
         _check(bool(self.name) and "/" not in self.name, "name", "must be a non-empty name without '/'")
+        _check(self.finetune.mode == "full" or bool(self.init_from), "finetune.mode",
+               f"'{self.finetune.mode}' freezes pretrained weights, so it needs init_from (a checkpoint)")
+        _check(self.finetune.mode in ("full", "adapters") or self.policy.type == "dit", "finetune.mode",
+               f"'{self.finetune.mode}' needs policy.type=dit (it acts on the DiT trunk)")
 
     @property
     def run_dir(self) -> Path:

@@ -227,8 +227,8 @@ def collate_windows(items: list[dict], embodiments: list[str], state_dim: int, a
     if with_images:
         if with_images != len(items):
             raise ValueError("a batch mixes windows with and without camera images")
-        seeds = [(rng or random).randrange(2**31) for _ in items]
-        batch["obs"]["images"] = stack_images(items, augment, seeds)  # {cam: (B, To, 3, h, w) uint8}
+        seed = (rng or random).randrange(2**31)  # the batch's augmentation draws
+        batch["obs"]["images"] = stack_images(items, augment, seed)  # {cam: (B, To, 3, h, w) uint8}
     return batch
 
 

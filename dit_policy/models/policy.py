@@ -337,6 +337,10 @@ class Policy(nn.Module):
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
         sd = state_dict if state_dict is not None else self.state_dict()
+        if any(k.startswith("trunk.") and ".lora_A." in k for k in sd):
+            from dit_policy.models.finetune import merge_trunk_lora  # local: finetune imports this module
+
+            sd = merge_trunk_lora(self, sd)  # a LoRA fine-tune saves plain weights: from_pretrained needs no peft
         save_file({k: v.detach().cpu().contiguous() for k, v in sd.items()}, str(path / "model.safetensors"))
         meta = {"policy": asdict(self.cfg), "embodiments": list(self.embodiments.values())}
         (path / "config.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
@@ -347,25 +351,8 @@ class Policy(nn.Module):
     def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu") -> Policy:
         """Load a policy saved by `save_pretrained` (or a training checkpoint dir)."""
         path = Path(path)
-        if not path.is_dir():
-            raise FileNotFoundError(f"checkpoint dir not found: {path}")
-        for name in ("model.safetensors", "config.yaml", "normalization.json"):
-            if not (path / name).is_file():
-                raise FileNotFoundError(f"checkpoint {path} lacks {name}")
-        try:
-            meta = yaml.safe_load((path / "config.yaml").read_text())
-            pcfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(PolicyConfig), meta["policy"]))
-            pcfg.vision.pretrained = "false"  # the checkpoint holds the trained backbone
-            embodiments = list(meta["embodiments"])
-            norms = json.loads((path / "normalization.json").read_text())
-            normalizers = {e["name"]: Normalizer.from_dict(norms[e["name"]]) for e in embodiments}
-        except Exception as err:  # noqa: BLE001 - any parse failure means a corrupt checkpoint
-            raise ValueError(f"corrupt checkpoint metadata in {path}: {str(err).splitlines()[0]}") from None
+        pcfg, embodiments, normalizers, sd = read_checkpoint(path)
         policy = cls(pcfg, embodiments, normalizers)
-        try:
-            sd = load_file(str(path / "model.safetensors"))
-        except (SafetensorError, OSError, ValueError) as err:
-            raise ValueError(f"corrupt checkpoint file {path / 'model.safetensors'}: {err}") from None
         own = policy.state_dict()
         missing, unexpected = sorted(set(own) - set(sd)), sorted(set(sd) - set(own))
         bad = [k for k in own if k in sd and own[k].shape != sd[k].shape]
@@ -374,3 +361,30 @@ class Policy(nn.Module):
                              f"unexpected={unexpected[:5]} shape_mismatch={bad[:5]}")
         policy.load_state_dict(sd)
         return policy.to(device).eval()
+
+
+def read_checkpoint(path: str | Path) -> tuple[PolicyConfig, list[dict], dict[str, Normalizer], dict]:
+    """(policy config, embodiment specs, normalizers, state_dict) of a `save_pretrained` / checkpoint dir.
+
+    A missing dir or file raises FileNotFoundError, unreadable contents ValueError; one line naming the path.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise FileNotFoundError(f"checkpoint dir not found: {path}")
+    for name in ("model.safetensors", "config.yaml", "normalization.json"):
+        if not (path / name).is_file():
+            raise FileNotFoundError(f"checkpoint {path} lacks {name}")
+    try:
+        meta = yaml.safe_load((path / "config.yaml").read_text())
+        pcfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(PolicyConfig), meta["policy"]))
+        pcfg.vision.pretrained = "false"  # the checkpoint holds the trained backbone
+        embodiments = list(meta["embodiments"])
+        norms = json.loads((path / "normalization.json").read_text())
+        normalizers = {e["name"]: Normalizer.from_dict(norms[e["name"]]) for e in embodiments}
+    except Exception as err:  # noqa: BLE001 - any parse failure means a corrupt checkpoint
+        raise ValueError(f"corrupt checkpoint metadata in {path}: {str(err).splitlines()[0]}") from None
+    try:
+        sd = load_file(str(path / "model.safetensors"))
+    except (SafetensorError, OSError, ValueError) as err:
+        raise ValueError(f"corrupt checkpoint file {path / 'model.safetensors'}: {err}") from None
+    return pcfg, embodiments, normalizers, sd

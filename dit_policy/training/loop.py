@@ -54,21 +54,29 @@ def lr_lambda(warmup: int, total: int, min_ratio: float):
 
 def ensure_datasets(cfg: Config, accelerator: Accelerator) -> tuple[list[str], list[dict], list[float]]:
     """Roots, manifests and weights of the training data: `data.sources`, else `data.root`, which is
-    generated first (MetaWorld demos) when absent and `data.generate.enabled`."""
+    generated first (MetaWorld demos, or OGBench scene play data) when absent and `data.generate.enabled`."""
     from data_tools.shards import load_manifest
 
     root = Path(cfg.data.root)
     gen = cfg.data.generate
     if not cfg.data.sources and accelerator.is_main_process and not (root / "manifest.json").is_file() \
             and gen.enabled:
-        from data_tools.metaworld_gen import generate_metaworld
-
-        print(f"No dataset at {root}: generating MetaWorld {gen.suite} demos "
-              f"({gen.episodes_per_task} episodes per task, {gen.workers} workers) ...", flush=True)
         t0 = time.time()
-        generate_metaworld(root, suite=gen.suite, episodes_per_task=gen.episodes_per_task,
-                           workers=gen.workers, seed=gen.seed, tasks=gen.tasks, cameras=gen.cameras or None,
-                           image_size=gen.image_size, codec=gen.codec)
+        if gen.source == "ogbench":
+            from data_tools.ogbench_gen import generate_ogbench
+
+            print(f"No dataset at {root}: generating OGBench scene play data ({gen.episodes} episodes of "
+                  f"{gen.subtasks_per_episode} subtasks, {gen.workers} workers) ...", flush=True)
+            generate_ogbench(root, env="scene", episodes=gen.episodes, workers=gen.workers, seed=gen.seed,
+                             subtasks_per_episode=gen.subtasks_per_episode)
+        else:
+            from data_tools.metaworld_gen import generate_metaworld
+
+            print(f"No dataset at {root}: generating MetaWorld {gen.suite} demos "
+                  f"({gen.episodes_per_task} episodes per task, {gen.workers} workers) ...", flush=True)
+            generate_metaworld(root, suite=gen.suite, episodes_per_task=gen.episodes_per_task,
+                               workers=gen.workers, seed=gen.seed, tasks=gen.tasks, cameras=gen.cameras or None,
+                               image_size=gen.image_size, codec=gen.codec)
         print(f"Generated {root} in {time.time() - t0:.1f} s", flush=True)
     accelerator.wait_for_everyone()
     if cfg.data.sources:
@@ -165,7 +173,14 @@ def train(cfg: Config) -> dict:
     specs, normalizers = embodiments_and_normalizers(manifests, cfg.data.state_norm, cfg.data.action_norm)
 
     set_seed(cfg.train.seed)  # identical init on every rank
-    policy = Policy(cfg.policy, specs, normalizers)
+    resume_ckpt = latest_checkpoint(run_dir) if cfg.resume else None
+    if cfg.init_from:  # a pretrained trunk (+ old robots), new robots' adapters, cfg.finetune.mode applied
+        from dit_policy.models.finetune import build_finetune_policy
+
+        policy = build_finetune_policy(cfg, specs, normalizers, run_dir, resume_ckpt, accelerator.is_main_process)
+        normalizers = policy.normalizers  # the checkpoint's robots keep their stats
+    else:
+        policy = Policy(cfg.policy, specs, normalizers)
     if cfg.train.compile and hasattr(policy, "trunk"):
         policy.trunk.compile()
     params = [p for p in policy.parameters() if p.requires_grad]
@@ -174,6 +189,7 @@ def train(cfg: Config) -> dict:
     scheduler = LambdaLR(optimizer, lr_lambda(cfg.train.warmup_steps, cfg.train.steps, cfg.train.min_lr_ratio))
     policy, optimizer = accelerator.prepare(policy, optimizer)
     raw = accelerator.unwrap_model(policy)
+    policy_names = list(raw.embodiment_names)  # embodiment_id order (a fine-tune puts the checkpoint's first)
     ema = None
     if cfg.train.ema_decay > 0:
         ema = EMAModel(raw.parameters(), decay=cfg.train.ema_decay, use_ema_warmup=True, power=2 / 3)
@@ -183,7 +199,7 @@ def train(cfg: Config) -> dict:
 
     start_step = 0
     if cfg.resume:
-        ckpt = latest_checkpoint(run_dir)
+        ckpt = resume_ckpt
         if ckpt is not None:
             start_step = load_checkpoint(accelerator, ckpt)
             accelerator.print(f"Resumed from {ckpt} at step {start_step}")
@@ -192,7 +208,7 @@ def train(cfg: Config) -> dict:
     if start_step == 0:  # per-rank noise streams; a resumed run continues the restored RNG state instead
         set_seed(cfg.train.seed, device_specific=True)
 
-    stream = build_stream(roots, manifests, weights, cfg.data.balance, normalizers, [e["name"] for e in specs],
+    stream = build_stream(roots, manifests, weights, cfg.data.balance, normalizers, policy_names,
                           cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size,
                           cfg.data.shuffle_buffer, seed=cfg.train.seed, cameras=cfg.policy.vision.cameras,
                           augment=cfg.data.augment)

@@ -1,0 +1,44 @@
+# Fine-tune the MetaWorld MT10 policy (Sawyer, 39-D state, 4-D action) on a new robot: OGBench scene (UR5e,
+# 40-D state, 5-D action) from a small dataset, ~10 demos per subtask (30 play episodes x 4 subtasks over the
+# 11 subtasks). The UR5e gets new adapters; the pretrained trunk is frozen except its output head
+# (trunk.final_adaLN); the Sawyer adapter and stats are kept, so the checkpoint still serves MT10.
+# Needs the default job's checkpoint first (`accelerate launch train.py`); generates data/scene_small if absent.
+# The policy settings below must match the checkpoint's (they are the default job's).
+name: finetune_scene
+logger: wandb
+init_from: runs/mt10_default/checkpoints/last
+finetune:
+  mode: adapters_and_head   # full | adapters | adapters_and_head | lora
+  lora_rank: 8
+  lora_alpha: 16
+data:
+  root: data/scene_small
+  num_workers: 1
+  shuffle_buffer: 10000
+  generate:
+    enabled: true
+    source: ogbench
+    episodes: 30
+    subtasks_per_episode: 4
+    workers: 2
+    seed: 0
+policy:
+  type: dit
+  obs_horizon: 1
+  action_horizon: 16
+  action_exec: 8
+  dit: {size: s}
+train:
+  steps: 1000
+  batch_size: 256
+  lr: 1.0e-3
+  warmup_steps: 50
+  ema_decay: 0.995
+  log_every: 50
+  ckpt_every: 500
+eval:
+  after_train: true
+  suite: ogbench-scene
+  episodes_per_task: 10
+  seed: 0
+  workers: 2
