@@ -1,8 +1,9 @@
 """`dit-data`: generate, convert, inspect and validate episode-shard datasets.
 
     dit-data generate metaworld --suite mt10 --episodes-per-task 50 --out data/mt10 [--workers 4]
+    dit-data generate metaworld ... [--cameras corner2,gripperPOV --image-size 128 --codec h264]
     dit-data generate ogbench --env scene --episodes 500 --out data/scene [--workers 4]
-        [--cameras corner2,gripperPOV --image-size 128 --codec h264]
+        [--cameras front --image-size 128 --codec h264]
     dit-data convert lerobot path/to/lerobot_dataset --out data/mine [--key state=observation.state]
         [--embodiment NAME --instruction TEXT --codec h264|jpeg|png --limit N]   (also hdf5, zarr, calvin)
     dit-data inspect data/mt10
@@ -20,6 +21,7 @@ from collections.abc import Sequence
 from data_tools.convert import FORMATS
 from dit_policy.data.codecs import CODEC_IDS, DEFAULT_CODEC
 from dit_policy.envs.metaworld_env import CAMERAS
+from dit_policy.envs.ogbench_env import CAMERAS as OG_CAMERAS
 
 
 def _positive(text: str) -> int:
@@ -85,6 +87,11 @@ def build_parser() -> argparse.ArgumentParser:
     ogb.add_argument("--episodes-per-shard", type=_positive, default=100, help="episodes per tar shard")
     ogb.add_argument("--oracle", choices=["plan", "markov"], default="plan",
                      help="OGBench oracles: plan (smooth 'play' data, default) or markov (closed-loop)")
+    ogb.add_argument("--cameras", type=_camera_list, default=None,
+                     help=f"render these cameras each step, comma-separated (all: {','.join(OG_CAMERAS)})")
+    ogb.add_argument("--image-size", type=_positive, default=128, help="camera image height=width (default: 128)")
+    ogb.add_argument("--codec", choices=sorted(CODEC_IDS), default=DEFAULT_CODEC,
+                     help=f"camera frame codec (default: {DEFAULT_CODEC}; jpeg needs no PyAV, png is lossless)")
     ogb.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     ogb.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -121,7 +128,8 @@ def _generate_ogbench(args: argparse.Namespace) -> int:
         manifest = generate_ogbench(
             args.out, env=args.env, episodes=args.episodes, workers=args.workers, seed=args.seed,
             subtasks_per_episode=args.subtasks_per_episode, episodes_per_shard=args.episodes_per_shard,
-            overwrite=args.overwrite, progress=not args.no_progress, oracle=args.oracle,
+            overwrite=args.overwrite, progress=not args.no_progress, oracle=args.oracle, cameras=args.cameras,
+            image_size=args.image_size, codec=args.codec,
         )
     except GenerationError as e:
         raise SystemExit(f"dit-data: error: {e}") from None

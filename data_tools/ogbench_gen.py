@@ -17,6 +17,14 @@ episodes are recorded in the manifest's provenance. Held-out paraphrases never a
 Every random draw (scene, subtask choice, paraphrase, cube target, oracle noise) is seeded from the
 episode's reset seed, so episode i is the same for any number of workers; the first `episodes` kept
 indices are written in index order.
+
+With `cameras` (`ogbench_env.CAMERAS`: front, front_pixels), every step's frame of each camera is rendered
+offscreen (`ogbench_env.make_renderer`, the fast flags of `dit_policy.envs.render`) right before the oracle's
+action is executed, so frame t shows state t; the frames of a discarded failed subtask are discarded with
+its states. Like `metaworld_gen`, each camera's frames are encoded by the worker into one file per episode
+(`dit_policy.data.codecs`) stored under `codecs.file_name(camera, codec)` (e.g. `front.h264s`), and the
+manifest's embodiment lists `cameras: [{name, height, width, codec, file}]`. Rendering draws no random
+numbers, so the states and actions are the same bytes with or without cameras.
 """
 
 from __future__ import annotations
@@ -24,11 +32,12 @@ from __future__ import annotations
 import importlib.metadata
 import math
 import multiprocessing as mp
+import os
 import signal
 import sys
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -38,6 +47,7 @@ from tqdm import tqdm
 
 import dit_policy
 from data_tools.shards import Episode, check_output_dir, write_dataset
+from dit_policy.data import codecs
 from dit_policy.envs import ogbench_env as og
 
 CHUNK_EPISODES = 4  # episode indices per work item; fixed so scheduling never depends on the worker count
@@ -78,10 +88,15 @@ class ChainRollout:
     steps: int = 0  # env steps simulated, including those of a discarded failed subtask
     seconds: float = 0.0
     extra: dict = field(default_factory=dict)
+    frames: dict[str, bytes] = field(default_factory=dict)  # camera -> encoded [T, h, w, 3] (kept prefix)
 
 
-def rollout_chain(env, oracles: dict, episode: int, seed: int, subtasks_per_episode: int) -> ChainRollout:
-    """Roll out the chain of episode index `episode` (see the module docstring)."""
+def rollout_chain(env, oracles: dict, episode: int, seed: int, subtasks_per_episode: int, renderer=None,
+                  codec: str = codecs.DEFAULT_CODEC) -> ChainRollout:
+    """Roll out the chain of episode index `episode` (see the module docstring).
+
+    With a `renderer`, its cameras are rendered before every action and the kept prefix is encoded with `codec`.
+    """
     start_time = time.perf_counter()
     reset_seed = og.episode_seed("train", seed, episode)
     rng = np.random.default_rng(reset_seed)
@@ -89,6 +104,7 @@ def rollout_chain(env, oracles: dict, episode: int, seed: int, subtasks_per_epis
     actions: list[np.ndarray] = []
     segments: list[dict] = []
     attempted: list[str] = []
+    images: dict[str, list[np.ndarray]] = {c: [] for c in (renderer.cameras if renderer else ())}
     failed, unhealthy, steps = None, False, 0
     with og.seeded_global_rng(reset_seed):  # the OGBench oracles draw from NumPy's global RNG
         state, _ = og.reset(env, reset_seed)
@@ -99,7 +115,7 @@ def rollout_chain(env, oracles: dict, episode: int, seed: int, subtasks_per_epis
             train = og.instructions(subtask, "train")
             instruction = train[int(rng.integers(len(train)))]
             attempted.append(subtask)
-            result, state = og.run_subtask(env, oracles, subtask, state, rng)
+            result, state = og.run_subtask(env, oracles, subtask, state, rng, renderer=renderer)
             steps += len(result.actions)
             if not result.success:
                 failed, unhealthy = subtask, not result.healthy
@@ -115,6 +131,9 @@ def rollout_chain(env, oracles: dict, episode: int, seed: int, subtasks_per_epis
             )
             states.append(result.states)
             actions.append(result.actions)
+            for cam, frames in (result.frames or {}).items():
+                images[cam].append(frames)  # (T_k, h, w, 3)
+    encoded = {c: codecs.encode_frames(np.concatenate(v), codec) for c, v in images.items()} if segments else {}
     empty_s = np.zeros((0, og.EMBODIMENT["state_dim"]), np.float32)
     empty_a = np.zeros((0, og.EMBODIMENT["action_dim"]), np.float32)
     return ChainRollout(
@@ -128,10 +147,12 @@ def rollout_chain(env, oracles: dict, episode: int, seed: int, subtasks_per_epis
         failed_unhealthy=unhealthy,
         steps=steps,
         seconds=time.perf_counter() - start_time,
+        frames=encoded,
     )
 
 
 _ENV_CACHE: dict[tuple, tuple] = {}  # per process: (env, oracle kind) -> (env, oracles), built on first use
+_RENDERER_CACHE: dict[tuple, object] = {}  # per process: (env, oracle kind, cameras, size) -> renderer
 
 
 def _env_and_oracles(env_name: str, oracle: str) -> tuple:
@@ -141,11 +162,29 @@ def _env_and_oracles(env_name: str, oracle: str) -> tuple:
     return _ENV_CACHE[(env_name, oracle)]
 
 
-def _run_chunk(work: tuple[str, str, int, int, int, int]) -> list[ChainRollout]:
-    """Worker entry point: roll out episode indices [start, stop)."""
-    env_name, oracle, start, stop, seed, k = work
+def _renderer(env_name: str, oracle: str, cameras: tuple[str, ...], size: int):
+    """The renderer of the cached env (one GL context per process: every chunk uses the same env)."""
+    if not cameras:
+        return None
+    key = (env_name, oracle, cameras, size)
+    if key not in _RENDERER_CACHE:
+        _RENDERER_CACHE[key] = og.make_renderer(_env_and_oracles(env_name, oracle)[0], list(cameras), size)
+    return _RENDERER_CACHE[key]
+
+
+def _clear_caches() -> None:
+    for renderer in _RENDERER_CACHE.values():
+        renderer.close()
+    _RENDERER_CACHE.clear()
+    _ENV_CACHE.clear()
+
+
+def _run_chunk(work: tuple) -> list[ChainRollout]:
+    """Worker entry point: roll out episode indices [start, stop) (rendering `cameras`, if any)."""
+    env_name, oracle, start, stop, seed, k, cameras, size, codec = work
     env, oracles = _env_and_oracles(env_name, oracle)
-    return [rollout_chain(env, oracles, ep, seed, k) for ep in range(start, stop)]
+    renderer = _renderer(env_name, oracle, cameras, size)
+    return [rollout_chain(env, oracles, ep, seed, k, renderer, codec) for ep in range(start, stop)]
 
 
 def _worker_init() -> None:
@@ -156,7 +195,8 @@ def _pool(workers: int):
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
     ctx = mp.get_context(method)
     if method == "forkserver":
-        ctx.set_forkserver_preload(["ogbench.manipspace.envs.scene_env", "data_tools.ogbench_gen"])
+        # triton before OGBench: dm_control opens EGL at import (MUJOCO_GL=egl), see ogbench_env.make_env
+        ctx.set_forkserver_preload(["triton", "ogbench.manipspace.envs.scene_env", "data_tools.ogbench_gen"])
     return ctx.Pool(workers, initializer=_worker_init)
 
 
@@ -168,6 +208,9 @@ def collect_chains(
     workers: int = 1,
     oracle: str = "plan",
     progress: bool = True,
+    cameras: tuple[str, ...] = (),
+    image_size: int = 128,
+    codec: str = codecs.DEFAULT_CODEC,
 ) -> tuple[list[ChainRollout], list[ChainRollout]]:
     """The first `episodes` kept chains (index order), and every attempted chain below the last kept index.
 
@@ -197,7 +240,8 @@ def collect_chains(
             rate = kept() / next_index if next_index else 1.0
             stop = min(attempts_cap, next_index + math.ceil(1.05 * missing / max(rate, 0.25)))
             work = [
-                (env, oracle, s, min(s + CHUNK_EPISODES, stop), seed, subtasks_per_episode)
+                (env, oracle, s, min(s + CHUNK_EPISODES, stop), seed, subtasks_per_episode, tuple(cameras),
+                 image_size, codec)
                 for s in range(next_index, stop, CHUNK_EPISODES)
             ]
             next_index = stop
@@ -216,14 +260,15 @@ def collect_chains(
             pool.terminate()
             pool.join()
         else:
-            _ENV_CACHE.clear()  # don't keep MuJoCo envs alive in a caller's process
+            _clear_caches()  # don't keep MuJoCo envs or GL contexts alive in a caller's process
     ordered = [done[i] for i in sorted(done)]
     keep = [r for r in ordered if r.segments][:episodes]
     last = keep[-1].episode
     return keep, [r for r in ordered if r.episode <= last]
 
 
-def _episodes(kept: list[ChainRollout], dataset: str, oracle: str) -> Iterator[Episode]:
+def _episodes(kept: list[ChainRollout], dataset: str, oracle: str, codec: str = codecs.DEFAULT_CODEC
+              ) -> Iterator[Episode]:
     for r in kept:
         meta = {
             "dataset": dataset,
@@ -239,7 +284,8 @@ def _episodes(kept: list[ChainRollout], dataset: str, oracle: str) -> Iterator[E
             "subtasks_attempted": r.attempted,
             "truncated_at": r.failed,
         }
-        yield Episode(key=f"scene__{r.episode:06d}", meta=meta, state=r.state, action=r.action)
+        extras = {codecs.file_name(cam, codec): data for cam, data in r.frames.items()}
+        yield Episode(key=f"scene__{r.episode:06d}", meta=meta, state=r.state, action=r.action, extras=extras)
 
 
 def _summary(attempted: list[ChainRollout], kept: list[ChainRollout], wall: float) -> dict:
@@ -282,11 +328,16 @@ def generate_ogbench(
     overwrite: bool = False,
     progress: bool = True,
     oracle: str = "plan",
+    cameras: Sequence[str] | None = None,
+    image_size: int = 128,
+    codec: str = codecs.DEFAULT_CODEC,
 ) -> dict:
     """Generate `episodes` OGBench play episodes of `env` into `out_dir`; return the written manifest.
 
-    `workers=None` uses up to 8 CPUs. Raises ValueError for bad arguments, FileExistsError if `out_dir` is
-    non-empty and not `overwrite`, and GenerationError if the oracles fail far too often.
+    `cameras` (names from `ogbench_env.CAMERAS`, e.g. ["front"]) adds each step's `image_size` x `image_size`
+    RGB frames, one `codec` file per camera per episode (see the module doc). `workers=None` uses up to 8 CPUs.
+    Raises ValueError for bad arguments, FileExistsError if `out_dir` is non-empty and not `overwrite`, and
+    GenerationError if the oracles fail far too often.
     """
     if env not in og.ENV_NAMES:
         raise ValueError(f"unknown OGBench env '{env}', expected one of {list(og.ENV_NAMES)}")
@@ -299,6 +350,15 @@ def generate_ogbench(
     if episodes_per_shard < 1:
         raise ValueError(f"episodes_per_shard must be >= 1, got {episodes_per_shard}")
     og.episode_seed("train", seed, 0)  # validates the seed range
+    cameras = list(cameras or [])
+    if cameras:
+        unknown = [c for c in cameras if c not in og.CAMERAS]
+        if unknown or len(set(cameras)) != len(cameras):
+            raise ValueError(f"cameras must be distinct OGBench scene cameras {list(og.CAMERAS)}, got {cameras}")
+        if not 8 <= image_size <= 1024:
+            raise ValueError(f"image_size must be in [8, 1024] pixels, got {image_size}")
+        codecs.check_encodable(codec, image_size, image_size)
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, inherited by the workers
     if workers is None:
         workers = min(mp.cpu_count(), 8)
     if workers < 1:
@@ -307,7 +367,8 @@ def generate_ogbench(
 
     dataset = f"ogbench_{env}"
     start = time.perf_counter()
-    kept, attempted = collect_chains(episodes, env, seed, subtasks_per_episode, workers, oracle, progress)
+    kept, attempted = collect_chains(episodes, env, seed, subtasks_per_episode, workers, oracle, progress,
+                                     tuple(cameras), image_size, codec)
     provenance = {
         "generator": "data_tools.ogbench_gen",
         "dit_policy_version": dit_policy.__version__,
@@ -324,14 +385,27 @@ def generate_ogbench(
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "command": list(sys.argv),
     }
+    embodiment = dict(og.EMBODIMENT)
+    if cameras:
+        provenance["render"] = {
+            "renderer": "ogbench_env.make_renderer (no multisampling, shadows or reflections)",
+            "mujoco_gl": os.environ["MUJOCO_GL"],
+            "rotated_180": [],
+            "codec_opts": codecs.DEFAULT_OPTS[codec],
+        }
+        embodiment["cameras"] = [
+            {"name": c, "height": image_size, "width": image_size, "codec": codec}
+            | {"file": codecs.file_name(c, codec)}
+            for c in cameras
+        ]
     instructions = {
         t: {"train": list(og.instructions(t, "train")), "heldout": list(og.instructions(t, "heldout"))}
         for t in og.SUBTASKS
     }
     return write_dataset(
         out_dir,
-        _episodes(kept, dataset, oracle),
-        embodiment=og.EMBODIMENT,
+        _episodes(kept, dataset, oracle, codec),
+        embodiment=embodiment,
         dataset_name=dataset,
         tasks=list(og.SUBTASKS),
         instructions=instructions,

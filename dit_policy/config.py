@@ -40,7 +40,8 @@ class GenerateConfig:
         workers: parallel generator processes.
         seed: generation seed (reset seeds are disjoint from evaluation's).
         tasks: a subset of the suite's tasks (null = all).
-        cameras: cameras to render into the demos (empty = state only), e.g. [corner2, gripperPOV].
+        cameras: cameras to render into the demos (empty = state only), e.g. [corner2, gripperPOV] (metaworld)
+            or [front] (ogbench).
         image_size: rendered square image side.
         codec: frame codec of the cameras (h264 | jpeg | png).
         episodes: ogbench: play episodes (chains of `subtasks_per_episode` subtasks) to write.

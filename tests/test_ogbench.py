@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import tarfile
 from pathlib import Path
@@ -219,5 +220,101 @@ def test_generation_is_independent_of_worker_count(tmp_path: Path) -> None:
     one = generate_ogbench(tmp_path / "w1", workers=1, **kw)
     two = generate_ogbench(tmp_path / "w2", workers=2, **kw)
     assert one["shards"] == two["shards"] and one["stats"] == two["stats"]
+    for s in one["shards"]:
+        assert (tmp_path / "w1" / s["path"]).read_bytes() == (tmp_path / "w2" / s["path"]).read_bytes()
+
+
+# ---------------------------------------------------------------- cameras
+CAM_SIZE = 32
+
+
+@pytest.fixture(scope="module")
+def camera_dataset(tmp_path_factory) -> Path:
+    """The first subtask of the `dataset` fixture's 2 episodes, with the front camera (png, lossless)."""
+    from data_tools.cli import main
+
+    out = tmp_path_factory.mktemp("og_cam") / "scene_front"
+    args = "generate ogbench --episodes 2 --workers 1 --seed 0 --subtasks-per-episode 1 --episodes-per-shard 1"
+    main([*args.split(), "--out", str(out), "--cameras", "front", "--image-size", str(CAM_SIZE),
+          "--codec", "png", "--no-progress"])
+    return out
+
+
+def test_camera_frames_round_trip(camera_dataset: Path, dataset: Path) -> None:
+    from dit_policy.data.codecs import decode_frames
+
+    manifest = load_manifest(camera_dataset)
+    assert manifest["embodiment"]["cameras"] == [
+        {"name": "front", "height": CAM_SIZE, "width": CAM_SIZE, "codec": "png", "file": "front.pngs"}
+    ]
+    assert {k: v for k, v in manifest["embodiment"].items() if k != "cameras"} == {
+        k: v for k, v in og.EMBODIMENT.items() if k != "cameras"
+    }
+    assert manifest["provenance"]["render"]["mujoco_gl"] and manifest["provenance"]["render"]["rotated_180"] == []
+    state_only = {s["__key__"]: s for s in wds.WebDataset(shard_paths(dataset), shardshuffle=False).decode()}
+    samples = list(wds.WebDataset(shard_paths(camera_dataset), shardshuffle=False))
+    assert len(samples) == 2
+    for s in samples:
+        state = np.load(io.BytesIO(s["state.npy"]))
+        frames = decode_frames(s["front.pngs"])  # (T, h, w, 3)
+        assert frames.dtype == np.uint8 and frames.shape == (len(state), CAM_SIZE, CAM_SIZE, 3)
+        assert frames.std() > 10 and not np.array_equal(frames[0], frames[-1])  # a scene, and the arm moves
+        # rendering draws no random numbers: the states are the first subtask of the state-only episode
+        np.testing.assert_array_equal(state, state_only[s["__key__"]]["state.npy"][: len(state)])
+
+
+def test_camera_dataset_streams_images(camera_dataset: Path) -> None:
+    from dit_policy.data.mixture import build_stream, embodiments_and_normalizers
+
+    manifest = load_manifest(camera_dataset)
+    _, norms = embodiments_and_normalizers([manifest], "mean_std", "min_max")
+    stream = build_stream([str(camera_dataset)], [manifest], [1.0], "weights", norms, [og.EMBODIMENT["name"]],
+                          2, 4, 16, 1, seed=0, resample=False, cameras=["front"])
+    batch = next(iter(stream))
+    assert batch["obs"]["images"]["front"].shape == (16, 2, 3, CAM_SIZE, CAM_SIZE)
+
+
+def test_camera_arguments_are_checked(tmp_path: Path) -> None:
+    from data_tools.cli import main
+
+    with pytest.raises(SystemExit, match="dit-data: error: cameras must be distinct OGBench scene cameras"):
+        main(["generate", "ogbench", "--episodes", "1", "--out", str(tmp_path / "a"), "--cameras", "corner2"])
+    with pytest.raises(ValueError, match="image_size"):
+        generate_ogbench(tmp_path / "b", episodes=1, cameras=["front"], image_size=4)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_renderer_sees_the_scene_upright(env) -> None:
+    """The front camera is neither upside down nor mirrored: moving the cube to world +y moves it right in the
+    image, moving it towards the camera (+x) moves it down."""
+    og.reset(env, og.episode_seed("eval", 0, 0))
+    renderer = og.make_renderer(env, ["front"], 64)
+
+    def frame(x: float, y: float, z: float = 0.02) -> np.ndarray:
+        og.set_scene(env, cube_xyz=(x, y, z))
+        return renderer.render()["front"].astype(float)
+
+    try:
+        hidden = frame(0.40, 0.06, -1.0)  # the cube under the floor: out of sight
+
+        def cube_centre(x: float, y: float) -> np.ndarray:
+            w = np.abs(frame(x, y) - hidden).sum(-1)  # (h, w) where the cube is
+            rows, cols = np.indices(w.shape)
+            return np.array([(rows * w).sum(), (cols * w).sum()]) / w.sum()  # (row, column) of the cube
+
+        right, left = cube_centre(0.40, 0.15), cube_centre(0.40, -0.03)
+        near, far = cube_centre(0.48, 0.15), cube_centre(0.30, 0.15)
+    finally:
+        renderer.close()
+    assert right[1] > left[1] + 5 and near[0] > far[0] + 5, (right, left, near, far)
+
+
+@pytest.mark.slow
+def test_camera_generation_is_independent_of_worker_count(tmp_path: Path) -> None:
+    kw = {"episodes": 5, "seed": 2, "subtasks_per_episode": 1, "episodes_per_shard": 2, "progress": False,
+          "cameras": ["front"], "image_size": 32}  # 5 episodes: 2 chunks, so 2 workers really run
+    one = generate_ogbench(tmp_path / "w1", workers=1, **kw)
+    two = generate_ogbench(tmp_path / "w2", workers=2, **kw)
+    assert one["shards"] == two["shards"]
     for s in one["shards"]:
         assert (tmp_path / "w1" / s["path"]).read_bytes() == (tmp_path / "w2" / s["path"]).read_bytes()

@@ -8,19 +8,17 @@ evaluation never replays a goal seen in the demonstrations.
 Camera frames come from `make_renderer(env, cameras, size)`: one offscreen OpenGL context per env (EGL by
 default, so it runs headless on the CPU) that renders the named MuJoCo cameras at size x size, with
 multisampling, shadows and reflections off (about 15x faster on the CPU), and the corner cameras turned
-upright.
+upright (`dit_policy.envs.render`, shared with the OGBench helpers).
 """
 
 from __future__ import annotations
 
-import atexit
-import importlib.util
 import os
-import sys
 import warnings
-import weakref
 
 import numpy as np
+
+from dit_policy.envs.render import CameraRenderer, model_camera_names
 
 MT10_TASKS: tuple[str, ...] = (
     "reach-v3",
@@ -182,9 +180,7 @@ UPSIDE_DOWN_CAMERAS: frozenset[str] = frozenset({"corner", "corner2", "corner3",
 
 def camera_names(env) -> list[str]:
     """Names of the MuJoCo cameras of `env`'s model, in model order."""
-    import mujoco
-
-    return [mujoco.mj_id2name(env.model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(env.model.ncam)]
+    return model_camera_names(env.model)
 
 
 def upright(camera: str, image: np.ndarray) -> np.ndarray:
@@ -192,115 +188,11 @@ def upright(camera: str, image: np.ndarray) -> np.ndarray:
     return image[::-1, ::-1] if camera in UPSIDE_DOWN_CAMERAS else image
 
 
-_LIVE_RENDERERS: weakref.WeakSet = weakref.WeakSet()
-_atexit_hooked = False
-
-
-def _close_live_renderers() -> None:
-    for renderer in list(_LIVE_RENDERERS):
-        renderer.close()
-
-
-def _preload_triton() -> None:
-    """Import triton (if installed) before the first OpenGL context exists.
-
-    Mesa's software EGL driver loads its own LLVM; importing triton (which torchvision, timm and
-    torch._dynamo pull in) after that segfaults the process, while the other order works.
-    """
-    if "triton" not in sys.modules and importlib.util.find_spec("triton") is not None:
-        try:
-            import triton  # noqa: F401
-        except ImportError:
-            pass
-
-
-class CameraRenderer:
-    """Renders named cameras of one MetaWorld env offscreen as uint8 RGB [size, size, 3] images.
-
-    One OpenGL context (gymnasium's `OffScreenViewer`, whose backend follows `MUJOCO_GL` when it is built,
-    so the variable may be set after MuJoCo was imported) serves every camera: each call points its camera at
-    a model camera by id. Build it with `make_renderer`; close it with `close()` (or let it be collected).
-
-    Args:
-        env: a MetaWorld env (from `make_env`); frames show its current `env.data`.
-        cameras: model camera names (see `camera_names`), rendered in this order.
-        size: image height and width in pixels.
-        fast: turn multisampling, shadows and reflections off (about 10 -> 150 fps at 128 px on the CPU).
-    """
-
-    def __init__(self, env, cameras: list[str], size: int, fast: bool = True) -> None:
-        self._viewer = None
-        os.environ.setdefault("MUJOCO_GL", "egl")
-        import mujoco
-        from gymnasium.envs.mujoco.mujoco_rendering import OffScreenViewer
-
-        if not cameras or len(set(cameras)) != len(cameras):
-            raise ValueError(f"cameras must be distinct camera names, got {cameras}")
-        if not 8 <= size <= 2048:
-            raise ValueError(f"image size must be in [8, 2048] pixels, got {size}")
-        known = camera_names(env)
-        unknown = [c for c in cameras if c not in known]
-        if unknown:
-            raise ValueError(f"unknown MetaWorld camera(s) {unknown}, expected some of {known}")
-        model = env.model
-        # The offscreen buffer must hold the image; MuJoCo reads the multisample count and shadow-map size
-        # when the render context is made, so all are set before the viewer (and its context) exists.
-        model.vis.global_.offwidth = max(model.vis.global_.offwidth, size)
-        model.vis.global_.offheight = max(model.vis.global_.offheight, size)
-        if fast:
-            model.vis.quality.offsamples = 0
-            model.vis.quality.shadowsize = 0  # no shadow-map texture: halves the context's memory (~130 MB)
-        self.cameras = list(cameras)
-        self.size = size
-        self._ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in cameras]
-        _preload_triton()
-        try:
-            self._viewer = OffScreenViewer(model, env.data, size, size)
-        except Exception as e:  # EGL/OSMesa missing or unusable: say what to do instead of a deep GL trace
-            raise RuntimeError(
-                f"offscreen rendering with MUJOCO_GL={os.environ.get('MUJOCO_GL')} failed "
-                f"({type(e).__name__}: {e}); install EGL (apt-get install libegl1) or set MUJOCO_GL=osmesa"
-            ) from e
-        global _atexit_hooked
-        if not _atexit_hooked:
-            # Registered after mujoco.egl registered eglTerminate with the first context, so it runs before it
-            # (atexit is last-in first-out) and live contexts are freed while EGL is still up.
-            atexit.register(_close_live_renderers)
-            _atexit_hooked = True
-        _LIVE_RENDERERS.add(self)
-        if fast:
-            self._viewer.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-            self._viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-
-    def render(self, upright_corners: bool = True) -> dict[str, np.ndarray]:
-        """camera -> uint8 [size, size, 3] of the env's current state (raw buffer orientation if not upright)."""
-        if self._viewer is None:
-            raise RuntimeError("CameraRenderer is closed")
-        self._viewer.make_context_current()  # several renderers may live in one process
-        out = {}
-        for cam, cam_id in zip(self.cameras, self._ids):
-            image = self._viewer.render("rgb_array", camera_id=cam_id)  # already flipped from GL's bottom-up
-            out[cam] = np.ascontiguousarray(upright(cam, image) if upright_corners else image)
-        return out
-
-    def close(self) -> None:
-        """Free the OpenGL context (idempotent)."""
-        if self._viewer is not None:
-            self._viewer.make_context_current()
-            self._viewer.con.free()
-            self._viewer.free()
-            self._viewer = None
-
-    def __del__(self) -> None:
-        try:
-            self.close()
-        except Exception:  # interpreter shutdown may have torn down EGL already
-            pass
-
-
 def make_renderer(env, cameras: list[str], size: int = 128, fast: bool = True) -> CameraRenderer:
-    """An offscreen renderer of `cameras` of `env` at `size` x `size` pixels (see `CameraRenderer`)."""
-    return CameraRenderer(env, cameras, size, fast)
+    """An offscreen renderer of `cameras` of `env` at `size` x `size` pixels, corner cameras turned upright
+    (see `dit_policy.envs.render.CameraRenderer`)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    return CameraRenderer(env.model, env.data, cameras, size, fast, UPSIDE_DOWN_CAMERAS, label="MetaWorld")
 
 
 def render(renderer: CameraRenderer) -> dict[str, np.ndarray]:

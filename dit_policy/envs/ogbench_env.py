@@ -21,16 +21,25 @@ The env runs in OGBench's `data_collection` mode, whose observation info carries
 (`privileged/target_*`); `set_subtask_target` writes those targets for one of our subtasks. The oracles
 draw from NumPy's global RNG, so `seeded_global_rng` wraps every oracle call with a per-episode seed.
 Train and eval reset seeds come from disjoint integer ranges, so an evaluation never replays a demo scene.
+
+Cameras (`CAMERAS`): the scene's MuJoCo cameras `front` (the view of OGBench's state-based envs) and
+`front_pixels` (closer, the view of OGBench's pixel envs). `make_renderer(env, cameras, size)` renders them
+offscreen with the fast flags of `dit_policy.envs.render`; both come out upright. The scene keeps its
+state-env colours (OGBench's pixel envs recolour the gripper and make the arm translucent) and the oracle
+target markers stay hidden.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
+
+from dit_policy.envs.render import preload_triton
 
 ENV_NAMES: tuple[str, ...] = ("scene",)
 
@@ -183,6 +192,9 @@ EMBODIMENT: dict = {
 }
 assert len(STATE_NAMES) == EMBODIMENT["state_dim"]
 
+# The MuJoCo cameras of the scene model, in model order (both upright: image right is world +y).
+CAMERAS: tuple[str, ...] = ("front", "front_pixels")
+
 MAX_SUBTASK_STEPS = 300  # the plan oracles finish in ~40-110 steps; this only guards against a stuck one
 _SEED_STRIDE = 10_000_000  # episodes per (split, seed) can never collide below this
 _SEED_OFFSET = {"train": 0, "eval": 1_000_000_000}
@@ -222,6 +234,9 @@ def make_env(env: str = "scene", mode: str = "data_collection"):
         raise ValueError(f"unknown OGBench env '{env}', expected one of {list(ENV_NAMES)}")
     if mode not in ("data_collection", "task"):
         raise ValueError(f"mode must be 'data_collection' or 'task', got '{mode}'")
+    # dm_control (imported by OGBench) opens EGL at import when MUJOCO_GL=egl, and importing triton after
+    # that crashes Mesa's software driver: triton goes first (see dit_policy.envs.render).
+    preload_triton()
     with warnings.catch_warnings():  # importing mujoco.viewer warns when there is no X display
         warnings.filterwarnings("ignore", message=".*DISPLAY.*")
         from ogbench.manipspace.envs.scene_env import SceneEnv
@@ -246,6 +261,21 @@ def step(env, action: np.ndarray) -> tuple[np.ndarray, dict]:
     """Step with an action clipped to [-1, 1]. Returns (state [40] float32, info)."""
     ob, _, _, _, info = env.step(np.clip(action, -1.0, 1.0))
     return ob.astype(np.float32), info
+
+
+def make_renderer(env, cameras: list[str], size: int = 128, fast: bool = True):
+    """An offscreen renderer (`dit_policy.envs.render.CameraRenderer`) of `cameras` of a scene env.
+
+    The scene model is compiled at the env's first reset (and never recompiled), so an env that was never
+    reset is reset here first; callers reset it to their own seed afterwards anyway.
+    """
+    from dit_policy.envs.render import CameraRenderer
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    u = env.unwrapped
+    if u._model is None:
+        reset(env, 0)
+    return CameraRenderer(u._model, u._data, list(cameras), size, fast, label="OGBench scene")
 
 
 @dataclass(frozen=True)
@@ -500,6 +530,7 @@ class SubtaskRollout:
     actions: np.ndarray  # [T, 5] float32
     success: bool
     healthy: bool
+    frames: dict[str, np.ndarray] | None = None  # camera -> uint8 [T, h, w, 3], frame t shows state t
 
 
 def run_subtask(
@@ -509,28 +540,35 @@ def run_subtask(
     state: np.ndarray,
     rng: np.random.Generator,
     max_steps: int = MAX_SUBTASK_STEPS,
+    renderer=None,
 ) -> tuple[SubtaskRollout, np.ndarray]:
     """Drive `subtask` with its oracle until the oracle is done (it retracts the arm to a random pose).
 
     Call inside `seeded_global_rng` for reproducibility. Success is judged once the oracle is done, from
     the scene state; the subtask also fails if the cube leaves the table/drawer (`is_healthy`) or the oracle
-    is not done after `max_steps`. Returns the rollout and the state after its last action.
+    is not done after `max_steps`. With a `renderer` (`make_renderer`), its cameras are rendered before
+    every action (rendering draws no random numbers). Returns the rollout and the state after its last action.
     """
     info = set_subtask_target(env, subtask, rng)
     oracle = oracles[ORACLE_FAMILY[subtask]]
     oracle.reset(state, info)
     states, actions = [], []
+    images: dict[str, list[np.ndarray]] = {c: [] for c in (renderer.cameras if renderer else ())}
     healthy = True
     for _ in range(max_steps):
         action = np.clip(np.asarray(oracle.select_action(state, info)), -1.0, 1.0).astype(np.float32)
         states.append(state)
         actions.append(action)
+        if renderer is not None:
+            for cam, image in renderer.render().items():
+                images[cam].append(image)
         state, info = step(env, action)
         healthy = healthy and is_healthy(env)
         if oracle.done or not healthy:
             break
     success = healthy and oracle.done and subtask_success(env, subtask)
-    rollout = SubtaskRollout(subtask, np.stack(states), np.stack(actions), success, healthy)
+    frames = {c: np.stack(v) for c, v in images.items()} if renderer is not None else None
+    rollout = SubtaskRollout(subtask, np.stack(states), np.stack(actions), success, healthy, frames)
     return rollout, state
 
 

@@ -68,7 +68,8 @@ def ensure_datasets(cfg: Config, accelerator: Accelerator) -> tuple[list[str], l
             print(f"No dataset at {root}: generating OGBench scene play data ({gen.episodes} episodes of "
                   f"{gen.subtasks_per_episode} subtasks, {gen.workers} workers) ...", flush=True)
             generate_ogbench(root, env="scene", episodes=gen.episodes, workers=gen.workers, seed=gen.seed,
-                             subtasks_per_episode=gen.subtasks_per_episode)
+                             subtasks_per_episode=gen.subtasks_per_episode, cameras=gen.cameras or None,
+                             image_size=gen.image_size, codec=gen.codec)
         else:
             from data_tools.metaworld_gen import generate_metaworld
 
