@@ -272,6 +272,7 @@ def test_camera_dataset_streams_images(camera_dataset: Path) -> None:
                           2, 4, 16, 1, seed=0, resample=False, cameras=["front"])
     batch = next(iter(stream))
     assert batch["obs"]["images"]["front"].shape == (16, 2, 3, CAM_SIZE, CAM_SIZE)
+    assert batch["obs"]["image_mask"]["front"].all()
 
 
 def test_camera_arguments_are_checked(tmp_path: Path) -> None:

@@ -124,12 +124,32 @@ def _colour_jitter(x: torch.Tensor, cfg, g: torch.Generator) -> torch.Tensor:
     return out + offset.view(b, t, 1, 1, 1)
 
 
-def stack_images(items: list[dict], augment: Augmenter | None, seed: int) -> dict[str, torch.Tensor]:
-    """Windows' images {cam: uint8 [To, h, w, 3]} -> {cam: uint8 (B, To, 3, h, w)}, augmented if asked."""
-    out = {}
-    for cam in items[0]["images"]:
-        frames = torch.from_numpy(np.stack([it["images"][cam] for it in items])).permute(0, 1, 4, 2, 3)
-        if augment is not None:  # (B, To, 3, h, w)
+def stack_images(items: list[dict], cameras: list[str], augment: Augmenter | None, seed: int
+                 ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """Windows' images {cam: uint8 [To, h, w, 3]} -> ({cam: uint8 (B, To, 3, h, w)}, {cam: (B,) bool}).
+
+    A window without a camera (a robot that lacks it) gets zeros there and False in the presence mask; a
+    camera no window has is left out of the images (its mask is all False). Augmented if asked.
+    """
+    images, masks = {}, {}
+    for cam in cameras:
+        have = [i for i, it in enumerate(items) if cam in it.get("images", {})]
+        masks[cam] = torch.zeros(len(items), dtype=torch.bool)
+        masks[cam][have] = True
+        if not have:
+            continue
+        if len(have) == len(items):
+            stacked = np.stack([it["images"][cam] for it in items])  # (B, To, h, w, 3)
+        else:
+            first = items[have[0]]["images"][cam]
+            stacked = np.zeros((len(items), *first.shape), dtype=first.dtype)  # (B, To, h, w, 3), zero padding
+            for i in have:
+                if items[i]["images"][cam].shape != first.shape:
+                    raise ValueError(f"camera '{cam}' has frames of shape {items[i]['images'][cam].shape[1:3]} "
+                                     f"and {first.shape[1:3]} in one batch; render every source at one size")
+                stacked[i] = items[i]["images"][cam]
+        frames = torch.from_numpy(stacked).permute(0, 1, 4, 2, 3)  # (B, To, 3, h, w)
+        if augment is not None:
             frames = augment(cam, frames, seed)
-        out[cam] = frames.contiguous()
-    return out
+        images[cam] = frames.contiguous()
+    return images, masks

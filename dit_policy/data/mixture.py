@@ -6,6 +6,10 @@
 
 Each source keeps its own shard split, normalization and shuffle buffer. With `balance="size"` the weights
 are multiplied by each source's frame count, so every frame is equally likely whatever its source.
+
+Cameras: `policy.vision.cameras` is the union over the sources; each source decodes the subset its manifest
+lists (none for a state-only robot), and a batch pads a window's missing cameras with zeros and marks them in
+obs["image_mask"] (see `collate_windows`). A policy camera that no source has is an error.
 """
 
 from __future__ import annotations
@@ -42,14 +46,17 @@ class MixtureStream(IterableDataset):
         embodiments: embodiment names in id order (the policy's adapter order).
         batch_size: windows per batch.
         seed: mixture seed.
+        cameras: the union of the sources' cameras, in policy order (empty = state only).
+        augment: training augmentation of those cameras (None = none).
     """
 
     def __init__(self, sources: list[EpisodeWindowStream], probs: list[float], embodiments: list[str],
-                 batch_size: int, seed: int = 0):
+                 batch_size: int, seed: int = 0, cameras: list[str] | None = None, augment: Augmenter | None = None):
         if not sources or len(sources) != len(probs):
             raise ValueError(f"{len(sources)} sources for {len(probs)} probabilities")
         self.sources, self.probs, self.embodiments = sources, probs, embodiments
         self.batch_size, self.seed = batch_size, seed
+        self.cameras, self.augment = list(cameras or []), augment
         self.state_dim = max(s.state_dim for s in sources)
         self.action_dim = max(s.action_dim for s in sources)
         self.resample = all(s.resample for s in sources)
@@ -62,8 +69,14 @@ class MixtureStream(IterableDataset):
         part, parts = split_part()
         iters = [s.windows(part, parts) for s in self.sources]
         rng = random.Random(self.seed * 1_000_003 + part)
+        aug_rng = random.Random((self.seed + 3) * 104_729 + part)  # augmentation draws, apart from source picks
         active = [i for i, p in enumerate(self.probs) if p > 0]
         batch: list[dict] = []
+
+        def collate() -> dict:
+            return collate_windows(batch, self.embodiments, self.state_dim, self.action_dim, self.corrupt,
+                                   self.augment, aug_rng, self.cameras)
+
         while active:
             k = rng.choices(active, weights=[self.probs[i] for i in active])[0]
             try:
@@ -72,10 +85,10 @@ class MixtureStream(IterableDataset):
                 active.remove(k)
                 continue
             if len(batch) == self.batch_size:
-                yield collate_windows(batch, self.embodiments, self.state_dim, self.action_dim, self.corrupt)
+                yield collate()
                 batch = []
         if batch:
-            yield collate_windows(batch, self.embodiments, self.state_dim, self.action_dim, self.corrupt)
+            yield collate()
 
 
 def embodiments_and_normalizers(manifests: list[dict], state_mode: str, action_mode: str):
@@ -100,14 +113,38 @@ def embodiments_and_normalizers(manifests: list[dict], state_mode: str, action_m
     return list(specs.values()), norms
 
 
+def _manifest_cameras(manifest: dict) -> dict[str, dict]:
+    return {c["name"]: c for c in manifest["embodiment"].get("cameras", []) if isinstance(c, dict)}
+
+
 def source_cameras(root: str, manifest: dict, cameras: list[str]) -> list[dict]:
-    """The manifest camera entries of `cameras`; a camera the dataset lacks is an error naming it."""
-    have = {c["name"]: c for c in manifest["embodiment"].get("cameras", []) if isinstance(c, dict)}
-    missing = [c for c in cameras if c not in have]
+    """The manifest camera entries of those of `cameras` the dataset has, in `cameras` order."""
+    have = _manifest_cameras(manifest)
+    return [have[c] for c in cameras if c in have]
+
+
+def check_cameras(roots: list[str], manifests: list[dict], cameras: list[str]) -> None:
+    """Every camera of `cameras` is in some source, at one frame size; else an error naming it."""
+    have = [_manifest_cameras(m) for m in manifests]
+    missing = [c for c in cameras if not any(c in h for h in have)]
     if missing:
-        raise ValueError(f"dataset {root} has no camera(s) {missing} (it has {sorted(have)}); generate it with "
-                         f"--cameras {','.join(cameras)} or change policy.vision.cameras")
-    return [have[c] for c in cameras]
+        found = sorted(set().union(*have))
+        where = f"dataset {roots[0]} has no camera(s) {missing} (it has {found})" if len(roots) == 1 else \
+            f"no dataset of the mixture {roots} has camera(s) {missing} (they have {found})"
+        raise ValueError(f"{where}; generate one with --cameras {','.join(missing)} or change policy.vision.cameras")
+    for c in cameras:
+        sizes = {(int(h[c]["height"]), int(h[c]["width"])) for h in have if c in h}
+        if len(sizes) > 1:
+            raise ValueError(f"camera '{c}' has frame sizes {sorted(sizes)} in {roots}; render every source of a "
+                             "camera at one --image-size")
+
+
+def served_cameras(manifests: list[dict], cameras: list[str]) -> dict[str, list[str]]:
+    """Embodiment name -> the cameras of `cameras` its sources have (union), in `cameras` order."""
+    out: dict[str, set] = {}
+    for m in manifests:
+        out.setdefault(m["embodiment"]["name"], set()).update(_manifest_cameras(m))
+    return {name: [c for c in cameras if c in have] for name, have in out.items()}
 
 
 def build_stream(roots: list[str], manifests: list[dict], weights: list[float], balance: str,
@@ -116,12 +153,15 @@ def build_stream(roots: list[str], manifests: list[dict], weights: list[float], 
                  cameras: list[str] | None = None, augment: dict | None = None):
     """The training stream: one EpisodeWindowStream, or a MixtureStream over several sources.
 
-    `cameras` are decoded in the workers; `augment` (per-camera AugmentConfig, None = off) is training-only.
+    `cameras` (the policy's, the union over sources) are decoded in the workers, each source its own subset;
+    `augment` (per-camera AugmentConfig, None = off) is training-only.
     """
+    cameras = list(cameras or [])
+    check_cameras(roots, manifests, cameras)
     streams = []
     for k, (root, m) in enumerate(zip(roots, manifests)):
         emb = m["embodiment"]
-        cams = source_cameras(root, m, list(cameras or []))
+        cams = source_cameras(root, m, cameras)
         augmenter = Augmenter(augment, [c["name"] for c in cams]) if (augment and cams) else None
         streams.append(EpisodeWindowStream(
             shard_urls(root, m), normalizers[emb["name"]], emb["state_dim"], emb["action_dim"], obs_horizon,
@@ -130,4 +170,5 @@ def build_stream(roots: list[str], manifests: list[dict], weights: list[float], 
     if len(streams) == 1:
         return streams[0]
     probs = mixture_weights(weights, [int(m["num_frames"]) for m in manifests], balance)
-    return MixtureStream(streams, probs, embodiments, batch_size, seed)
+    augmenter = Augmenter(augment, cameras) if (augment and cameras) else None
+    return MixtureStream(streams, probs, embodiments, batch_size, seed, cameras, augmenter)

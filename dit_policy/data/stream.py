@@ -101,6 +101,7 @@ class EpisodeWindowStream(IterableDataset):
         self.seed, self.resample = seed, resample
         self.embodiments = embodiments or [normalizer.embodiment]
         self.cameras, self.augment = list(cameras or []), augment
+        self.camera_names = [c["name"] for c in self.cameras]
         self.corrupt = 0
 
     def _on_error(self, exn: Exception) -> bool:
@@ -178,11 +179,11 @@ class EpisodeWindowStream(IterableDataset):
             batch.append(w)
             if len(batch) == self.batch_size:
                 yield collate_windows(batch, self.embodiments, self.state_dim, self.action_dim, self.corrupt,
-                                      self.augment, rng)
+                                      self.augment, rng, self.camera_names)
                 batch = []
         if batch and not self.resample:
             yield collate_windows(batch, self.embodiments, self.state_dim, self.action_dim, self.corrupt,
-                                  self.augment, rng)
+                                  self.augment, rng, self.camera_names)
 
 
 def split_part() -> tuple[int, int]:
@@ -200,11 +201,13 @@ def _pad_last(x: np.ndarray, size: int) -> np.ndarray:
 
 
 def collate_windows(items: list[dict], embodiments: list[str], state_dim: int, action_dim: int,
-                    corrupt: int = 0, augment: Augmenter | None = None, rng: random.Random | None = None) -> dict:
+                    corrupt: int = 0, augment: Augmenter | None = None, rng: random.Random | None = None,
+                    cameras: list[str] | None = None) -> dict:
     """Windows (possibly of several embodiments) -> one batch, zero-padded to (state_dim, action_dim).
 
     `state_dim_mask` / `action_dim_mask` (B, S*) / (B, A*) mark each sample's real dims, so padded dims can
-    never reach the loss.
+    never reach the loss. `cameras` (default: those the windows have) go into obs["images"], zero-padded for
+    windows whose robot lacks one, and obs["image_mask"] {cam: (B,) bool} says which samples have each.
     """
     unknown = {it["embodiment"] for it in items} - set(embodiments)
     if unknown:
@@ -223,12 +226,12 @@ def collate_windows(items: list[dict], embodiments: list[str], state_dim: int, a
         "embodiment_id": torch.tensor([embodiments.index(it["embodiment"]) for it in items], dtype=torch.long),
         "corrupt": torch.tensor(corrupt),
     }
-    with_images = sum("images" in it for it in items)
-    if with_images:
-        if with_images != len(items):
-            raise ValueError("a batch mixes windows with and without camera images")
+    if cameras is None:
+        cameras = list(dict.fromkeys(c for it in items for c in it.get("images", {})))
+    if cameras:
         seed = (rng or random).randrange(2**31)  # the batch's augmentation draws
-        batch["obs"]["images"] = stack_images(items, augment, seed)  # {cam: (B, To, 3, h, w) uint8}
+        # {cam: (B, To, 3, h, w) uint8}, {cam: (B,) bool}
+        batch["obs"]["images"], batch["obs"]["image_mask"] = stack_images(items, cameras, augment, seed)
     return batch
 
 

@@ -228,7 +228,8 @@ def evaluate(
         raise ValueError(f"videos must be >= 0, got {videos}")
     if videos and out_dir is None:
         raise ValueError("videos > 0 needs out_dir (the videos are written to out_dir/videos/)")
-    views = policy_views(policy)
+    with use_embodiment(policy, EMBODIMENT["name"]):  # a multi-robot policy: the Sawyer's cameras
+        views = policy_views(policy)
     video_view = (
         video_camera or (views[0][0] if views else DEFAULT_VIDEO_CAMERA),
         int(video_size or (views[0][1] if views else DEFAULT_VIDEO_SIZE)),

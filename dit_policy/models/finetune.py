@@ -219,10 +219,12 @@ def count_params(policy: nn.Module) -> tuple[int, int]:
 
 # ---- the entry point used by the training loop ------------------------------------------------------------
 def build_finetune_policy(cfg: Config, specs: list[dict], normalizers: dict[str, Normalizer], run_dir: Path,
-                          resume_from: Path | None = None, main_process: bool = True) -> Policy:
+                          resume_from: Path | None = None, main_process: bool = True,
+                          embodiment_cameras: dict[str, list[str]] | None = None) -> Policy:
     """The policy of a run with `cfg.init_from`: checkpoint robots + the data's new ones, weights loaded,
     `cfg.finetune.mode` applied. `resume_from` (the run's own newest checkpoint) rebuilds the same model
-    without reading init_from (accelerate restores the weights)."""
+    without reading init_from (accelerate restores the weights). `embodiment_cameras` (the data's robots'
+    cameras) overrides what the checkpoint recorded; a state-only checkpoint's robots have no cameras."""
     ft, in_data = cfg.finetune, [e["name"] for e in specs]
     report_path = Path(run_dir) / REPORT_NAME
     if resume_from is not None:
@@ -235,15 +237,17 @@ def build_finetune_policy(cfg: Config, specs: list[dict], normalizers: dict[str,
             raise ConfigError(f"config key 'finetune.mode': '{ft.mode}' but run {run_dir} was started with "
                               f"'{mode}'; a resumed run keeps its mode")
         _, all_specs, all_norms, _ = read_checkpoint(resume_from)
-        policy = Policy(cfg.policy, all_specs, all_norms)
+        policy = Policy(cfg.policy, all_specs, all_norms, embodiment_cameras)
         apply_mode(policy, ft.mode, new, in_data, created)
         if ft.mode == "lora":
             add_trunk_lora(policy, ft.lora_rank, ft.lora_alpha)
         return policy
 
     ckpt_path, ck_cfg, ck_specs, ck_norms, ck_sd = read_init_checkpoint(cfg.init_from)
+    if not ck_cfg.vision.cameras:  # its robots never saw a camera
+        ck_specs = [{**e, "vision_cameras": []} for e in ck_specs]
     all_specs, all_norms, new = merge_embodiments(ck_specs, ck_norms, specs, normalizers, ckpt_path)
-    policy = Policy(cfg.policy, all_specs, all_norms)
+    policy = Policy(cfg.policy, all_specs, all_norms, embodiment_cameras)
     plan = load_plan(policy.state_dict(), ck_sd, new)
     conflicts = config_conflicts(cfg.policy, ck_cfg)
     if conflicts:

@@ -26,7 +26,7 @@ from dit_policy.data.normalize import Normalizer
 from dit_policy.diffusion import Diffusion
 from dit_policy.models.dit import DiT, dit_dims
 from dit_policy.models.encoders import StateEncoder, TextEncoder
-from dit_policy.models.vision import VisionEncoder
+from dit_policy.models.vision import VisionEncoder, camera_presence, embodiment_camera_sets
 
 
 @functools.lru_cache(maxsize=4)
@@ -63,10 +63,13 @@ class Policy(nn.Module):
     `mlp_bc`: [pooled state; pooled language] -> shared MLP -> head_out_e -> actions (B, H, A_e), MSE.
     A batch may mix embodiments (`embodiment_id`); each sample only ever touches its own robot's dims, so
     padded state/action dims of a mixed batch receive no gradient.
+    Cameras: `policy.vision.cameras` is the union over robots; each robot has its subset
+    (`embodiment_cameras`, recorded in the checkpoint as each embodiment's `vision_cameras`; none = state-only).
+    A sample's absent cameras are masked out of the context and the pooled vector (VisionEncoder.masked).
     """
 
     def __init__(self, cfg: PolicyConfig, embodiments: dict | list[dict],
-                 normalizers: Normalizer | dict[str, Normalizer]):
+                 normalizers: Normalizer | dict[str, Normalizer], embodiment_cameras: dict | None = None):
         super().__init__()
         self.cfg = cfg
         embodiments = [embodiments] if isinstance(embodiments, dict) else list(embodiments)
@@ -92,6 +95,13 @@ class Policy(nn.Module):
         self.null_lang = nn.Parameter(torch.zeros(d)) if cfg.lang_dropout > 0 else None
         # cameras: spatial tokens join the cross-attention context, the pooled vector joins the condition
         self.vision = VisionEncoder(cfg.vision, d, cfg.obs_horizon) if cfg.vision.enabled else None
+        self.embodiment_cameras = embodiment_camera_sets(list(cfg.vision.cameras), self.embodiments,
+                                                         embodiment_cameras)
+        if self.vision is not None:
+            for name, cams in self.embodiment_cameras.items():
+                self.embodiments[name]["vision_cameras"] = cams  # saved with the checkpoint
+            serves = [[c in self.embodiment_cameras[n] for c in self.vision.cameras] for n in self.embodiment_names]
+            self.register_buffer("cam_serves", torch.tensor(serves, dtype=torch.bool), persistent=False)  # (E, n)
         self.adapters = nn.ModuleDict({
             n: EmbodimentAdapter(int(e["state_dim"]), int(e["action_dim"]), cfg.obs_horizon, d, cfg)
             for n, e in self.embodiments.items()
@@ -146,7 +156,8 @@ class Policy(nn.Module):
 
     @property
     def cameras(self) -> list[str]:
-        return list(self.cfg.vision.cameras)
+        """The cameras of the active embodiment (what the eval runner renders for it)."""
+        return list(self.embodiment_cameras[self.active])
 
     @property
     def image_size(self) -> int:
@@ -189,10 +200,13 @@ class Policy(nn.Module):
         return out
 
     def encode(self, state: torch.Tensor, instruction: list[str], emb_ids: torch.Tensor | None = None,
-               drop_lang: torch.Tensor | None = None, images: dict[str, torch.Tensor] | None = None):
-        """Normalized state (B, To, S*) + instructions [B] -> cond (B, D), ctx (B, L+To, D), ctx_mask, pooled (B, 2D).
+               drop_lang: torch.Tensor | None = None, images: dict[str, torch.Tensor] | None = None,
+               image_mask: dict[str, torch.Tensor] | None = None):
+        """Normalized state (B, To, S*) + instructions [B] -> cond (B, D), ctx (B, L+To[+N], D), ctx_mask,
+        pooled (B, 2D).
 
-        Each sample's state goes through its own embodiment's encoder, on its own dims only.
+        Each sample's state goes through its own embodiment's encoder, on its own dims only; each sample sees
+        only the cameras its embodiment has (and `image_mask`, the stream's padding mask, marks present).
         """
         device, b = state.device, state.shape[0]
         if self.text._table.device != device:
@@ -206,10 +220,18 @@ class Policy(nn.Module):
             tok_parts.append((idx, tok))
             pool_parts.append((idx, pool))
         obs_tok, obs_pool = self._scatter(tok_parts, b), self._scatter(pool_parts, b)  # (B, To, D), (B, D)
+        vis_mask = None
         if self.vision is not None:
-            if not images:
-                raise ValueError(f"this policy needs camera images {self.vision.cameras} in obs['images']")
-            vis_tok, vis_pool = self.vision(images)  # (B, n_cam * To * P, D), (B, D)
+            ids = emb_ids if emb_ids is not None else torch.full((b,), self.embodiment_names.index(self.active))
+            present = camera_presence(self.vision.cameras, self.cam_serves, ids.to(device), image_mask)
+            images = images or {}
+            needed = [c for c in self.vision.cameras if c not in images and (present is None or present[c].any())]
+            if needed:
+                raise ValueError(f"this policy needs camera images {needed} in obs['images']")
+            if present is None:  # every sample has every camera
+                vis_tok, vis_pool = self.vision(images)  # (B, n_cam * To * P, D), (B, D)
+            else:
+                vis_tok, vis_pool, vis_mask = self.vision.masked(images, present)  # ..., (B, N) bool
             obs_tok, obs_pool = torch.cat([obs_tok, vis_tok], dim=1), obs_pool + vis_pool
         lang, lang_mask = self.text.encode(instruction)  # (B, L, Dt), (B, L)
         m = lang_mask[..., None].float()
@@ -224,8 +246,11 @@ class Policy(nn.Module):
         pooled = torch.cat([obs_pool, lang_pool], dim=-1)  # (B, 2D), the MLP-BC input
         if self.lang_proj is None:
             return cond, None, None, pooled, groups
-        ctx = torch.cat([self.lang_proj(lang), obs_tok], dim=1)  # (B, L + To, D)
-        ctx_mask = torch.cat([lang_mask, torch.ones(obs_tok.shape[:2], dtype=torch.bool, device=device)], 1)
+        ctx = torch.cat([self.lang_proj(lang), obs_tok], dim=1)  # (B, L + To [+ N], D)
+        obs_mask = torch.ones(obs_tok.shape[:2], dtype=torch.bool, device=device)  # (B, To [+ N])
+        if vis_mask is not None:  # absent cameras' tokens are never attended to
+            obs_mask[:, obs_mask.shape[1] - vis_mask.shape[1]:] = vis_mask
+        ctx_mask = torch.cat([lang_mask, obs_mask], 1)  # (B, L + To [+ N])
         return cond, ctx, ctx_mask, pooled, groups
 
     def _predict(self, x_t, t, cond, ctx, ctx_mask, pooled, groups) -> list[torch.Tensor]:
@@ -257,7 +282,7 @@ class Policy(nn.Module):
             drop = torch.rand(b, device=state.device) < self.cfg.lang_dropout
         cond, ctx, ctx_mask, pooled, groups = self.encode(state, batch["instruction"],
                                                           batch.get("embodiment_id"), drop,
-                                                          batch["obs"].get("images"))
+                                                          batch["obs"].get("images"), batch["obs"].get("image_mask"))
         t = None
         target = action
         if self.cfg.type == "dit":
@@ -285,7 +310,8 @@ class Policy(nn.Module):
                              generator: torch.Generator | None = None) -> torch.Tensor:
         """obs["state"] (B, To, S) in robot units + instructions [B] -> actions (B, H, A) in robot units.
 
-        `embodiment` names the robot (default: the active one, see `select_embodiment`).
+        `embodiment` names the robot (default: the active one, see `select_embodiment`); obs["images"] needs
+        only that robot's cameras ({cam: (B, To, 3, h, w)}), others are ignored.
         """
         name = embodiment or self.active
         if name not in self.embodiments:

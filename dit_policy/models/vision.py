@@ -270,6 +270,12 @@ class VisionEncoder(nn.Module):
         pooled  (B, D) = MLP(concat over cameras of the mean of that camera's tokens)
     Images are (B, To, 3, H, W), uint8 or float in [0, 1]; they are resized to image_size if needed and
     normalized with the backbone's pretrained mean/std.
+
+    Robots with different camera sets (`masked`): per camera a presence mask (B,) says which samples have it.
+    The backbone only sees the present samples' images (an absent camera's pixels are never read, so batch
+    statistics cannot leak either), an absent camera's tokens are flagged False in the returned token mask
+    (the policy masks them out of the cross-attention), its slot in the pooling MLP's input is zero, and a
+    sample with no camera at all gets a zero pooled vector. So an absent camera contributes exactly nothing.
     """
 
     def __init__(self, cfg: VisionConfig, out_dim: int, obs_horizon: int):
@@ -367,3 +373,78 @@ class VisionEncoder(nn.Module):
         per_cam = tokens.mean(dim=(2, 3))  # (B, n, D)
         pooled = self.pool(rearrange(per_cam, "b n d -> b (n d)"))  # (B, D)
         return rearrange(tokens, "b n t p d -> b (n t p) d"), pooled  # (B, N, D), (B, D)
+
+    def masked(self, images: dict[str, torch.Tensor], present: dict[str, torch.Tensor]
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """`forward` for batches where some samples lack some cameras (see the class doc).
+
+        present {camera: (B,) bool}; images {camera: (B, To, 3, H, W)} for every camera some sample has (rows
+        of absent samples are ignored). Returns tokens (B, N, D), pooled (B, D), token mask (B, N) bool.
+        """
+        n, to, p = len(self.cameras), self.obs_horizon, self.num_patches
+        mask = torch.stack([present[c] for c in self.cameras], dim=1)  # (B, n) bool
+        b = mask.shape[0]
+        rows = [present[c].nonzero(as_tuple=True)[0] for c in self.cameras]  # n x (n_c,) present samples
+        missing = [c for c, r in zip(self.cameras, rows) if len(r) and c not in images]
+        if missing:
+            raise ValueError(f"images lack camera(s) {missing} that some samples have; got {sorted(images)}")
+        pixels = [self._pixels(c, images[c][r]) if len(r) else None for c, r in zip(self.cameras, rows)]
+        used = [x for x in pixels if x is not None]
+        if not used:  # no sample has a camera: no backbone call
+            feats = []
+        elif self.cfg.shared:  # one backbone call for the present images of every camera
+            feats = list(self._tokens(self.backbones["shared"], torch.cat(used)).split([len(x) for x in used]))
+        else:
+            feats = [self._tokens(self.backbones[c], x) for c, x in zip(self.cameras, pixels) if x is not None]
+        c_dim = feats[0].shape[-1] if feats else self.proj.in_features
+        full = mask.new_zeros((b, n, to, p, c_dim), dtype=self.proj.weight.dtype)  # (B, n, To, P, C)
+        it = iter(feats)
+        for k, r in enumerate(rows):
+            if len(r):
+                full[r, k] = rearrange(next(it), "(m t) p c -> m t p c", t=to).to(full.dtype)  # (n_c, To, P, C)
+        tokens = self.proj(full) + self.cam_emb[:, None, None] + self.time_emb[:, None] + self.pos_emb
+        per_cam = tokens.mean(dim=(2, 3)) * mask[..., None]  # (B, n, D), absent cameras zeroed
+        pooled = self.pool(rearrange(per_cam, "b n d -> b (n d)")) * mask.any(1, keepdim=True)  # (B, D)
+        token_mask = mask[:, :, None].expand(b, n, to * p).reshape(b, n * to * p)  # (B, N) camera-major
+        return rearrange(tokens, "b n t p d -> b (n t p) d"), pooled, token_mask
+
+
+def camera_presence(cameras: list[str], serves: torch.Tensor, emb_ids: torch.Tensor,
+                    image_mask: dict[str, torch.Tensor] | None) -> dict[str, torch.Tensor] | None:
+    """Which samples see which camera: {camera: (B,) bool}, or None when every sample sees every camera.
+
+    serves (E, n_cam) bool: the cameras of each embodiment; emb_ids (B,) long; image_mask {camera: (B,)} from
+    the stream (padded cameras are False), optional. A sample sees a camera its robot has and its batch holds.
+    """
+    have = serves[emb_ids]  # (B, n_cam)
+    if image_mask is not None:
+        extra = [image_mask[c].to(have.device, torch.bool) if c in image_mask else torch.ones_like(have[:, k])
+                 for k, c in enumerate(cameras)]
+        have = have & torch.stack(extra, dim=1)
+    if bool(have.all()):
+        return None
+    return {c: have[:, k] for k, c in enumerate(cameras)}
+
+
+def embodiment_camera_sets(cameras: list[str], specs: dict[str, dict],
+                           given: dict[str, list[str]] | None = None) -> dict[str, list[str]]:
+    """The cameras each embodiment has, in `cameras` (policy.vision.cameras) order.
+
+    `given[name]` (from the training data's manifests) wins; else the spec's `vision_cameras` (what a checkpoint
+    recorded), limited to `cameras`; else all of `cameras` (one robot, or a policy built without camera sets).
+    """
+    given = dict(given or {})
+    unknown = sorted(set(given) - set(specs))
+    if unknown:
+        raise ValueError(f"camera sets given for unknown embodiment(s) {unknown}; the policy has {sorted(specs)}")
+    out = {}
+    for name, spec in specs.items():
+        if name in given:
+            extra = [c for c in given[name] if c not in cameras]
+            if extra:
+                raise ValueError(f"embodiment '{name}' has camera(s) {extra} not in policy.vision.cameras {cameras}")
+            have = set(given[name])
+        else:
+            have = set(spec.get("vision_cameras", cameras))
+        out[name] = [c for c in cameras if c in have]
+    return out

@@ -23,7 +23,7 @@ from torch.optim.lr_scheduler import LambdaLR
 from tqdm.auto import tqdm
 
 from dit_policy.config import Config, to_yaml
-from dit_policy.data.mixture import build_stream, embodiments_and_normalizers
+from dit_policy.data.mixture import build_stream, embodiments_and_normalizers, served_cameras
 from dit_policy.data.stream import make_loader
 from dit_policy.models.policy import Policy
 from dit_policy.training.checkpoint import (
@@ -172,16 +172,18 @@ def train(cfg: Config) -> dict:
     roots, manifests, weights = ensure_datasets(cfg, accelerator)
     t_data = time.time()
     specs, normalizers = embodiments_and_normalizers(manifests, cfg.data.state_norm, cfg.data.action_norm)
+    cameras = served_cameras(manifests, cfg.policy.vision.cameras)  # robot -> its subset of the policy's cameras
 
     set_seed(cfg.train.seed)  # identical init on every rank
     resume_ckpt = latest_checkpoint(run_dir) if cfg.resume else None
     if cfg.init_from:  # a pretrained trunk (+ old robots), new robots' adapters, cfg.finetune.mode applied
         from dit_policy.models.finetune import build_finetune_policy
 
-        policy = build_finetune_policy(cfg, specs, normalizers, run_dir, resume_ckpt, accelerator.is_main_process)
+        policy = build_finetune_policy(cfg, specs, normalizers, run_dir, resume_ckpt, accelerator.is_main_process,
+                                       embodiment_cameras=cameras)
         normalizers = policy.normalizers  # the checkpoint's robots keep their stats
     else:
-        policy = Policy(cfg.policy, specs, normalizers)
+        policy = Policy(cfg.policy, specs, normalizers, embodiment_cameras=cameras)
     if cfg.train.compile and hasattr(policy, "trunk"):
         policy.trunk.compile()
     params = [p for p in policy.parameters() if p.requires_grad]
