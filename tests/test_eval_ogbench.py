@@ -130,3 +130,45 @@ def test_cli_ogbench(capsys: pytest.CaptureFixture[str]) -> None:
     assert "lock_window" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="unknown task"):
         cli.run(["--policy", "expert", "--suite", "ogbench-scene", "--tasks", "fly"])
+
+
+def _stats(dim: int) -> dict[str, list[float]]:
+    return {"mean": [0.0] * dim, "std": [1.0] * dim, "min": [-1.0] * dim, "max": [1.0] * dim,
+            "q01": [-1.0] * dim, "q99": [1.0] * dim}
+
+
+def test_image_policy_sees_its_ur5e_cameras(tmp_path: Path) -> None:
+    """A two-robot image policy (Sawyer: corner2, UR5e: front) gets rendered front frames on ogbench-scene."""
+    from dit_policy.config import DiTConfig, PolicyConfig
+    from dit_policy.data.normalize import Normalizer
+    from dit_policy.envs import metaworld_env as mw
+    from dit_policy.envs import ogbench_env as og
+    from dit_policy.models.policy import Policy
+    from dit_policy.models.vision import VisionConfig
+
+    specs = [mw.EMBODIMENT, og.EMBODIMENT]
+    norms = {e["name"]: Normalizer(e["name"], {"state": _stats(e["state_dim"]), "action": _stats(e["action_dim"])},
+                                   "mean_std", "min_max") for e in specs}
+    cfg = PolicyConfig(dit=DiTConfig(size="tiny"), obs_horizon=2, action_horizon=4, action_exec=2,
+                       num_inference_steps=2,
+                       vision=VisionConfig(model="test_resnet", cameras=["corner2", "front"], image_size=32))
+    torch.manual_seed(0)
+    cams = {mw.EMBODIMENT["name"]: ["corner2"], og.EMBODIMENT["name"]: ["front"]}
+    policy = Policy(cfg, specs, norms, embodiment_cameras=cams)
+    seen: list[dict[str, torch.Tensor]] = []
+    predict = policy.predict_action_chunk
+
+    def capture(obs: dict[str, Any], instruction: list[str], **kw: Any) -> torch.Tensor:
+        seen.append({cam: torch.as_tensor(x).clone() for cam, x in obs["images"].items()})
+        return predict(obs, instruction, **kw)
+
+    policy.predict_action_chunk = capture  # type: ignore[method-assign]
+    report = evaluate_ogbench(policy, tasks=["open_drawer"], chains=False, heldout=False, episodes_per_task=1,
+                              workers=1, max_steps=4, progress=False)
+    assert report["num_episodes"] == 1 and policy.active == mw.EMBODIMENT["name"]  # selection restored
+    assert seen and all(set(s) == {"front"} for s in seen)
+    frames = seen[-1]["front"]
+    assert frames.dtype == torch.uint8 and frames.shape == (1, 2, 3, 32, 32) and frames.float().std() > 10
+    policy.embodiment_cameras[og.EMBODIMENT["name"]] = ["corner2"]
+    with pytest.raises(ValueError, match=r"UR5e camera\(s\) \['corner2'\] are not OGBench scene cameras"):
+        evaluate_ogbench(policy, tasks=["open_drawer"], episodes_per_task=1, workers=1, progress=False)

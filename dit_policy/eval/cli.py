@@ -121,7 +121,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
             f"--videos must be in [0, --episodes-per-task={args.episodes_per_task}], got {args.videos}"
         )
     if args.videos and args.suite == "ogbench-scene":
-        raise _error("--videos is not supported on ogbench-scene (state-only)")
+        raise _error("--videos is not supported on ogbench-scene yet")
     if args.videos and not args.out:
         raise _error("--videos needs --out (videos are written to OUT/videos/)")
     if args.video_camera is not None:

@@ -14,6 +14,9 @@ Two evaluations share one pool of OGBench env workers (runner backend "ogbench")
             needs OGBench's own goal rule (`eval_task_goal_reached`). Reported per task:
             subtasks completed in a row, their mean ("avg_len"), and task success.
 
+Image policies: the policy's cameras for the UR5e (`policy.cameras` with the UR5e selected; some of
+`ogbench_env.CAMERAS`) are rendered by the workers after every reset and step (`ogbench_env.make_renderer`).
+
 Env tasks of the backend: a subtask name (one goal, its prerequisites set after the reset) or "task<k>"
 (the chain of OGBench eval task k). `OGBenchOraclePolicy` drives ogbench_env's Markov oracles from the
 40-d state alone (a private shadow env rebuilds the scene from it), the suite's upper bound.
@@ -108,8 +111,9 @@ class _Backend:
         return state, ok
 
     @staticmethod
-    def make_renderer(env: Any, cameras: list[str], size: int) -> Any:
-        raise ValueError("the ogbench-scene suite is state-only: policies with cameras are not supported yet")
+    def make_renderer(slot: _SceneSlot, cameras: list[str], size: int) -> Any:
+        """The scene's cameras (`ogbench_env.CAMERAS`), rendered after the reset's scene changes and every step."""
+        return og.make_renderer(slot.env, cameras, size)
 
 
 BACKEND = _Backend()
@@ -288,8 +292,10 @@ def evaluate_ogbench(
     bad = [t for t in task_ids if t not in og.EVAL_TASKS]
     if bad:
         raise ValueError(f"unknown OGBench eval task id(s) {bad}, expected some of {list(CHAIN_TASK_IDS)}")
-    if getattr(policy, "cameras", None):
-        raise ValueError("the ogbench-scene suite is state-only: policies with cameras are not supported yet")
+    with use_embodiment(policy, EMBODIMENT_NAME):  # a multi-robot policy: the UR5e's cameras
+        unknown = [c for c in getattr(policy, "cameras", None) or [] if c not in og.CAMERAS]
+    if unknown:
+        raise ValueError(f"the policy's UR5e camera(s) {unknown} are not OGBench scene cameras {list(og.CAMERAS)}")
     kinds = ["main"] + (["heldout"] if heldout else []) + (["chains"] if chains and task_ids else [])
     t_start = time.perf_counter()
     wall: dict[str, float] = {}

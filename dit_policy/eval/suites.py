@@ -206,7 +206,7 @@ def evaluate(
         from dit_policy.eval.ogbench_suite import evaluate_ogbench
 
         if videos:
-            raise ValueError(f"videos are not supported on '{suite}' (state-only)")
+            raise ValueError(f"videos are not supported on '{suite}' yet")
         return evaluate_ogbench(
             policy,
             episodes_per_task=episodes_per_task,
