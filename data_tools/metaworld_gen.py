@@ -25,7 +25,6 @@ from __future__ import annotations
 import importlib.metadata
 import math
 import multiprocessing as mp
-import os
 import signal
 import sys
 from collections.abc import Iterator, Sequence
@@ -37,7 +36,14 @@ import numpy as np
 from tqdm import tqdm
 
 import dit_policy
-from data_tools.shards import Episode, check_output_dir, write_dataset
+from data_tools.shards import (
+    Episode,
+    camera_entries,
+    check_camera_options,
+    check_output_dir,
+    render_provenance,
+    write_dataset,
+)
 from dit_policy.data import codecs
 from dit_policy.envs import metaworld_env as mw
 
@@ -299,13 +305,7 @@ def generate_metaworld(
     mw.episode_seed("train", seed, tasks[0], 0)  # validates the seed range
     cameras = list(cameras or [])
     if cameras:
-        unknown = [c for c in cameras if c not in mw.CAMERAS]
-        if unknown or len(set(cameras)) != len(cameras):
-            raise ValueError(f"cameras must be distinct MetaWorld cameras {list(mw.CAMERAS)}, got {cameras}")
-        if not 8 <= image_size <= 1024:
-            raise ValueError(f"image_size must be in [8, 1024] pixels, got {image_size}")
-        codecs.check_encodable(codec, image_size, image_size)
-        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, inherited by the workers
+        check_camera_options(cameras, mw.CAMERAS, image_size, codec, "MetaWorld")
     if workers is None:
         workers = min(mp.cpu_count(), 8)
     if workers < 1:
@@ -327,17 +327,10 @@ def generate_metaworld(
     }
     embodiment = dict(mw.EMBODIMENT)
     if cameras:
-        provenance["render"] = {
-            "renderer": "metaworld_env.CameraRenderer (no multisampling, shadows or reflections)",
-            "mujoco_gl": os.environ["MUJOCO_GL"],
-            "rotated_180": [c for c in cameras if c in mw.UPSIDE_DOWN_CAMERAS],
-            "codec_opts": codecs.DEFAULT_OPTS[codec],
-        }
-        embodiment["cameras"] = [
-            {"name": c, "height": image_size, "width": image_size, "codec": codec}
-            | {"file": codecs.file_name(c, codec)}
-            for c in cameras
-        ]
+        provenance["render"] = render_provenance(
+            "metaworld_env.CameraRenderer (no multisampling, shadows or reflections)",
+            [c for c in cameras if c in mw.UPSIDE_DOWN_CAMERAS], codec)
+        embodiment["cameras"] = camera_entries(cameras, image_size, codec)
     kept, failures = collect_rollouts(
         tasks, episodes_per_task, seed, extra_steps, workers, progress, cameras, image_size, codec
     )

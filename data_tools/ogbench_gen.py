@@ -32,7 +32,6 @@ from __future__ import annotations
 import importlib.metadata
 import math
 import multiprocessing as mp
-import os
 import signal
 import sys
 import time
@@ -46,7 +45,14 @@ import numpy as np
 from tqdm import tqdm
 
 import dit_policy
-from data_tools.shards import Episode, check_output_dir, write_dataset
+from data_tools.shards import (
+    Episode,
+    camera_entries,
+    check_camera_options,
+    check_output_dir,
+    render_provenance,
+    write_dataset,
+)
 from dit_policy.data import codecs
 from dit_policy.envs import ogbench_env as og
 
@@ -352,13 +358,7 @@ def generate_ogbench(
     og.episode_seed("train", seed, 0)  # validates the seed range
     cameras = list(cameras or [])
     if cameras:
-        unknown = [c for c in cameras if c not in og.CAMERAS]
-        if unknown or len(set(cameras)) != len(cameras):
-            raise ValueError(f"cameras must be distinct OGBench scene cameras {list(og.CAMERAS)}, got {cameras}")
-        if not 8 <= image_size <= 1024:
-            raise ValueError(f"image_size must be in [8, 1024] pixels, got {image_size}")
-        codecs.check_encodable(codec, image_size, image_size)
-        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering, inherited by the workers
+        check_camera_options(cameras, og.CAMERAS, image_size, codec, "OGBench scene")
     if workers is None:
         workers = min(mp.cpu_count(), 8)
     if workers < 1:
@@ -387,17 +387,9 @@ def generate_ogbench(
     }
     embodiment = dict(og.EMBODIMENT)
     if cameras:
-        provenance["render"] = {
-            "renderer": "ogbench_env.make_renderer (no multisampling, shadows or reflections)",
-            "mujoco_gl": os.environ["MUJOCO_GL"],
-            "rotated_180": [],
-            "codec_opts": codecs.DEFAULT_OPTS[codec],
-        }
-        embodiment["cameras"] = [
-            {"name": c, "height": image_size, "width": image_size, "codec": codec}
-            | {"file": codecs.file_name(c, codec)}
-            for c in cameras
-        ]
+        provenance["render"] = render_provenance(
+            "ogbench_env.make_renderer (no multisampling, shadows or reflections)", [], codec)
+        embodiment["cameras"] = camera_entries(cameras, image_size, codec)
     instructions = {
         t: {"train": list(og.instructions(t, "train")), "heldout": list(og.instructions(t, "heldout"))}
         for t in og.SUBTASKS

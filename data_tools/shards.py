@@ -94,6 +94,37 @@ def compute_stats(arrays: list[np.ndarray]) -> dict[str, list[float]]:
     return {k: [float(v) for v in values[k]] for k in STAT_KEYS}
 
 
+def check_camera_options(cameras: Sequence[str], known: Sequence[str], image_size: int, codec: str,
+                         label: str) -> None:
+    """The camera arguments of a simulator generator: distinct cameras of `known`, a sane size, an encodable
+    codec; else one ValueError line. Sets MUJOCO_GL=egl (headless, inherited by the workers) unless set."""
+    from dit_policy.data import codecs
+
+    unknown = [c for c in cameras if c not in known]
+    if unknown or len(set(cameras)) != len(cameras):
+        raise ValueError(f"cameras must be distinct {label} cameras {list(known)}, got {list(cameras)}")
+    if not 8 <= image_size <= 1024:
+        raise ValueError(f"image_size must be in [8, 1024] pixels, got {image_size}")
+    codecs.check_encodable(codec, image_size, image_size)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def camera_entries(cameras: Sequence[str], image_size: int, codec: str) -> list[dict]:
+    """The manifest's `embodiment.cameras` of rendered square frames: [{name, height, width, codec, file}]."""
+    from dit_policy.data import codecs
+
+    return [{"name": c, "height": image_size, "width": image_size, "codec": codec,
+             "file": codecs.file_name(c, codec)} for c in cameras]
+
+
+def render_provenance(renderer: str, rotated_180: list[str], codec: str) -> dict:
+    """The provenance entry `render` of a generator that renders cameras."""
+    from dit_policy.data import codecs
+
+    return {"renderer": renderer, "mujoco_gl": os.environ["MUJOCO_GL"], "rotated_180": rotated_180,
+            "codec_opts": codecs.DEFAULT_OPTS[codec]}
+
+
 def check_output_dir(out_dir: str | Path, overwrite: bool) -> Path:
     """Refuse to write into an existing non-empty directory (or a file) unless `overwrite`."""
     out = Path(out_dir)

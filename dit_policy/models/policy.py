@@ -225,10 +225,10 @@ class Policy(nn.Module):
             ids = emb_ids if emb_ids is not None else torch.full((b,), self.embodiment_names.index(self.active))
             present = camera_presence(self.vision.cameras, self.cam_serves, ids.to(device), image_mask)
             images = images or {}
-            needed = [c for c in self.vision.cameras if c not in images and (present is None or present[c].any())]
-            if needed:
-                raise ValueError(f"this policy needs camera images {needed} in obs['images']")
             if present is None:  # every sample has every camera
+                missing = [c for c in self.vision.cameras if c not in images]
+                if missing:
+                    raise ValueError(f"this policy needs camera images {missing} in obs['images']")
                 vis_tok, vis_pool = self.vision(images)  # (B, n_cam * To * P, D), (B, D)
             else:
                 vis_tok, vis_pool, vis_mask = self.vision.masked(images, present)  # ..., (B, N) bool

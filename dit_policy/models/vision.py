@@ -387,7 +387,7 @@ class VisionEncoder(nn.Module):
         rows = [present[c].nonzero(as_tuple=True)[0] for c in self.cameras]  # n x (n_c,) present samples
         missing = [c for c, r in zip(self.cameras, rows) if len(r) and c not in images]
         if missing:
-            raise ValueError(f"images lack camera(s) {missing} that some samples have; got {sorted(images)}")
+            raise ValueError(f"this policy needs camera images {missing} in obs['images'] (some samples have them)")
         pixels = [self._pixels(c, images[c][r]) if len(r) else None for c, r in zip(self.cameras, rows)]
         used = [x for x in pixels if x is not None]
         if not used:  # no sample has a camera: no backbone call
