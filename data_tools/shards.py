@@ -347,3 +347,22 @@ def iter_tar_samples(
                 files[ext] = data
         if key is not None:
             yield key, files
+
+
+def read_dataset(dataset_dir: str | Path) -> tuple[dict, dict[str, dict]]:
+    """The manifest and every episode of a dataset, decoded, for checks and small datasets:
+    {key: {"meta", "state" [T, S], "action" [T, A], "frames": {camera: uint8 [T, H, W, 3]}}}."""
+    from dit_policy.data.codecs import decode_frames
+
+    manifest = load_manifest(dataset_dir)
+    cameras = manifest["embodiment"].get("cameras", [])
+    episodes = {}
+    for path in shard_paths(dataset_dir, manifest):
+        for key, files in iter_tar_samples(path):
+            episodes[key] = {
+                "meta": json.loads(files["meta.json"]),
+                "state": np.load(io.BytesIO(files["state.npy"]), allow_pickle=False),
+                "action": np.load(io.BytesIO(files["action.npy"]), allow_pickle=False),
+                "frames": {c["name"]: decode_frames(files[c["file"]], c.get("codec")) for c in cameras},
+            }
+    return manifest, episodes

@@ -4,38 +4,20 @@ losslessly (png) into shards, in both the language-window and the play mode."""
 
 from __future__ import annotations
 
-import io
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from data_tools.convert import ConvertError, ConvertOptions, convert
-from data_tools.shards import iter_tar_samples, load_manifest, shard_paths
-from dit_policy.data.codecs import decode_frames
+from data_tools.shards import iter_tar_samples, shard_paths
+from data_tools.shards import read_dataset as read_back
 
 RECORDINGS = [[0, 14], [15, 29]]  # inclusive frame ids
 # inclusive frame windows; (5, 12) overlaps (2, 7) and (18, 20) lies inside (16, 25)
 WINDOWS = [(2, 7), (5, 12), (16, 25), (18, 20)]
 TEXTS = ["open the drawer", "push the sliding door left", "turn on the lightbulb", "lift the red block"]
 TASKS = ["open_drawer", "move_slider_left", "turn_on_lightbulb", "lift_red_block_table"]
-
-
-def read_back(out: Path) -> tuple[dict, dict[str, dict]]:
-    """The manifest and {key: {meta, state, action, frames: {camera: (T, H, W, 3)}}} of a written dataset."""
-    manifest = load_manifest(out)
-    episodes = {}
-    for path in shard_paths(out, manifest):
-        for key, files in iter_tar_samples(path):
-            episodes[key] = {
-                "meta": json.loads(files["meta.json"]),
-                "state": np.load(io.BytesIO(files["state.npy"])),
-                "action": np.load(io.BytesIO(files["action.npy"])),
-                "frames": {c["name"]: decode_frames(files[c["file"]], "png")
-                           for c in manifest["embodiment"]["cameras"]},
-            }
-    return manifest, episodes
 
 
 def write_calvin(root: Path, windows=WINDOWS) -> dict[str, np.ndarray]:

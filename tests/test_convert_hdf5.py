@@ -3,7 +3,6 @@ losslessly (png) into shards: every state/action value, instruction and frame is
 
 from __future__ import annotations
 
-import io
 import json
 from pathlib import Path
 
@@ -12,30 +11,13 @@ import pytest
 
 from data_tools.convert import ConvertError, ConvertOptions, convert
 from data_tools.convert.hdf5 import name_instruction
-from data_tools.shards import iter_tar_samples, load_manifest, shard_paths
-from dit_policy.data.codecs import decode_frames
+from data_tools.shards import read_dataset as read_back
 
 h5py = pytest.importorskip("h5py")
 
 ROBOMIMIC_STATE = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]
 ROBOMIMIC_DIMS = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
 LIBERO_DIMS = {"ee_pos": 3, "ee_ori": 3, "gripper_states": 2, "joint_states": 7}
-
-
-def read_back(out: Path) -> tuple[dict, dict[str, dict]]:
-    """The manifest and {key: {meta, state, action, frames: {camera: (T, H, W, 3)}}} of a written dataset."""
-    manifest = load_manifest(out)
-    episodes = {}
-    for path in shard_paths(out, manifest):
-        for key, files in iter_tar_samples(path):
-            episodes[key] = {
-                "meta": json.loads(files["meta.json"]),
-                "state": np.load(io.BytesIO(files["state.npy"])),
-                "action": np.load(io.BytesIO(files["action.npy"])),
-                "frames": {c["name"]: decode_frames(files[c["file"]], "png")
-                           for c in manifest["embodiment"]["cameras"]},
-            }
-    return manifest, episodes
 
 
 def _demo(data, name: str, length: int, rng, dims: dict[str, int], cams: dict[str, tuple[int, int]]) -> dict:

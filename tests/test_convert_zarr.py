@@ -3,36 +3,15 @@
 
 from __future__ import annotations
 
-import io
-import json
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from data_tools.convert import ConvertError, ConvertOptions, convert
-from data_tools.shards import iter_tar_samples, load_manifest, shard_paths
-from dit_policy.data.codecs import decode_frames
+from data_tools.shards import read_dataset as read_back
 
 zarr = pytest.importorskip("zarr")
 ZARR3 = int(zarr.__version__.split(".")[0]) >= 3
 ENDS = [3, 7, 12]
-
-
-def read_back(out: Path) -> tuple[dict, dict[str, dict]]:
-    """The manifest and {key: {meta, state, action, frames: {camera: (T, H, W, 3)}}} of a written dataset."""
-    manifest = load_manifest(out)
-    episodes = {}
-    for path in shard_paths(out, manifest):
-        for key, files in iter_tar_samples(path):
-            episodes[key] = {
-                "meta": json.loads(files["meta.json"]),
-                "state": np.load(io.BytesIO(files["state.npy"])),
-                "action": np.load(io.BytesIO(files["action.npy"])),
-                "frames": {c["name"]: decode_frames(files[c["file"]], "png")
-                           for c in manifest["embodiment"]["cameras"]},
-            }
-    return manifest, episodes
 
 
 def _group(store):
