@@ -25,7 +25,6 @@ from __future__ import annotations
 import importlib.metadata
 import math
 import multiprocessing as mp
-import signal
 import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -42,6 +41,7 @@ from data_tools.shards import (
     check_camera_options,
     check_output_dir,
     render_provenance,
+    worker_pool,
     write_dataset,
 )
 from dit_policy.data import codecs
@@ -149,18 +149,6 @@ def _run_chunk(work: tuple) -> list[Rollout]:
     return [rollout(env, expert, task, ep, seed, extra_steps, renderer, codec) for ep in range(start, stop)]
 
 
-def _worker_init() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C and stops the pool
-
-
-def _pool(workers: int):
-    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-    ctx = mp.get_context(method)
-    if method == "forkserver":
-        ctx.set_forkserver_preload(["metaworld", "metaworld.policies", "data_tools.metaworld_gen"])
-    return ctx.Pool(workers, initializer=_worker_init)
-
-
 def collect_rollouts(
     tasks: Sequence[str],
     episodes_per_task: int,
@@ -190,7 +178,7 @@ def collect_rollouts(
     workers = min(workers, first_round_chunks)
     failed = 0
     bar = tqdm(total=0, unit="ep", desc="metaworld episodes", disable=not progress, dynamic_ncols=True)
-    pool = _pool(workers) if workers > 1 else None
+    pool = worker_pool(workers, ["metaworld", "metaworld.policies", "data_tools.metaworld_gen"]) if workers > 1 else None
     try:
         while short := [t for t in tasks if successes(t) < episodes_per_task]:
             work = []

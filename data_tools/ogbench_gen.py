@@ -32,7 +32,6 @@ from __future__ import annotations
 import importlib.metadata
 import math
 import multiprocessing as mp
-import signal
 import sys
 import time
 from collections import Counter
@@ -51,6 +50,7 @@ from data_tools.shards import (
     check_camera_options,
     check_output_dir,
     render_provenance,
+    worker_pool,
     write_dataset,
 )
 from dit_policy.data import codecs
@@ -193,19 +193,6 @@ def _run_chunk(work: tuple) -> list[ChainRollout]:
     return [rollout_chain(env, oracles, ep, seed, k, renderer, codec) for ep in range(start, stop)]
 
 
-def _worker_init() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C and stops the pool
-
-
-def _pool(workers: int):
-    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-    ctx = mp.get_context(method)
-    if method == "forkserver":
-        # triton before OGBench: dm_control opens EGL at import (MUJOCO_GL=egl), see ogbench_env.make_env
-        ctx.set_forkserver_preload(["triton", "ogbench.manipspace.envs.scene_env", "data_tools.ogbench_gen"])
-    return ctx.Pool(workers, initializer=_worker_init)
-
-
 def collect_chains(
     episodes: int,
     env: str = "scene",
@@ -233,7 +220,9 @@ def collect_chains(
 
     workers = min(workers, math.ceil(math.ceil(1.05 * episodes) / CHUNK_EPISODES))
     bar = tqdm(total=0, unit="ep", desc=f"ogbench {env} episodes", disable=not progress, dynamic_ncols=True)
-    pool = _pool(workers) if workers > 1 else None
+    # triton before OGBench: dm_control opens EGL at import (MUJOCO_GL=egl), see ogbench_env.make_env
+    preload = ["triton", "ogbench.manipspace.envs.scene_env", "data_tools.ogbench_gen"]
+    pool = worker_pool(workers, preload) if workers > 1 else None
     failed = 0
     try:
         while kept() < episodes:

@@ -366,3 +366,21 @@ def read_dataset(dataset_dir: str | Path) -> tuple[dict, dict[str, dict]]:
                 "frames": {c["name"]: decode_frames(files[c["file"]], c.get("codec")) for c in cameras},
             }
     return manifest, episodes
+
+
+def _ignore_sigint() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C and stops the pool
+
+
+def worker_pool(workers: int, preload: Sequence[str]):
+    """A process pool for the generators: forkserver (modules in `preload` imported once, before the fork)
+    where the platform has it, else spawn; workers ignore Ctrl-C so the main process can stop the pool."""
+    import multiprocessing as mp
+
+    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    ctx = mp.get_context(method)
+    if method == "forkserver":
+        ctx.set_forkserver_preload(list(preload))
+    return ctx.Pool(workers, initializer=_ignore_sigint)
