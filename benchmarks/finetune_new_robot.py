@@ -145,34 +145,41 @@ def main() -> None:
     base_policy = Policy.from_pretrained(pretrained)
     pretrained_mt10 = eval_suite(base_policy, "metaworld-mt10", args, Path(args.run_root) / f"{args.prefix}_eval_mt10")
     del base_policy
-    runs = {}
+    manifest_path = Path(args.scene_data) / "manifest.json"
+    out = Path(args.out) if args.out else Path(args.run_root) / f"{args.prefix}_results.json"
+    runs: dict = {}
+
+    def save() -> dict:  # after every run, so a cut-off benchmark keeps what it measured
+        manifest = json.loads(manifest_path.read_text())  # the first run generates the data if absent
+        prov = manifest.get("provenance", {})
+        attempts, failures = prov.get("subtask_attempts", {}), prov.get("subtask_failures", {})
+        result = {
+            "benchmark": "finetune_new_robot",
+            "pretrained": str(pretrained), "pretrained_trained_here": trained_here,
+            "steps": args.steps, "overrides": args.overrides,
+            "scene_data": {"path": args.scene_data, "episodes": manifest["num_episodes"],
+                           "frames": manifest["num_frames"],
+                           "demos_per_subtask": {k: v - failures.get(k, 0) for k, v in attempts.items()}},
+            "eval": {"episodes_per_task": args.episodes_per_task, "seed": args.eval_seed, "heldout": args.heldout,
+                     "chains": not args.no_chains, "scene_tasks": args.scene_tasks, "mt10_tasks": args.mt10_tasks},
+            "pretrained_mt10": pretrained_mt10,
+            "runs": runs,
+            "complete": len(runs) == len(modes) + (not args.no_scratch),
+            "wall_s": round(time.time() - t0, 1),
+        }
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=1))
+        return result
+
+    # the baseline first: every fine-tuned number is read against it
+    if not args.no_scratch:
+        runs["scratch"] = run(args, f"{args.prefix}_scratch", ["init_from=''", "finetune.mode=full", *pol], None)
+        save()
     for mode in modes:
         runs[mode] = run(args, f"{args.prefix}_{mode}", [f"init_from={pretrained}", f"finetune.mode={mode}", *pol],
                          pretrained_mt10)
-    if not args.no_scratch:
-        runs["scratch"] = run(args, f"{args.prefix}_scratch", ["init_from=''", "finetune.mode=full", *pol], None)
-    manifest = json.loads((Path(args.scene_data) / "manifest.json").read_text())
-    prov = manifest.get("provenance", {})
-    attempts, failures = prov.get("subtask_attempts", {}), prov.get("subtask_failures", {})
-    result = {
-        "benchmark": "finetune_new_robot",
-        "pretrained": str(pretrained), "pretrained_trained_here": trained_here,
-        "steps": args.steps, "overrides": args.overrides,
-        "scene_data": {"path": args.scene_data, "episodes": manifest["num_episodes"],
-                       "frames": manifest["num_frames"],
-                       "demos_per_subtask": {k: v - failures.get(k, 0) for k, v in attempts.items()}},
-        "eval": {"episodes_per_task": args.episodes_per_task, "seed": args.eval_seed, "heldout": args.heldout,
-                 "chains": not args.no_chains, "scene_tasks": args.scene_tasks, "mt10_tasks": args.mt10_tasks},
-        "pretrained_mt10": pretrained_mt10,
-        "runs": runs,
-        "wall_s": round(time.time() - t0, 1),
-    }
-    text = json.dumps(result, indent=1)
-    print(text)
-    out = Path(args.out) if args.out else Path(args.run_root) / f"{args.prefix}_results.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
-
+        save()
+    print(json.dumps(save(), indent=1))
 
 if __name__ == "__main__":
     main()

@@ -55,6 +55,7 @@ from data_tools.shards import (
 )
 from dit_policy.data import codecs
 from dit_policy.envs import ogbench_env as og
+from dit_policy.envs import ogbench_oracle as oracle_mod
 
 CHUNK_EPISODES = 4  # episode indices per work item; fixed so scheduling never depends on the worker count
 MAX_EPISODE_INDEX = 1_000_000
@@ -112,7 +113,7 @@ def rollout_chain(env, oracles: dict, episode: int, seed: int, subtasks_per_epis
     attempted: list[str] = []
     images: dict[str, list[np.ndarray]] = {c: [] for c in (renderer.cameras if renderer else ())}
     failed, unhealthy, steps = None, False, 0
-    with og.seeded_global_rng(reset_seed):  # the OGBench oracles draw from NumPy's global RNG
+    with oracle_mod.seeded_global_rng(reset_seed):  # the OGBench oracles draw from NumPy's global RNG
         state, _ = og.reset(env, reset_seed)
         for _ in range(subtasks_per_episode):
             feasible = og.feasible_subtasks(env)
@@ -121,7 +122,7 @@ def rollout_chain(env, oracles: dict, episode: int, seed: int, subtasks_per_epis
             train = og.instructions(subtask, "train")
             instruction = train[int(rng.integers(len(train)))]
             attempted.append(subtask)
-            result, state = og.run_subtask(env, oracles, subtask, state, rng, renderer=renderer)
+            result, state = oracle_mod.run_subtask(env, oracles, subtask, state, rng, renderer=renderer)
             steps += len(result.actions)
             if not result.success:
                 failed, unhealthy = subtask, not result.healthy
@@ -164,7 +165,7 @@ _RENDERER_CACHE: dict[tuple, object] = {}  # per process: (env, oracle kind, cam
 def _env_and_oracles(env_name: str, oracle: str) -> tuple:
     if (env_name, oracle) not in _ENV_CACHE:
         env = og.make_env(env_name)
-        _ENV_CACHE[(env_name, oracle)] = (env, og.make_oracles(env, oracle))
+        _ENV_CACHE[(env_name, oracle)] = (env, oracle_mod.make_oracles(env, oracle))
     return _ENV_CACHE[(env_name, oracle)]
 
 
@@ -336,8 +337,8 @@ def generate_ogbench(
     """
     if env not in og.ENV_NAMES:
         raise ValueError(f"unknown OGBench env '{env}', expected one of {list(og.ENV_NAMES)}")
-    if oracle not in og.ORACLE_KINDS:
-        raise ValueError(f"oracle must be one of {list(og.ORACLE_KINDS)}, got '{oracle}'")
+    if oracle not in oracle_mod.ORACLE_KINDS:
+        raise ValueError(f"oracle must be one of {list(oracle_mod.ORACLE_KINDS)}, got '{oracle}'")
     if episodes < 1 or 3 * episodes + 20 > MAX_EPISODE_INDEX:
         raise ValueError(f"episodes must be in [1, {(MAX_EPISODE_INDEX - 20) // 3}], got {episodes}")
     if subtasks_per_episode < 1:
@@ -368,7 +369,7 @@ def generate_ogbench(
         "seed": seed,
         "episodes": episodes,
         "subtasks_per_episode": subtasks_per_episode,
-        "max_subtask_steps": og.MAX_SUBTASK_STEPS,
+        "max_subtask_steps": oracle_mod.MAX_SUBTASK_STEPS,
         "failure_policy": "episodes end before their first failed subtask; empty ones are dropped",
         **_summary(attempted, kept, time.perf_counter() - start),
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),

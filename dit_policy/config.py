@@ -305,16 +305,21 @@ class FinetuneConfig:
             FFN Linear layers plus the new adapters; merged into plain weights in every saved checkpoint).
         lora_rank: LoRA rank r (mode lora).
         lora_alpha: LoRA alpha (the update is scaled by alpha / r).
+        pretrained_lr_scale: the learning rate of tensors loaded from the checkpoint is train.lr times this;
+            tensors created fresh (new robots' adapters, LoRA) train at train.lr. 1 = one lr for all; below 1
+            keeps a fully fine-tuned trunk nearer the pretrained one (discriminative fine-tuning).
     """
 
     mode: str = "full"
     lora_rank: int = 8
     lora_alpha: float = 16.0
+    pretrained_lr_scale: float = 1.0
 
     def __post_init__(self) -> None:
         _check(self.mode in FINETUNE_MODES, "finetune.mode", f"must be one of {FINETUNE_MODES}")
         _check(self.lora_rank >= 1, "finetune.lora_rank", "must be >= 1")
         _check(self.lora_alpha > 0, "finetune.lora_alpha", "must be > 0")
+        _check(0 < self.pretrained_lr_scale <= 1, "finetune.pretrained_lr_scale", "must be in (0, 1]")
 
 
 @dataclass

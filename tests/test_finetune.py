@@ -14,7 +14,7 @@ from safetensors.torch import load_file, save_file
 
 from data_tools.shards import Episode, load_manifest, write_dataset
 from dit_policy.config import ConfigError, load_config
-from dit_policy.models.finetune import build_finetune_policy, lora_targets
+from dit_policy.models.finetune import build_finetune_policy, lora_targets, param_groups
 from dit_policy.models.policy import Policy
 from dit_policy.training.checkpoint import latest_checkpoint
 from dit_policy.training.loop import train
@@ -197,6 +197,34 @@ def test_resume_of_a_finetune_run_ignores_init_from(setup, tmp_path):
         train(_cfg(setup, tmp_path, "cut", *args, "resume=true", "finetune.mode=full"))
 
 
+def test_pretrained_lr_scale_slows_only_loaded_tensors(setup, tmp_path):
+    cfg = _cfg(setup, tmp_path, "groups", "finetune.pretrained_lr_scale=0.1")
+    policy = build_finetune_policy(cfg, *_data(cfg), tmp_path / "scratch", main_process=False)
+    fresh, old = param_groups(policy, 1e-3, 0.1)
+    names = {id(p): n for n, p in policy.named_parameters()}
+    assert {names[id(p)] for p in fresh["params"]} == {n for n, _ in policy.named_parameters()
+                                                       if n.startswith(f"adapters.{NEW}.")}
+    assert all(names[id(p)] in policy.pretrained_tensors for p in old["params"])
+    assert (fresh["lr"], old["lr"]) == (1e-3, pytest.approx(1e-4))
+    assert len(param_groups(policy, 1e-3, 1.0)) == 1
+    # trained: the trunk moves far less than with one lr, the new robot's adapter about as much
+    ck = load_file(str(setup["ckpt"] / "model.safetensors"))
+    moved = {}
+    for scale in (1.0, 0.01):
+        c = _cfg(setup, tmp_path, f"scale_{scale}", f"finetune.pretrained_lr_scale={scale}", "train.ema_decay=0")
+        train(c)
+        raw = load_file(str(latest_checkpoint(c.run_dir) / "train_state" / "model.safetensors"))
+        init = build_finetune_policy(c, *_data(c), tmp_path / "scratch", main_process=False).state_dict()
+        moved[scale] = {part: max((raw[k] - (ck[k] if k in ck else init[k])).abs().max().item()
+                                  for k in raw if k.startswith(prefix))
+                        for part, prefix in (("trunk", "trunk."), ("new", f"adapters.{NEW}."))}
+    assert moved[0.01]["trunk"] < 0.1 * moved[1.0]["trunk"]
+    assert moved[0.01]["new"] > 0.5 * moved[1.0]["new"]
+    assert _report(tmp_path / "runs" / "scale_0.01")["pretrained_lr_scale"] == 0.01
+    with pytest.raises(ConfigError, match="'finetune.pretrained_lr_scale': 1.0 but run .* was started with 0.01"):
+        train(_cfg(setup, tmp_path, "scale_0.01", "resume=true"))
+
+
 def test_vision_encoder_loads_where_shapes_fit(setup, tmp_path):
     vis = ["policy.vision.model=test_resnet", "policy.vision.image_size=32"]
     one = load_config(DEBUG, [*vis, "policy.vision.cameras=[corner2]"]).policy
@@ -266,6 +294,8 @@ def test_finetune_config_errors_name_the_key():
         load_config(DEBUG, ["finetune.mode=adapters"])
     with pytest.raises(ConfigError, match=r"'finetune\.lora_rank'"):
         load_config(DEBUG, ["finetune.lora_rank=0"])
+    with pytest.raises(ConfigError, match=r"'finetune\.pretrained_lr_scale': must be in \(0, 1\]"):
+        load_config(DEBUG, ["finetune.pretrained_lr_scale=0"])
     with pytest.raises(ConfigError, match=r"'data\.generate\.source'"):
         load_config(DEBUG, ["data.generate.source=libero"])
 

@@ -17,6 +17,7 @@ import webdataset as wds  # noqa: E402
 from data_tools.ogbench_gen import SUBTASK_WEIGHTS, generate_ogbench  # noqa: E402
 from data_tools.shards import load_manifest, shard_paths  # noqa: E402
 from dit_policy.envs import ogbench_env as og  # noqa: E402
+from dit_policy.envs import ogbench_oracle as oracle_mod  # noqa: E402
 
 PREREQUISITES = og.PREREQUISITES
 TRIES = 3  # the oracles are noisy scripts (~90-100% per subtask); a subtask must succeed in one of these
@@ -29,7 +30,7 @@ def env():
 
 @pytest.fixture(scope="module")
 def oracles(env):
-    return og.make_oracles(env, "plan")
+    return oracle_mod.make_oracles(env, "plan")
 
 
 def test_vocabulary_and_embodiment() -> None:
@@ -86,12 +87,12 @@ def test_observation_layout_matches_state_names(env) -> None:
 def test_oracle_reaches_success(env, oracles, subtask: str) -> None:
     for attempt in range(TRIES):
         seed = og.episode_seed("eval", 1, og.SUBTASKS.index(subtask) * 10 + attempt)
-        with og.seeded_global_rng(seed):
+        with oracle_mod.seeded_global_rng(seed):
             og.reset(env, seed)
             state, _ = og.set_scene(env, **PREREQUISITES[subtask])
             assert subtask in og.feasible_subtasks(env) and not og.subtask_success(env, subtask)
-            result, _ = og.run_subtask(env, oracles, subtask, state, np.random.default_rng(seed))
-        assert len(result.actions) <= og.MAX_SUBTASK_STEPS
+            result, _ = oracle_mod.run_subtask(env, oracles, subtask, state, np.random.default_rng(seed))
+        assert len(result.actions) <= oracle_mod.MAX_SUBTASK_STEPS
         assert result.actions.dtype == np.float32 and np.abs(result.actions).max() <= 1.0
         if result.success:
             assert og.subtask_success(env, subtask)
@@ -104,14 +105,14 @@ def test_eval_task_chain_reaches_ogbench_goal(env, oracles, task_id: int) -> Non
     chain = og.eval_task_subtasks(task_id)
     for attempt in range(TRIES):
         seed = og.episode_seed("eval", 2, task_id * 10 + attempt)
-        with og.seeded_global_rng(seed):
+        with oracle_mod.seeded_global_rng(seed):
             rng = np.random.default_rng(seed)
             og.reset(env, seed)
             state, _ = og.set_eval_task_scene(env, task_id)
             assert not og.eval_task_goal_reached(env, task_id)
             for subtask in chain:
                 assert subtask in og.feasible_subtasks(env)
-                result, state = og.run_subtask(env, oracles, subtask, state, rng)
+                result, state = oracle_mod.run_subtask(env, oracles, subtask, state, rng)
                 if not result.success:
                     break
             else:

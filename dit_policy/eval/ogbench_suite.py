@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from dit_policy.envs import ogbench_env as og
+from dit_policy.envs import ogbench_oracle as oracle_mod
 from dit_policy.eval.runner import use_embodiment
 
 SUITE = "ogbench-scene"
@@ -167,7 +168,7 @@ class OGBenchOraclePolicy:
         if self._env is None:
             self._env = og.make_env()
             og.reset(self._env, 0)
-            self._oracles = og.make_oracles(self._env, "markov")
+            self._oracles = oracle_mod.make_oracles(self._env, "markov")
         env, u = self._env, self._env.unwrapped
         s = state.astype(np.float64)  # layout: ogbench_env.STATE_NAMES
         u._data.qpos[u._arm_joint_ids] = s[0:6]
@@ -187,7 +188,7 @@ class OGBenchOraclePolicy:
         info["proprio/gripper_opening"] = np.array([s[17] / 3.0])
         info["proprio/gripper_contact"] = np.array([s[18]])
         oracle = self._oracles[og.ORACLE_FAMILY[subtask]]
-        with og.seeded_global_rng(0):
+        with oracle_mod.seeded_global_rng(0):
             oracle.reset(s, info)
         return np.clip(np.asarray(oracle.select_action(s, info), np.float64), -1.0, 1.0)
 

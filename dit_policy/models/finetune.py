@@ -211,6 +211,19 @@ def merge_trunk_lora(policy: nn.Module, sd: dict[str, torch.Tensor]) -> dict[str
     return out
 
 
+def param_groups(policy: nn.Module, lr: float, pretrained_lr_scale: float = 1.0) -> list[dict]:
+    """AdamW groups of the trainable parameters: those loaded from init_from at lr * pretrained_lr_scale, the
+    rest (fresh adapters, LoRA, anything created) at lr. One group when nothing was loaded or the scale is 1."""
+    loaded = getattr(policy, "pretrained_tensors", set())
+    named = [(n, p) for n, p in policy.named_parameters() if p.requires_grad]
+    old = [p for n, p in named if n in loaded]
+    fresh = [p for n, p in named if n not in loaded]
+    if pretrained_lr_scale == 1.0 or not old:
+        return [{"params": [p for _, p in named], "lr": lr}]
+    return [g for g in ({"params": fresh, "lr": lr}, {"params": old, "lr": lr * pretrained_lr_scale})
+            if g["params"]]
+
+
 def count_params(policy: nn.Module) -> tuple[int, int]:
     """(trainable, total) parameter elements."""
     params = list(policy.parameters())
@@ -236,11 +249,16 @@ def build_finetune_policy(cfg: Config, specs: list[dict], normalizers: dict[str,
         if mode != ft.mode:
             raise ConfigError(f"config key 'finetune.mode': '{ft.mode}' but run {run_dir} was started with "
                               f"'{mode}'; a resumed run keeps its mode")
+        scale = prev.get("pretrained_lr_scale", 1.0)
+        if scale != ft.pretrained_lr_scale:  # the optimizer's param groups would not match train_state/
+            raise ConfigError(f"config key 'finetune.pretrained_lr_scale': {ft.pretrained_lr_scale} but run "
+                              f"{run_dir} was started with {scale}; a resumed run keeps it")
         _, all_specs, all_norms, _ = read_checkpoint(resume_from)
         policy = Policy(cfg.policy, all_specs, all_norms, embodiment_cameras)
         apply_mode(policy, ft.mode, new, in_data, created)
         if ft.mode == "lora":
             add_trunk_lora(policy, ft.lora_rank, ft.lora_alpha)
+        policy.pretrained_tensors = set(prev.get("loaded", []))
         return policy
 
     ckpt_path, ck_cfg, ck_specs, ck_norms, ck_sd = read_init_checkpoint(cfg.init_from)
@@ -266,12 +284,13 @@ def build_finetune_policy(cfg: Config, specs: list[dict], normalizers: dict[str,
 
     apply_mode(policy, ft.mode, new, in_data, plan["created"])
     lora_tensors = add_trunk_lora(policy, ft.lora_rank, ft.lora_alpha) if ft.mode == "lora" else []
+    policy.pretrained_tensors = set(plan["loaded"])  # for finetune.pretrained_lr_scale (param_groups)
     n_train, n_total = count_params(policy)
     if n_train == 0:
         raise ConfigError(f"config key 'finetune.mode': '{ft.mode}' leaves nothing to train (the data's robots "
                           f"{in_data} are all in the checkpoint); use mode=full, adapters_and_head or lora")
     report = {
-        "init_from": str(ckpt_path), "mode": ft.mode,
+        "init_from": str(ckpt_path), "mode": ft.mode, "pretrained_lr_scale": ft.pretrained_lr_scale,
         "embodiments": {"checkpoint": [e["name"] for e in ck_specs], "new": new, "in_data": in_data},
         "loaded": plan["loaded"], "created": plan["created"], "skipped": plan["skipped"], "notes": plan["notes"],
         "lora": {"rank": ft.lora_rank, "alpha": ft.lora_alpha, "targets": lora_targets(policy.trunk),

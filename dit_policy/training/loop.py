@@ -177,7 +177,7 @@ def train(cfg: Config) -> dict:
     set_seed(cfg.train.seed)  # identical init on every rank
     resume_ckpt = latest_checkpoint(run_dir) if cfg.resume else None
     if cfg.init_from:  # a pretrained trunk (+ old robots), new robots' adapters, cfg.finetune.mode applied
-        from dit_policy.models.finetune import build_finetune_policy
+        from dit_policy.models.finetune import build_finetune_policy, param_groups
 
         policy = build_finetune_policy(cfg, specs, normalizers, run_dir, resume_ckpt, accelerator.is_main_process,
                                        embodiment_cameras=cameras)
@@ -186,7 +186,10 @@ def train(cfg: Config) -> dict:
         policy = Policy(cfg.policy, specs, normalizers, embodiment_cameras=cameras)
     if cfg.train.compile and hasattr(policy, "trunk"):
         policy.trunk.compile()
-    params = [p for p in policy.parameters() if p.requires_grad]
+    if cfg.init_from:  # loaded tensors may train slower than fresh ones (finetune.pretrained_lr_scale)
+        params = param_groups(policy, cfg.train.lr, cfg.finetune.pretrained_lr_scale)
+    else:
+        params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
                                   betas=(0.9, 0.95))
     scheduler = LambdaLR(optimizer, lr_lambda(cfg.train.warmup_steps, cfg.train.steps, cfg.train.min_lr_ratio))
