@@ -98,6 +98,22 @@ def test_two_process_ddp_launch(debug_overrides):
     Policy.from_pretrained(ckpt)
 
 
+def test_two_process_ddp_on_a_mixture_whose_batches_miss_a_robot(tmp_path):
+    """A rare robot is absent from most 2-sample batches, so its adapter gets no gradient there; DDP must expect it."""
+    from tests.test_mixture import _dataset
+
+    a, b = _dataset(tmp_path, "arm_a", 8, 0), _dataset(tmp_path, "arm_b", 4, 1)
+    proc = _run([sys.executable, "-m", "accelerate.commands.launch", "--config_file", "launch/cpu_2proc.yaml",
+                 "train.py", "--config", str(DEBUG), f"run_root={tmp_path / 'runs'}", "name=ddp_mix",
+                 f"data.sources=[{{path: {a}, weight: 1.0}}, {{path: {b}, weight: 0.02}}]",
+                 "train.batch_size=2", "train.steps=6", "train.ckpt_every=6"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((tmp_path / "runs" / "ddp_mix" / "summary.json").read_text())
+    assert summary["num_processes"] == 2 and summary["end_step"] == 6
+    assert Policy.from_pretrained(tmp_path / "runs" / "ddp_mix" / "checkpoints" / "step_6").embodiment_names == \
+        ["arm_a", "arm_b"]
+
+
 def test_cli_errors_are_one_line(tmp_path):
     missing = _run([sys.executable, "train.py", "--config", str(DEBUG), f"data.root={tmp_path / 'nothing'}",
                     "data.generate.enabled=false", f"run_root={tmp_path}"])

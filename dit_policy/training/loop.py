@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 from accelerate import Accelerator
-from accelerate.utils import set_seed
+from accelerate.utils import DistributedDataParallelKwargs, set_seed
 from diffusers.training_utils import EMAModel
 from torch.optim.lr_scheduler import LambdaLR
 from tqdm.auto import tqdm
@@ -135,8 +135,11 @@ def make_accelerator(cfg: Config) -> Accelerator:
     # Launched as several processes on a machine without GPUs: accelerate would otherwise give each process
     # a private single-process state (silently NOT data-parallel); cpu=True makes it a real gloo DDP group.
     cpu = not torch.cuda.is_available() and int(os.environ.get("WORLD_SIZE", "1")) > 1
+    # A mixture's batch may hold no sample of some robot (or camera): that adapter (or backbone) then gets no
+    # gradient on this rank, which DDP must be told to expect. One dataset is one robot: nothing goes unused.
+    handlers = [DistributedDataParallelKwargs(find_unused_parameters=True)] if len(cfg.data.sources) > 1 else []
     return Accelerator(gradient_accumulation_steps=cfg.train.grad_accum, cpu=cpu,
-                       mixed_precision=cfg.train.mixed_precision, log_with=log_with)
+                       mixed_precision=cfg.train.mixed_precision, log_with=log_with, kwargs_handlers=handlers)
 
 
 def set_threads(threads: int, accelerator: Accelerator) -> None:
