@@ -308,12 +308,22 @@ class FinetuneConfig:
         pretrained_lr_scale: the learning rate of tensors loaded from the checkpoint is train.lr times this;
             tensors created fresh (new robots' adapters, LoRA) train at train.lr. 1 = one lr for all; below 1
             keeps a fully fine-tuned trunk nearer the pretrained one (discriminative fine-tuning).
+        adapter_init: "" = new robots' adapters start fresh; a checkpoint robot's name = they start as a copy
+            of that robot's adapter: every tensor that does not depend on the robot's dims (the state encoder's
+            hidden layer, position and pooling, the action projections' biases), plus, per matched dim, the
+            state encoder's input column and the action projections' column / row (see the maps).
+        state_map: new robot's state name -> the adapter_init robot's state name (dims with equal names match
+            without an entry); unmatched new dims keep their fresh weights.
+        action_map: the same for action names.
     """
 
     mode: str = "full"
     lora_rank: int = 8
     lora_alpha: float = 16.0
     pretrained_lr_scale: float = 1.0
+    adapter_init: str = ""
+    state_map: dict[str, str] = field(default_factory=dict)
+    action_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         _check(self.mode in FINETUNE_MODES, "finetune.mode", f"must be one of {FINETUNE_MODES}")
@@ -352,6 +362,11 @@ class Config:
         _check(bool(self.name) and "/" not in self.name, "name", "must be a non-empty name without '/'")
         _check(self.finetune.mode == "full" or bool(self.init_from), "finetune.mode",
                f"'{self.finetune.mode}' freezes pretrained weights, so it needs init_from (a checkpoint)")
+        _check(not self.finetune.adapter_init or bool(self.init_from), "finetune.adapter_init",
+               "copies a checkpoint robot's adapter, so it needs init_from (a checkpoint)")
+        for key in ("state_map", "action_map"):
+            _check(not getattr(self.finetune, key) or bool(self.finetune.adapter_init), f"finetune.{key}",
+                   "matches dims for finetune.adapter_init, which is not set")
         _check(self.finetune.mode in ("full", "adapters") or self.policy.type == "dit", "finetune.mode",
                f"'{self.finetune.mode}' needs policy.type=dit (it acts on the DiT trunk)")
 

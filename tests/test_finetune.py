@@ -225,6 +225,62 @@ def test_pretrained_lr_scale_slows_only_loaded_tensors(setup, tmp_path):
         train(_cfg(setup, tmp_path, "scale_0.01", "resume=true"))
 
 
+def test_adapter_init_copies_the_old_robots_adapter_on_matched_dims(setup, tmp_path):
+    maps = ["finetune.state_map={s0: hand_x, s3: -gripper_dist}", "finetune.action_map={a0: delta_x, a1: -gripper}"]
+    cfg = _cfg(setup, tmp_path, "ainit", f"finetune.adapter_init={OLD}", *maps)
+    set_seed(cfg.train.seed)
+    fresh = build_finetune_policy(_cfg(setup, tmp_path, "fresh"), *_data(cfg), tmp_path / "f", main_process=False)
+    set_seed(cfg.train.seed)
+    policy = build_finetune_policy(cfg, *_data(cfg), cfg.run_dir)
+    old, new, ref = policy.adapters[OLD].state_dict(), policy.adapters[NEW].state_dict(), \
+        fresh.adapters[NEW].state_dict()
+    names = policy.embodiments[OLD]["state_names"]
+    s_cols, a_old = [names.index("hand_x"), names.index("gripper_dist")], [0, 3]  # delta_x, gripper
+    w = new["state_enc.mlp.0.weight"]  # (D, 7)
+    sign = torch.tensor([1.0, -1.0])  # '-name': the opposite direction
+    torch.testing.assert_close(w[:, [0, 3]], old["state_enc.mlp.0.weight"][:, s_cols] * sign, rtol=0, atol=0)
+    torch.testing.assert_close(w[:, [1, 2, 4, 5, 6]], ref["state_enc.mlp.0.weight"][:, [1, 2, 4, 5, 6]],
+                               rtol=0, atol=0)  # unmatched dims keep their fresh weights
+    for k in ("state_enc.mlp.0.bias", "state_enc.mlp.2.weight", "state_enc.pos", "state_enc.pool.1.weight",
+              "action_in.bias"):
+        torch.testing.assert_close(new[k], old[k], rtol=0, atol=0, msg=k)
+    torch.testing.assert_close(new["action_in.weight"], old["action_in.weight"][:, a_old] * sign, rtol=0, atol=0)
+    torch.testing.assert_close(new["action_out.weight"], old["action_out.weight"][a_old] * sign[:, None],
+                               rtol=0, atol=0)
+    torch.testing.assert_close(new["action_out.bias"], old["action_out.bias"][a_old] * sign, rtol=0, atol=0)
+    rep = _report(cfg.run_dir)["adapter_init"]
+    assert rep["from"] == OLD and rep["state"] == {"s0": "hand_x", "s3": "-gripper_dist"}
+    assert rep["action"] == {"a0": "delta_x", "a1": "-gripper"} and f"adapters.{NEW}.state_enc.pos" in rep["copied"]
+    # the old robot's own adapter is untouched, and training starts from the copy
+    torch.testing.assert_close(old["action_out.weight"], fresh.adapters[OLD].state_dict()["action_out.weight"],
+                               rtol=0, atol=0)
+    assert train(cfg)["end_step"] == 3
+    for bad, match in ((["finetune.adapter_init=arm_z"], r"'finetune\.adapter_init': 'arm_z' is not a robot"),
+                       ([f"finetune.adapter_init={OLD}", "finetune.state_map={s9: hand_x}"],
+                        r"'finetune\.state_map': 's9' is not a state name of the new robot"),
+                       ([f"finetune.adapter_init={OLD}", "finetune.action_map={a0: yaw}"],
+                        rf"'finetune\.action_map': 'yaw' is not an action name of '{OLD}'")):
+        with pytest.raises(ConfigError, match=match):
+            build_finetune_policy(_cfg(setup, tmp_path, "bad", *bad), *_data(cfg), tmp_path / "b", main_process=False)
+
+
+def test_adapter_init_of_an_mlp_bc_head_maps_rows_per_horizon_step(setup, tmp_path):
+    from dit_policy.config import DiTConfig, PolicyConfig
+    from dit_policy.models.finetune import init_adapter_from
+    from dit_policy.models.policy import read_checkpoint
+
+    _, ck_specs, ck_norms, _ = read_checkpoint(setup["ckpt"])
+    specs, norms = _data(_cfg(setup, tmp_path, "mlp"))
+    cfg = PolicyConfig(type="mlp_bc", dit=DiTConfig(size="tiny"), obs_horizon=2, action_horizon=3, action_exec=2, mlp_hidden=16,
+                       mlp_layers=1)
+    policy = Policy(cfg, ck_specs + specs, ck_norms | norms)
+    init_adapter_from(policy, NEW, OLD, {}, {"a0": "-gripper", "a1": "delta_z"})
+    old = policy.adapters[OLD].head_out.weight.view(3, 4, 16)  # (H, A_old, hidden)
+    new = policy.adapters[NEW].head_out.weight.view(3, 2, 16)
+    torch.testing.assert_close(new[:, 0], -old[:, 3], rtol=0, atol=0)
+    torch.testing.assert_close(new[:, 1], old[:, 2], rtol=0, atol=0)
+
+
 def test_vision_encoder_loads_where_shapes_fit(setup, tmp_path):
     vis = ["policy.vision.model=test_resnet", "policy.vision.image_size=32"]
     one = load_config(DEBUG, [*vis, "policy.vision.cameras=[corner2]"]).policy
@@ -296,6 +352,8 @@ def test_finetune_config_errors_name_the_key():
         load_config(DEBUG, ["finetune.lora_rank=0"])
     with pytest.raises(ConfigError, match=r"'finetune\.pretrained_lr_scale': must be in \(0, 1\]"):
         load_config(DEBUG, ["finetune.pretrained_lr_scale=0"])
+    with pytest.raises(ConfigError, match=r"'finetune\.adapter_init': .* needs init_from"):
+        load_config(DEBUG, ["finetune.adapter_init=sawyer_metaworld"])
     with pytest.raises(ConfigError, match=r"'data\.generate\.source'"):
         load_config(DEBUG, ["data.generate.source=libero"])
 

@@ -148,6 +148,74 @@ def load_plan(own: dict[str, torch.Tensor], ckpt: dict[str, torch.Tensor], new: 
     return {"loaded": loaded, "created": created, "skipped": skipped, "notes": notes, "mismatched": mismatched}
 
 
+# ---- a new robot's adapter from an old one's ----------------------------------------------------------------
+def _match(kind: str, new_names: list[str], old_names: list[str], given: dict[str, str], old: str) -> dict:
+    """new dim index -> (old dim index, sign): equal names, then the explicit map (which overrides); an old
+    name written '-name' means the opposite direction (e.g. a gripper opening vs a gripper closure)."""
+    key, a = f"finetune.{kind}_map", "an" if kind == "action" else "a"
+    for n, o in given.items():
+        if n not in new_names:
+            raise ConfigError(f"config key '{key}': '{n}' is not {a} {kind} name of the new robot (it has "
+                              f"{new_names})")
+        if o.removeprefix("-") not in old_names:
+            raise ConfigError(f"config key '{key}': '{o}' is not {a} {kind} name of '{old}' (it has {old_names})")
+    pairs = {n: n for n in new_names if n in old_names} | dict(given)
+    return {new_names.index(n): (old_names.index(o.removeprefix("-")), -1.0 if o.startswith("-") else 1.0)
+            for n, o in pairs.items()}
+
+
+def init_adapter_from(policy: Policy, new: str, old: str, state_map: dict, action_map: dict) -> dict:
+    """Start robot `new`'s adapter as a copy of checkpoint robot `old`'s (finetune.adapter_init).
+
+    Tensors that do not depend on a robot's dims are copied whole; per matched dim (equal names, then
+    state_map / action_map), the state encoder's input column, action_in's column and action_out's (or
+    head_out's) row, negated for a '-name' match. Both robots' states and actions are normalized, so a matched
+    dim means the same units to the trunk. Unmatched new dims keep their fresh weights.
+    Returns {"from", "state", "action" (new name -> old name), "copied" (tensor names)} for the load report.
+    """
+    if old not in policy.adapters:
+        raise ConfigError(f"config key 'finetune.adapter_init': '{old}' is not a robot of the init_from "
+                          f"checkpoint (it has {[n for n in policy.embodiment_names if n != new]})")
+    e_new, e_old = policy.embodiments[new], policy.embodiments[old]
+    s_idx = _match("state", list(e_new["state_names"]), list(e_old["state_names"]), state_map, old)
+    a_idx = _match("action", list(e_new["action_names"]), list(e_old["action_names"]), action_map, old)
+    src, dst = policy.adapters[old].state_dict(), policy.adapters[new].state_dict()
+    s_new, s_old, s_sign = _columns(s_idx)
+    a_new, a_old, a_sign = _columns(a_idx)
+    horizon = policy.action_horizon
+    copied = []
+    with torch.no_grad():
+        for k, v in dst.items():
+            w = src[k]
+            if k == "state_enc.mlp.0.weight":  # (D, S): input columns (a flipped dim, a negated column)
+                v[:, s_new] = w[:, s_old] * s_sign
+            elif k == "action_in.weight":  # (D, A): input columns
+                v[:, a_new] = w[:, a_old] * a_sign
+            elif k == "action_out.weight":  # (A, D): output rows
+                v[a_new] = w[a_old] * a_sign[:, None]
+            elif k == "action_out.bias":  # (A,)
+                v[a_new] = w[a_old] * a_sign
+            elif k.startswith("head_out."):  # (H * A, hidden), (H * A,): output rows per horizon step
+                vv, ww = v.view(horizon, -1, *v.shape[1:]), w.view(horizon, -1, *w.shape[1:])
+                sign = a_sign.view(-1, *([1] * (ww.dim() - 2)))
+                vv[:, a_new] = ww[:, a_old] * sign
+            elif v.shape == w.shape:
+                v.copy_(w)
+            else:
+                continue
+            copied.append(f"adapters.{new}.{k}")
+    return {"from": old, "copied": copied,
+            "state": {e_new["state_names"][n]: ("-" if sg < 0 else "") + e_old["state_names"][o]
+                      for n, (o, sg) in s_idx.items()},
+            "action": {e_new["action_names"][n]: ("-" if sg < 0 else "") + e_old["action_names"][o]
+                       for n, (o, sg) in a_idx.items()}}
+
+
+def _columns(idx: dict[int, tuple[int, float]]) -> tuple[list[int], list[int], torch.Tensor]:
+    """{new: (old, sign)} -> new indices, old indices, signs (n,)."""
+    return list(idx), [o for o, _ in idx.values()], torch.tensor([sg for _, sg in idx.values()])
+
+
 # ---- what trains --------------------------------------------------------------------------------------------
 def lora_targets(trunk: nn.Module) -> list[str]:
     """Names (inside the trunk) of the attention and FFN Linear layers of every DiT block (LoRA-wrapped or not)."""
@@ -281,6 +349,13 @@ def build_finetune_policy(cfg: Config, specs: list[dict], normalizers: dict[str,
                          f"in the model{more}")
     missing, unexpected = policy.load_state_dict({k: ck_sd[k] for k in plan["loaded"]}, strict=False)
     assert sorted(missing) == sorted(plan["created"]) and not unexpected, (missing, unexpected)
+    adapter_init = None
+    if ft.adapter_init:
+        if not new:
+            raise ConfigError("config key 'finetune.adapter_init': the data has no new robot to initialize "
+                              f"(its robots {in_data} are all in the checkpoint)")
+        inits = [init_adapter_from(policy, n, ft.adapter_init, ft.state_map, ft.action_map) for n in new]
+        adapter_init = inits[0] if len(inits) == 1 else inits
 
     apply_mode(policy, ft.mode, new, in_data, plan["created"])
     lora_tensors = add_trunk_lora(policy, ft.lora_rank, ft.lora_alpha) if ft.mode == "lora" else []
@@ -292,6 +367,7 @@ def build_finetune_policy(cfg: Config, specs: list[dict], normalizers: dict[str,
     report = {
         "init_from": str(ckpt_path), "mode": ft.mode, "pretrained_lr_scale": ft.pretrained_lr_scale,
         "embodiments": {"checkpoint": [e["name"] for e in ck_specs], "new": new, "in_data": in_data},
+        "adapter_init": adapter_init,
         "loaded": plan["loaded"], "created": plan["created"], "skipped": plan["skipped"], "notes": plan["notes"],
         "lora": {"rank": ft.lora_rank, "alpha": ft.lora_alpha, "targets": lora_targets(policy.trunk),
                  "tensors": lora_tensors} if ft.mode == "lora" else None,
@@ -304,5 +380,7 @@ def build_finetune_policy(cfg: Config, specs: list[dict], normalizers: dict[str,
         print(f"init_from {ckpt_path}: loaded {len(plan['loaded'])} tensors, created {len(plan['created'])} "
               f"(new embodiments {new}), skipped {len(plan['skipped'])}; finetune.mode={ft.mode}: "
               f"{n_train:,} of {n_total:,} parameters train ({100 * n_train / n_total:.1f}%); "
+              + (f"adapters start from '{ft.adapter_init}' ({len(inits[0]['state'])} state, "
+                 f"{len(inits[0]['action'])} action dims matched); " if ft.adapter_init else "") +
               f"report: {report_path}", flush=True)
     return policy
