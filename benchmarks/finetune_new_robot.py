@@ -4,6 +4,7 @@ subtask; compared with training from scratch on the same data and steps. Prints 
     python benchmarks/finetune_new_robot.py                                   # adapters_and_head and full
     python benchmarks/finetune_new_robot.py --modes adapters,adapters_and_head,lora,full --steps 2000
     python benchmarks/finetune_new_robot.py --pretrained runs/X/checkpoints/last train.batch_size=128
+    python benchmarks/finetune_new_robot.py --modes full --cotrain 0.25        # + full with MT10 replayed
 
 1. pretrained: --pretrained PATH, else runs/mt10_default/checkpoints/last if present, else train
    configs/default.yaml (--pretrain-override key=value to change it) into <run-root>/<prefix>_pretrain.
@@ -120,6 +121,10 @@ def main() -> None:
     parser.add_argument("--modes", default="adapters_and_head,full", help="comma-separated finetune modes")
     parser.add_argument("--steps", type=int, default=1000, help="fine-tune (and scratch) steps")
     parser.add_argument("--no-scratch", action="store_true", help="skip the from-scratch baseline")
+    parser.add_argument("--cotrain", type=float, default=0.0,
+                        help="also run each mode co-trained (<mode>+cotrain): this fraction of every batch "
+                             "replays --cotrain-data, the pretrained robot's demos (e.g. 0.25)")
+    parser.add_argument("--cotrain-data", default="data/mt10", help="the replayed dataset of --cotrain")
     parser.add_argument("--scene-data", default="data/scene_small")
     parser.add_argument("--scene-episodes", type=int, default=30, help="play episodes if the data is generated")
     parser.add_argument("--episodes-per-task", type=int, default=10, help="eval episodes per task (both suites)")
@@ -138,6 +143,10 @@ def main() -> None:
     bad = [m for m in modes if m not in FINETUNE_MODES]
     if bad:
         parser.error(f"--modes: unknown {bad}, expected some of {list(FINETUNE_MODES)}")
+    if not 0 <= args.cotrain < 1:
+        parser.error(f"--cotrain must be in [0, 1), got {args.cotrain}")
+    if args.cotrain > 0 and not (Path(args.cotrain_data) / "manifest.json").is_file():
+        parser.error(f"--cotrain-data {args.cotrain_data} is not a dataset (no manifest.json)")
 
     t0 = time.time()
     pretrained, trained_here = pretrained_checkpoint(args)
@@ -164,7 +173,8 @@ def main() -> None:
                      "chains": not args.no_chains, "scene_tasks": args.scene_tasks, "mt10_tasks": args.mt10_tasks},
             "pretrained_mt10": pretrained_mt10,
             "runs": runs,
-            "complete": len(runs) == len(modes) + (not args.no_scratch),
+                "cotrain": {"fraction": args.cotrain, "data": args.cotrain_data} if args.cotrain > 0 else None,
+            "complete": len(runs) == len(modes) * (1 + (args.cotrain > 0)) + (not args.no_scratch),
             "wall_s": round(time.time() - t0, 1),
         }
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -176,9 +186,14 @@ def main() -> None:
         runs["scratch"] = run(args, f"{args.prefix}_scratch", ["init_from=''", "finetune.mode=full", *pol], None)
         save()
     for mode in modes:
-        runs[mode] = run(args, f"{args.prefix}_{mode}", [f"init_from={pretrained}", f"finetune.mode={mode}", *pol],
-                         pretrained_mt10)
+        init = [f"init_from={pretrained}", f"finetune.mode={mode}", *pol]
+        runs[mode] = run(args, f"{args.prefix}_{mode}", init, pretrained_mt10)
         save()
+        if args.cotrain > 0:  # the same fine-tune, with the old robot's demos replayed in every batch
+            sources = (f"data.sources=[{{path: {args.scene_data}, weight: {1 - args.cotrain}}}, "
+                       f"{{path: {args.cotrain_data}, weight: {args.cotrain}}}]")
+            runs[f"{mode}+cotrain"] = run(args, f"{args.prefix}_{mode}_cotrain", [*init, sources], pretrained_mt10)
+            save()
     print(json.dumps(save(), indent=1))
 
 if __name__ == "__main__":

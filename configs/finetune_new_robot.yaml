@@ -1,14 +1,16 @@
 # Fine-tune the MetaWorld MT10 policy (Sawyer, 39-D state, 4-D action) on a new robot: OGBench scene (UR5e,
 # 40-D state, 5-D action) from a small dataset, ~10 demos per subtask (30 play episodes x 4 subtasks over the
-# 11 subtasks). The UR5e gets new adapters; the pretrained trunk is frozen except its output head
-# (trunk.final_adaLN); the Sawyer adapter and stats are kept, so the checkpoint still serves MT10.
+# 12 subtasks). The UR5e gets new adapters and everything trains (mode full: the best UR5e success of the four
+# modes in benchmarks/finetune_new_robot.py). The Sawyer adapter and stats are kept, so the checkpoint still
+# serves MT10, but a full fine-tune on UR5e data alone forgets much of it: to keep MT10, co-train with
+# configs/finetune_new_robot_cotrain.yaml, or freeze the trunk (mode adapters / adapters_and_head / lora).
 # Needs the default job's checkpoint first (`accelerate launch train.py`); generates data/scene_small if absent.
 # The policy settings below must match the checkpoint's (they are the default job's).
 name: finetune_scene
 logger: wandb
 init_from: runs/mt10_default/checkpoints/last
 finetune:
-  mode: adapters_and_head   # full | adapters | adapters_and_head | lora
+  mode: full   # full | adapters | adapters_and_head | lora
   lora_rank: 8
   lora_alpha: 16
 data:

@@ -364,21 +364,42 @@ def test_adapters_mode_without_a_new_robot_has_nothing_to_train(setup, debug_dat
         build_finetune_policy(cfg, *_data(cfg), cfg.run_dir)
 
 
+def _tiny_repo_config(name: str, setup, scene, tmp_path, *extra: str):
+    """A repo fine-tune config on the test checkpoint: one generated 1-subtask OGBench episode, one step."""
+    meta = yaml.safe_load((setup["ckpt"] / "config.yaml").read_text())["policy"]
+    return load_config(REPO / "configs" / name, [
+        f"init_from={setup['ckpt']}", f"data.root={scene}", "data.generate.episodes=1",
+        "data.generate.subtasks_per_episode=1", "data.generate.workers=1", f"run_root={tmp_path / 'runs'}",
+        "logger=none", "eval.after_train=false", "train.steps=1", "data.num_workers=0", "data.shuffle_buffer=50",
+        "train.warmup_steps=1", f"policy.obs_horizon={meta['obs_horizon']}",
+        f"policy.action_horizon={meta['action_horizon']}", f"policy.action_exec={meta['action_exec']}",
+        f"policy.dit.size={meta['dit']['size']}", *extra])
+
+
 def test_repo_finetune_config_and_ogbench_generation(setup, tmp_path):
     """configs/finetune_new_robot.yaml loads; its OGBench generate block works (1 tiny episode, 1 step)."""
     cfg = load_config(REPO / "configs" / "finetune_new_robot.yaml")
-    assert cfg.init_from == "runs/mt10_default/checkpoints/last" and cfg.finetune.mode == "adapters_and_head"
+    assert cfg.init_from == "runs/mt10_default/checkpoints/last" and cfg.finetune.mode == "full"
     assert cfg.data.generate.source == "ogbench" and cfg.eval.suite == "ogbench-scene"
-    meta = yaml.safe_load((setup["ckpt"] / "config.yaml").read_text())["policy"]
-    small = load_config(REPO / "configs" / "finetune_new_robot.yaml", [
-        f"init_from={setup['ckpt']}", f"data.root={tmp_path / 'scene'}", "data.generate.episodes=1",
-        "data.generate.subtasks_per_episode=1", "data.generate.workers=1", f"run_root={tmp_path / 'runs'}",
-        "logger=none", "eval.after_train=false", "train.steps=1", "train.batch_size=4", "data.num_workers=0",
-        "data.shuffle_buffer=50", "train.warmup_steps=1", f"policy.obs_horizon={meta['obs_horizon']}",
-        f"policy.action_horizon={meta['action_horizon']}", f"policy.action_exec={meta['action_exec']}",
-        f"policy.dit.size={meta['dit']['size']}"])
+    small = _tiny_repo_config("finetune_new_robot.yaml", setup, tmp_path / "scene", tmp_path, "train.batch_size=4")
     train(small)
     policy = Policy.from_pretrained(latest_checkpoint(small.run_dir))
     assert policy.embodiment_names == [OLD, "ur5e_ogbench_scene"]
     assert policy.predict_action_chunk({"state": torch.zeros(1, 2, 40)}, ["open the drawer"],
                                        embodiment="ur5e_ogbench_scene").shape == (1, 8, 5)
+
+
+def test_cotrain_config_generates_its_new_robot_source(setup, debug_data, tmp_path):
+    """configs/finetune_new_robot_cotrain.yaml: data.root is generated although data.sources is set (it is one
+    of them), and the fine-tune batches hold both robots."""
+    cfg = load_config(REPO / "configs" / "finetune_new_robot_cotrain.yaml")
+    assert cfg.finetune.mode == "full" and [s.path for s in cfg.data.sources] == ["data/scene_small", "data/mt10"]
+    scene = tmp_path / "scene"
+    small = _tiny_repo_config("finetune_new_robot_cotrain.yaml", setup, scene, tmp_path, "train.batch_size=8",
+                              f"data.sources=[{{path: {scene}, weight: 0.5}}, {{path: {debug_data}, weight: 0.5}}]")
+    train(small)
+    assert (scene / "manifest.json").is_file()
+    rep = _report(small.run_dir)
+    assert rep["embodiments"]["in_data"] == ["ur5e_ogbench_scene", OLD] and rep["embodiments"]["new"] == \
+        ["ur5e_ogbench_scene"]
+    assert any(k.startswith(f"adapters.{OLD}.") for k in rep["trainable"]["tensors"])  # replayed: it trains

@@ -53,14 +53,15 @@ def lr_lambda(warmup: int, total: int, min_ratio: float):
 
 
 def ensure_datasets(cfg: Config, accelerator: Accelerator) -> tuple[list[str], list[dict], list[float]]:
-    """Roots, manifests and weights of the training data: `data.sources`, else `data.root`, which is
-    generated first (MetaWorld demos, or OGBench scene play data) when absent and `data.generate.enabled`."""
+    """Roots, manifests and weights of the training data: `data.sources`, else `data.root`. `data.root` is
+    generated first (MetaWorld demos, or OGBench scene play data) when absent and `data.generate.enabled`,
+    also when it is one of the sources (e.g. a new robot's data co-trained with an old robot's)."""
     from data_tools.shards import load_manifest
 
     root = Path(cfg.data.root)
     gen = cfg.data.generate
-    if not cfg.data.sources and accelerator.is_main_process and not (root / "manifest.json").is_file() \
-            and gen.enabled:
+    in_use = not cfg.data.sources or any(Path(s.path) == root for s in cfg.data.sources)
+    if in_use and accelerator.is_main_process and not (root / "manifest.json").is_file() and gen.enabled:
         t0 = time.time()
         if gen.source == "ogbench":
             from data_tools.ogbench_gen import generate_ogbench
