@@ -7,7 +7,7 @@ language are encoded once per chunk, never once per denoising step.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
@@ -39,12 +39,22 @@ class Diffusion:
 
     @torch.no_grad()
     def sample(self, eps_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], shape: tuple[int, ...],
-               device: torch.device | str, generator: torch.Generator | None = None,
+               device: torch.device | str, generator: torch.Generator | Sequence[torch.Generator] | None = None,
                num_inference_steps: int | None = None) -> torch.Tensor:
-        """DDIM from pure noise to x0 of `shape` [B, H, A]; eta = 0 (deterministic given the start noise)."""
+        """DDIM from pure noise to x0 of `shape` [B, H, A]; eta = 0 (deterministic given the start noise).
+
+        `generator`: one for the whole batch, or one per row (B of them; each row's start noise is drawn on
+        the CPU from its own generator, so it does not depend on the rest of the batch or on the device).
+        """
         sched = self.sample_scheduler
         sched.set_timesteps(num_inference_steps or self.num_inference_steps, device=device)
-        x = torch.randn(shape, generator=generator, device=device)
+        if generator is None or isinstance(generator, torch.Generator):
+            x = torch.randn(shape, generator=generator, device=device)
+        else:
+            gens = list(generator)
+            if len(gens) != shape[0]:
+                raise ValueError(f"{len(gens)} generators for a batch of {shape[0]}")
+            x = torch.stack([torch.randn(shape[1:], generator=g) for g in gens]).to(device)  # (B, H, A)
         for t in sched.timesteps:
             t_batch = torch.full((shape[0],), int(t), device=device, dtype=torch.long)
             eps = eps_fn(x, t_batch)

@@ -16,7 +16,7 @@ import torch
 from dit_policy.envs.metaworld_env import INSTRUCTIONS
 from dit_policy.eval import cli
 from dit_policy.eval.expert import ExpertPolicy
-from dit_policy.eval.runner import EnvPool, EnvWorkerError, Episode, run_episodes
+from dit_policy.eval.runner import EnvPool, EnvWorkerError, Episode, noise_seed, run_episodes, takes_generator
 from dit_policy.eval.suites import build_episodes, evaluate, format_table, resolve_tasks, wilson_interval
 
 TASKS = ["reach-v3", "drawer-close-v3"]
@@ -108,6 +108,34 @@ def test_receding_horizon(pool: EnvPool) -> None:
     hand_z = torch.stack([s[:, -1, 2] for s in states])  # (calls, B)
     assert (hand_z - hand_z[0]).abs().max() < 5e-3  # only the held actions ran, not the lifting tail
     assert policy.calls[0][1] == ["open the drawer", "open the drawer"]
+
+
+class NoisyPolicy(RecordingPolicy):
+    """Records, per instruction, the draws it makes from the per-episode generators the runner passes."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.draws: dict[str, list[float]] = {}
+
+    def predict_action_chunk(self, obs, instruction, generator=None):
+        assert generator is not None and len(generator) == len(instruction)
+        for text, g in zip(instruction, generator):
+            self.draws.setdefault(text, []).append(torch.randn((), generator=g).item())
+        return super().predict_action_chunk(obs, instruction)
+
+
+def test_sampling_noise_is_per_episode_whatever_the_batch_order_or_waves(pool: EnvPool) -> None:
+    episodes = [Episode("drawer-open-v3", 1_000_000 + i, f"open the drawer {i}") for i in range(3)]
+    together, alone, reversed_waves = NoisyPolicy(), NoisyPolicy(), NoisyPolicy()
+    run_episodes(together, episodes, pool=pool, max_steps=6)
+    run_episodes(alone, episodes[1:2], pool=pool, max_steps=6)
+    run_episodes(reversed_waves, episodes[::-1], pool=pool, max_steps=6, max_concurrent=1)
+    assert len(together.draws["open the drawer 1"]) == 3  # ceil(6 / Ta) chunks
+    assert alone.draws["open the drawer 1"] == together.draws["open the drawer 1"]
+    assert reversed_waves.draws == together.draws
+    assert len({d[0] for d in together.draws.values()}) == 3  # distinct episodes, distinct noise
+    assert noise_seed(episodes[0]) != noise_seed(Episode("reach-v3", episodes[0].seed, "x"))
+    assert not takes_generator(ExpertPolicy()) and takes_generator(together)
 
 
 def test_waves_and_expert_shapes(pool: EnvPool) -> None:

@@ -349,6 +349,25 @@ def test_predict_is_deterministic_given_generator() -> None:
     assert not torch.equal(a, c)
 
 
+def test_per_sample_generators_make_each_row_independent_of_its_batch() -> None:
+    policy = _policy("dit", 4)
+    _perturb(policy)
+    obs, instr = _obs(), ["reach the goal", "open the drawer", "reach the goal"]
+
+    def gens(*seeds):
+        return [torch.Generator().manual_seed(s) for s in seeds]
+
+    batch = policy.predict_action_chunk(obs, instr, generator=gens(1, 2, 3))  # (3, H, A)
+    alone = policy.predict_action_chunk({"state": obs["state"][1:2]}, instr[1:2], generator=gens(2))
+    torch.testing.assert_close(batch[1:2], alone, rtol=1e-5, atol=1e-6)  # row 1 as if it ran alone
+    flipped = policy.predict_action_chunk({"state": obs["state"].flip(0)}, instr[::-1], generator=gens(3, 2, 1))
+    torch.testing.assert_close(flipped.flip(0), batch, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(batch[0], policy.predict_action_chunk(
+        {"state": obs["state"][:1]}, instr[:1], generator=gens(4)))  # another seed, another sample
+    with pytest.raises(ValueError, match="2 generators for a batch of 3"):
+        policy.predict_action_chunk(obs, instr, generator=gens(1, 2))
+
+
 def test_predict_rejects_bad_inputs() -> None:
     policy = _policy("dit", 4)
     with pytest.raises(ValueError, match=r"expected \[B, 2, 5\]"):

@@ -3,7 +3,10 @@
 The main process owns the policy; `W` worker processes own the environments. Every replanning step the
 main process stacks the observation histories of ALL active episodes into one `predict_action_chunk`
 call, executes the first `Ta` actions of each chunk (one env step per action, all episodes in lock
-step), then replans. An episode ends on success or after `max_steps` env steps.
+step), then replans. An episode ends on success or after `max_steps` env steps. A policy whose
+predict_action_chunk takes `generator=` (Policy: the DDIM start noise) gets one torch.Generator per episode,
+seeded from the episode (`noise_seed`), so an episode's rollout is the same whichever episodes share its
+batch, in whatever order, waves or task subset the evaluation runs.
 
 Backends: the workers' envs come from a backend named when the pool is made ("metaworld", the default,
 or "ogbench", see `dit_policy.eval.ogbench_suite`). A backend provides make_env(task), reset(env, seed) ->
@@ -34,9 +37,11 @@ context per size) are built on first use and closed when the env is next assigne
 from __future__ import annotations
 
 import contextlib
+import inspect
 import multiprocessing as mp
 import signal
 import traceback
+import zlib
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
@@ -434,6 +439,9 @@ def _run_wave(
     videos: dict[int, list[np.ndarray]] = {i: [frames[i][video_view]] for i in range(n) if rec[i]}
     steps = np.zeros(n, dtype=np.int64)
     texts = [(ep.instruction, *ep.chain) for ep in wave]
+    # a policy that samples (Policy's DDIM start noise) gets one generator per episode, seeded by the episode:
+    # its draws then depend on neither the batch it shares nor the order, waves or subset of the evaluation
+    gens = [torch.Generator().manual_seed(noise_seed(ep)) for ep in wave] if takes_generator(policy) else None
     stage = np.zeros(n, dtype=np.int64)  # goals reached so far (index of the current instruction)
     stage_start = np.zeros(n, dtype=np.int64)  # steps[i] when the current goal was given
     active = np.arange(n)
@@ -450,7 +458,11 @@ def _run_wave(
             if obs_images:
                 obs["images"] = obs_images  # {cam: uint8 (B, To, 3, h, w)}
             with torch.inference_mode():
-                out = policy.predict_action_chunk(obs, [texts[i][stage[i]] for i in active])
+                prompts = [texts[i][stage[i]] for i in active]
+                if gens is None:
+                    out = policy.predict_action_chunk(obs, prompts)
+                else:
+                    out = policy.predict_action_chunk(obs, prompts, generator=[gens[i] for i in active])
             chunk_slots, chunk = active, _chunk_to_numpy(out, active.size, ta)  # (B, Ta, A)
         rows = np.searchsorted(chunk_slots, active)  # active is an ordered subset of chunk_slots
         if rendering:
@@ -479,6 +491,20 @@ def _run_wave(
             )
         active = active[~done]
         t += 1
+
+
+def noise_seed(ep: Episode) -> int:
+    """The seed of an episode's sampling noise, from its reset seed and its tasks (32 bits: torch's CPU
+    generator keeps only the low 32 bits of a seed)."""
+    return zlib.crc32(f"{ep.seed}|{ep.task}|{ep.env_task}".encode())
+
+
+def takes_generator(policy: ChunkPolicy) -> bool:
+    """Whether the policy's predict_action_chunk accepts `generator=` (Policy does; the expert does not)."""
+    try:
+        return "generator" in inspect.signature(policy.predict_action_chunk).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def run_episodes(

@@ -307,8 +307,11 @@ class Policy(nn.Module):
     # ---- inference -------------------------------------------------------------------------------------
     @torch.no_grad()
     def predict_action_chunk(self, obs: dict, instruction: list[str], embodiment: str | None = None,
-                             generator: torch.Generator | None = None) -> torch.Tensor:
+                             generator: torch.Generator | list[torch.Generator] | None = None) -> torch.Tensor:
         """obs["state"] (B, To, S) in robot units + instructions [B] -> actions (B, H, A) in robot units.
+
+        `generator` draws the DDIM start noise: one for the batch, or one per sample (what the eval runner
+        passes, so an episode's actions do not depend on which other episodes share its batch).
 
         `embodiment` names the robot (default: the active one, see `select_embodiment`); obs["images"] needs
         only that robot's cameras ({cam: (B, To, 3, h, w)}), others are ignored.
