@@ -38,6 +38,10 @@ from dit_policy.eval.runner import use_embodiment
 SUITE = "ogbench-scene"
 EMBODIMENT_NAME: str = og.EMBODIMENT["name"]  # "ur5e_ogbench_scene"
 DEFAULT_MAX_STEPS = 200  # per subtask; the oracles need ~40-110
+# Episodes in flight when the caller sets no max_concurrent: each scene env holds ~165 MB in its worker (the
+# first ~580 MB), so all 240 episodes of 20 per subtask at once were killed for memory on a 24 GiB machine.
+# Waves change no result: every episode draws its own noise (runner.noise_seed).
+DEFAULT_MAX_CONCURRENT = 48
 CHAIN_TASK_IDS: tuple[int, ...] = tuple(sorted(og.EVAL_TASKS))
 _CHAIN_SEED_OFFSET = 5_000_000  # chain episodes draw eval seeds far from the subtask episodes
 
@@ -313,7 +317,7 @@ def evaluate_ogbench(
                 policy,
                 episodes,
                 pool=pool,
-                max_concurrent=max_concurrent,
+                max_concurrent=max_concurrent or DEFAULT_MAX_CONCURRENT,
                 max_steps=max_steps,
                 progress=progress,
                 desc=f"{SUITE} {kind}",
