@@ -69,6 +69,19 @@ def test_oracle_chains(oracle_report: tuple[dict[str, Any], Path]) -> None:
         assert all(0 <= n <= len(c["subtasks"]) for n in c["completed"]), name
 
 
+def test_one_env_reused_across_subtasks_and_chains_gives_the_same_report(
+    oracle_report: tuple[dict[str, Any], Path],
+) -> None:
+    """One episode at a time on one worker: its single scene env is re-aimed from subtask to subtask to chain
+    (env_kind / retarget), and every outcome equals the all-at-once, two-worker run's."""
+    report, _ = oracle_report
+    again = evaluate_ogbench(OGBenchOraclePolicy(), tasks=SUBTASKS, chain_tasks=[1], episodes_per_task=2, workers=1,
+                             max_concurrent=1, progress=False)
+    assert again["per_task"] == report["per_task"]
+    assert again["heldout"]["per_task"] == report["heldout"]["per_task"]
+    assert again["chains"]["per_task"]["task1"]["completed"] == report["chains"]["per_task"]["task1"]["completed"]
+
+
 def test_policy_without_the_embodiment_is_refused() -> None:
     with pytest.raises(ValueError, match="ur5e_ogbench_scene"):
         evaluate_ogbench(ExpertPolicy(), tasks=["open_drawer"], episodes_per_task=1, progress=False)

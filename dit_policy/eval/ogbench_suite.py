@@ -73,8 +73,12 @@ class _SceneSlot:
     """One OGBench scene env and the goal its episode is at."""
 
     def __init__(self, env_task: str) -> None:
-        self.goals, self.task_id = _goals(env_task)
         self.env = og.make_env()
+        self.aim(env_task)
+
+    def aim(self, env_task: str) -> None:
+        """Give the slot the goals of `env_task` (a subtask or a chain); the next reset starts it."""
+        self.goals, self.task_id = _goals(env_task)
         self.stage = 0
         self.held = 0  # consecutive steps the current goal's check has held
 
@@ -85,6 +89,16 @@ class _Backend:
     @staticmethod
     def make_env(task: str) -> _SceneSlot:
         return _SceneSlot(task)
+
+    @staticmethod
+    def env_kind(task: str) -> str:
+        """Every subtask and chain runs in the same scene env, so a worker reuses idle envs across them: it
+        holds as many envs as episodes in flight (each ~165 MB), not one per episode of the evaluation."""
+        return "scene"
+
+    @staticmethod
+    def retarget(slot: _SceneSlot, task: str) -> None:
+        slot.aim(task)
 
     @staticmethod
     def reset(slot: _SceneSlot, seed: int) -> np.ndarray:

@@ -189,8 +189,8 @@ def load_backend(name: str) -> Any:
 def _worker_main(conn: Connection, backend: str = "metaworld") -> None:
     """Env worker loop: serve reset/step requests until "close", EOF, or an error (reported, then exit)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C and shuts us down
-    free: dict[str, list[Any]] = {}  # task -> idle envs
-    held: dict[int, tuple[str, Any]] = {}  # slot -> (task, env)
+    free: dict[str, list[Any]] = {}  # env kind -> idle envs
+    held: dict[int, tuple[str, Any]] = {}  # slot -> (env kind, env)
     views: dict[int, _Views] = {}  # id(env) -> its renderers (envs live as long as the worker)
 
     def frames_of(slots: list[int]) -> list[Frames | None] | None:
@@ -200,6 +200,10 @@ def _worker_main(conn: Connection, backend: str = "metaworld") -> None:
     try:
         be = load_backend(backend)
         make_env, reset, step = be.make_env, be.reset, be.step
+        # envs are reused across tasks of one kind (a backend with `env_kind`: OGBench's subtasks all share one
+        # scene, re-aimed by `retarget`); without it every task is its own kind (MetaWorld's envs differ)
+        kind_of = getattr(be, "env_kind", lambda task: task)
+        retarget = getattr(be, "retarget", None)
         while True:
             try:
                 cmd, payload = conn.recv()
@@ -208,14 +212,20 @@ def _worker_main(conn: Connection, backend: str = "metaworld") -> None:
             if cmd == "close":
                 return
             if cmd == "reset":
-                for task, env in held.values():
-                    free.setdefault(task, []).append(env)
+                for kind, env in held.values():
+                    free.setdefault(kind, []).append(env)
                 held.clear()
                 states = []
                 for slot, task, seed, *rest in payload:
-                    idle = free.get(task)
-                    env = idle.pop() if idle else make_env(task)
-                    held[slot] = (task, env)
+                    kind = kind_of(task)
+                    idle = free.get(kind)
+                    if idle:
+                        env = idle.pop()
+                        if retarget is not None:
+                            retarget(env, task)
+                    else:
+                        env = make_env(task)
+                    held[slot] = (kind, env)
                     states.append(reset(env, seed))
                     slot_views = tuple(rest[0]) if rest else ()
                     if slot_views or id(env) in views:
