@@ -4,6 +4,11 @@
 # modes in benchmarks/finetune_new_robot.py). The Sawyer adapter and stats are kept, so the checkpoint still
 # serves MT10, but a full fine-tune on UR5e data alone forgets much of it: to keep MT10, co-train with
 # configs/finetune_new_robot_cotrain.yaml, or freeze the trunk (mode adapters / adapters_and_head / lora).
+# The best UR5e success measured also started the UR5e adapter from the Sawyer's (matched eef, gripper, cube):
+#   finetune.adapter_init=sawyer_metaworld 'finetune.action_map={delta_gripper: gripper}' 'finetune.state_map={
+#   eef_x_x10: hand_x, eef_y_x10: hand_y, eef_z_x10: hand_z, gripper_opening_x3: -gripper_dist, cube_x_x10:
+#   obj1_pos_x, cube_y_x10: obj1_pos_y, cube_z_x10: obj1_pos_z, cube_quat_w: obj1_quat_w, cube_quat_x:
+#   obj1_quat_x, cube_quat_y: obj1_quat_y, cube_quat_z: obj1_quat_z}'
 # Needs the default job's checkpoint first (`accelerate launch train.py`); generates data/scene_small if absent.
 # The policy settings below must match the checkpoint's (they are the default job's).
 name: finetune_scene
