@@ -173,7 +173,7 @@ def main() -> None:
                      "chains": not args.no_chains, "scene_tasks": args.scene_tasks, "mt10_tasks": args.mt10_tasks},
             "pretrained_mt10": pretrained_mt10,
             "runs": runs,
-                "cotrain": {"fraction": args.cotrain, "data": args.cotrain_data} if args.cotrain > 0 else None,
+            "cotrain": {"fraction": args.cotrain, "data": args.cotrain_data} if args.cotrain > 0 else None,
             "complete": len(runs) == len(modes) * (1 + (args.cotrain > 0)) + (not args.no_scratch),
             "wall_s": round(time.time() - t0, 1),
         }

@@ -37,8 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="evaluation seed in [0, 99)")
     p.add_argument("--out", help="directory for report.json, report.md and success.png (default: print only)")
     p.add_argument("--workers", type=int, default=2, help="env worker processes (default: 2)")
-    p.add_argument("--max-concurrent", type=int, default=None, help="most episodes in flight (default: all on metaworld-mt10, 48 on ogbench-scene, whose envs "
-                        "take ~165 MB each)")
+    p.add_argument("--max-concurrent", type=int, default=None,
+                   help="most episodes in flight (default: all on metaworld-mt10, 48 on ogbench-scene, whose "
+                        "envs take ~165 MB each)")
     p.add_argument("--no-heldout", action="store_true", help="skip the held-out paraphrase evaluation")
     p.add_argument("--no-swap", action="store_true", help="skip the instruction-swap check")
     p.add_argument("--no-chains", action="store_true", help="ogbench-scene: skip the eval-task chains")
