@@ -169,7 +169,9 @@ class PolicyConfig:
     Args:
         type: dit (diffusion transformer) | mlp_bc (MSE regression baseline on the same inputs).
         obs_horizon: To, observations per sample (oldest first).
-        action_horizon: H, actions predicted per chunk.
+        action_horizon: H, actions predicted per chunk. H = 1 works but wastes the trunk's self-attention:
+            over one action token its softmax is constantly 1, so each block's self-attention reduces to a
+            linear map of that token and its q/k weights never get gradient.
         action_exec: Ta, actions executed before replanning.
         dit: denoiser trunk.
         text_encoder: transformers model name or path; "minilm" = the packaged all-MiniLM-L6-v2.

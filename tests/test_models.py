@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -230,6 +231,13 @@ def test_forward_loss_and_gradients(type: str, horizon: int) -> None:
     # ... and after two steps, every parameter (attention, encoders, language projections)
     _step(policy, opt, batch)
     missing = [n for n, p in named.items() if not _nonzero_grad(p)]
+    if horizon == 1:
+        # One action token: self-attention's softmax is over a single key, so it is constantly 1 and the
+        # output does not depend on q (or k). Their gradient is exactly zero in math; float rounding may
+        # leave a residue on some CPUs and not on others, so they are excluded here, not asserted either way.
+        dead = {n for n in named if re.fullmatch(r"trunk\.blocks\.\d+\.attn\.q\.(weight|bias)", n)}
+        assert dead and dead <= set(named)
+        missing = [n for n in missing if n not in dead]
     assert missing == []
 
 
