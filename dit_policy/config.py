@@ -12,6 +12,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from dit_policy.diffusion import OBJECTIVES, T_DENSITIES
 from dit_policy.models.vision import VisionConfig
 
 NORM_MODES = ("mean_std", "min_max", "quantile", "identity")
@@ -103,6 +104,34 @@ class SourceConfig:
 
 
 @dataclass
+class FlowConfig:
+    """Rectified flow (policy.objective=flow); see dit_policy.diffusion.RectifiedFlow.
+
+    Convention: x_t = (1 - t) a + t eps, t = 1 is pure noise and t = 0 the clean actions; the model predicts
+    the velocity eps - a and sampling integrates from t = 1 to 0 with policy.num_inference_steps Euler steps.
+
+    Args:
+        t_density: density of the training times t: uniform | beta | logit_normal.
+        beta_alpha: alpha of Beta(alpha, beta) over t (pi0: 1.5; alpha > beta puts the weight on the noisy end).
+        beta_beta: beta of Beta(alpha, beta) over t (pi0: 1).
+        logit_mean: mean of logit(t) (t_density=logit_normal; > 0 favours the noisy end).
+        logit_std: standard deviation of logit(t) (t_density=logit_normal).
+    """
+
+    t_density: str = "beta"
+    beta_alpha: float = 1.5
+    beta_beta: float = 1.0
+    logit_mean: float = 0.0
+    logit_std: float = 1.0
+
+    def __post_init__(self) -> None:
+        _check(self.t_density in T_DENSITIES, "policy.flow.t_density", f"must be one of {T_DENSITIES}")
+        _check(self.beta_alpha > 0, "policy.flow.beta_alpha", "must be > 0")
+        _check(self.beta_beta > 0, "policy.flow.beta_beta", "must be > 0")
+        _check(self.logit_std > 0, "policy.flow.logit_std", "must be > 0")
+
+
+@dataclass
 class DataConfig:
     """The training data stream.
 
@@ -176,9 +205,12 @@ class PolicyConfig:
         max_tokens: language tokens kept per instruction.
         lang_dropout: probability of dropping the instruction in training (enables guidance).
         guidance_scale: classifier-free guidance at inference (1.0 = off).
-        num_train_timesteps: DDPM steps in training.
-        beta_schedule: diffusers beta schedule name.
-        num_inference_steps: DDIM steps at inference.
+        objective: ddpm (epsilon prediction, DDIM sampling) | flow (rectified flow, velocity, Euler sampling).
+        num_train_timesteps: DDPM steps in training; the range of the trunk's time input for both objectives
+            (flow feeds t * num_train_timesteps).
+        beta_schedule: diffusers beta schedule name (ddpm).
+        num_inference_steps: denoising steps at inference (DDIM steps, or flow Euler steps).
+        flow: rectified-flow settings (objective=flow).
         mlp_hidden: hidden width of the mlp_bc head.
         mlp_layers: hidden layers of the mlp_bc head.
         vision: camera encoders (timm); no cameras = state-only.
@@ -193,9 +225,11 @@ class PolicyConfig:
     max_tokens: int = 16
     lang_dropout: float = 0.0
     guidance_scale: float = 1.0
+    objective: str = "ddpm"
     num_train_timesteps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
     num_inference_steps: int = 10
+    flow: FlowConfig = field(default_factory=FlowConfig)
     mlp_hidden: int = 512
     mlp_layers: int = 3
     vision: VisionConfig = field(default_factory=VisionConfig)
@@ -212,11 +246,16 @@ class PolicyConfig:
         _check(0.0 <= self.lang_dropout < 1.0, "policy.lang_dropout", "must be in [0, 1)")
         _check(self.guidance_scale == 1.0 or self.lang_dropout > 0, "policy.guidance_scale",
                "classifier-free guidance needs policy.lang_dropout > 0 in training")
-        _check(
-            1 <= self.num_inference_steps <= self.num_train_timesteps,
-            "policy.num_inference_steps",
-            f"must be in [1, num_train_timesteps={self.num_train_timesteps}]",
-        )
+        _check(self.objective in OBJECTIVES, "policy.objective", f"must be one of {sorted(OBJECTIVES)}")
+        _check(self.num_train_timesteps >= 1, "policy.num_train_timesteps", "must be >= 1")
+        if self.objective == "ddpm":  # DDIM visits a subset of the training timesteps
+            _check(
+                1 <= self.num_inference_steps <= self.num_train_timesteps,
+                "policy.num_inference_steps",
+                f"must be in [1, num_train_timesteps={self.num_train_timesteps}] for objective=ddpm",
+            )
+        else:  # Euler steps on continuous t: any number
+            _check(self.num_inference_steps >= 1, "policy.num_inference_steps", "must be >= 1")
 
 
 @dataclass

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dit_policy.diffusion import Diffusion
+from dit_policy.diffusion import DDPM
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -16,7 +16,7 @@ def _x0(shape=(4, 6, 3), seed: int = 0) -> torch.Tensor:
 
 
 def test_schedulers_share_one_schedule() -> None:
-    d = Diffusion(100, "squaredcos_cap_v2", 10)
+    d = DDPM(100, "squaredcos_cap_v2", 10)
     abar_train = d.train_scheduler.alphas_cumprod
     torch.testing.assert_close(d.sample_scheduler.alphas_cumprod, abar_train, rtol=0, atol=0)
     assert abar_train.shape == (100,)
@@ -25,7 +25,7 @@ def test_schedulers_share_one_schedule() -> None:
 
 
 def test_add_noise_matches_closed_form() -> None:
-    d = Diffusion(100)
+    d = DDPM(100)
     x0 = _x0((8, 6, 3))
     x_t, noise, t = d.add_noise(x0, generator=torch.Generator().manual_seed(0))
     assert x_t.shape == noise.shape == x0.shape and t.shape == (8,)
@@ -41,14 +41,14 @@ def test_add_noise_matches_closed_form() -> None:
 
 
 def test_add_noise_timesteps_cover_the_range() -> None:
-    d = Diffusion(10)
+    d = DDPM(10)
     _, _, t = d.add_noise(torch.zeros(2000, 1, 1), generator=torch.Generator().manual_seed(0))
     assert set(t.tolist()) == set(range(10))
     _, noise, _ = d.add_noise(torch.zeros(4000, 2, 2), generator=torch.Generator().manual_seed(0))
     assert abs(noise.mean().item()) < 0.05 and abs(noise.std().item() - 1) < 0.05
 
 
-def _oracle(d: Diffusion, x0: torch.Tensor, calls: list[int] | None = None):
+def _oracle(d: DDPM, x0: torch.Tensor, calls: list[int] | None = None):
     """eps_fn that knows x0: eps = (x_t - sqrt(abar_t) x0) / sqrt(1 - abar_t)."""
     abar_all = d.sample_scheduler.alphas_cumprod
 
@@ -65,7 +65,7 @@ def _oracle(d: Diffusion, x0: torch.Tensor, calls: list[int] | None = None):
 
 @pytest.mark.parametrize("steps", [10, 5])
 def test_oracle_sampling_recovers_x0(steps: int) -> None:
-    d = Diffusion(100, "squaredcos_cap_v2", num_inference_steps=steps)
+    d = DDPM(100, "squaredcos_cap_v2", num_inference_steps=steps)
     x0 = _x0()
     calls: list[int] = []
     out = d.sample(_oracle(d, x0, calls), x0.shape, "cpu", generator=torch.Generator().manual_seed(0))
@@ -77,7 +77,7 @@ def test_oracle_sampling_recovers_x0(steps: int) -> None:
 
 
 def test_sample_steps_argument_overrides_default() -> None:
-    d = Diffusion(100, num_inference_steps=10)
+    d = DDPM(100, num_inference_steps=10)
     x0 = _x0()
     calls: list[int] = []
     out = d.sample(_oracle(d, x0, calls), x0.shape, "cpu", num_inference_steps=4)
@@ -86,7 +86,7 @@ def test_sample_steps_argument_overrides_default() -> None:
 
 
 def test_sample_clips_to_unit_range() -> None:
-    d = Diffusion(100, num_inference_steps=10)
+    d = DDPM(100, num_inference_steps=10)
     x0 = _x0() * 3  # an oracle for targets outside [-1, 1]: DDIM clips its x0 estimates
     out = d.sample(_oracle(d, x0), x0.shape, "cpu", generator=torch.Generator().manual_seed(0))
     assert out.abs().max() <= 1.0 + 1e-6
@@ -94,7 +94,7 @@ def test_sample_clips_to_unit_range() -> None:
 
 
 def test_sample_is_deterministic_given_generator() -> None:
-    d = Diffusion(100, num_inference_steps=5)
+    d = DDPM(100, num_inference_steps=5)
 
     def eps_fn(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         return 0.3 * x_t  # not an oracle: the result depends on the start noise

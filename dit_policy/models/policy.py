@@ -23,7 +23,7 @@ from torch import nn
 
 from dit_policy.config import PolicyConfig
 from dit_policy.data.normalize import Normalizer
-from dit_policy.diffusion import Diffusion
+from dit_policy.diffusion import build_objective
 from dit_policy.models.dit import DiT, dit_dims
 from dit_policy.models.encoders import StateEncoder, TextEncoder
 from dit_policy.models.vision import VisionEncoder, camera_presence, embodiment_camera_sets
@@ -59,7 +59,8 @@ class Policy(nn.Module):
         state     (B, To, S_e) -> the sample's embodiment StateEncoder -> tokens (B, To, D), pooled (B, D)
         cond      pooled state + pooled language (B, D)  -> AdaLN-Zero in every DiT block
         context   [language tokens; state tokens] (B, L + To, D) -> cross-attention keys/values
-    Then `dit`: noisy actions (B, H, A_e) -> action_in_e -> shared DiT trunk -> action_out_e -> epsilon.
+    Then `dit`: noisy actions (B, H, A_e) -> action_in_e -> shared DiT trunk -> action_out_e -> the objective's
+    model output (epsilon for ddpm, velocity for flow; `policy.objective`, dit_policy.diffusion).
     `mlp_bc`: [pooled state; pooled language] -> shared MLP -> head_out_e -> actions (B, H, A_e), MSE.
     A batch may mix embodiments (`embodiment_id`); each sample only ever touches its own robot's dims, so
     padded state/action dims of a mixed batch receive no gradient.
@@ -109,7 +110,7 @@ class Policy(nn.Module):
         if is_dit:
             self.trunk = DiT(d, dims["depth"], dims["heads"], cfg.action_horizon, cfg.dit.mlp_ratio,
                              cfg.dit.dropout)
-            self.diffusion = Diffusion(cfg.num_train_timesteps, cfg.beta_schedule, cfg.num_inference_steps)
+            self.diffusion = build_objective(cfg)  # ddpm | flow: noising, target and sampler
         else:
             layers: list[nn.Module] = []
             width = 2 * d
@@ -254,7 +255,7 @@ class Policy(nn.Module):
         return cond, ctx, ctx_mask, pooled, groups
 
     def _predict(self, x_t, t, cond, ctx, ctx_mask, pooled, groups) -> list[torch.Tensor]:
-        """Per group: epsilon (dit, from x_t (B, H, A*)) or actions (mlp_bc), (n_k, H, A_k)."""
+        """Per group: the objective's output (dit, from x_t (B, H, A*)) or actions (mlp_bc), (n_k, H, A_k)."""
         b = cond.shape[0]
         if self.cfg.type != "dit":
             hidden = self.head(pooled)  # (B, hidden)
@@ -286,7 +287,7 @@ class Policy(nn.Module):
         t = None
         target = action
         if self.cfg.type == "dit":
-            x_t, target, t = self.diffusion.add_noise(action)  # target = the noise (epsilon prediction)
+            x_t, target, t = self.diffusion.add_noise(action)  # target: the noise (ddpm) or velocity (flow)
         else:
             x_t = None
         preds = self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups)
@@ -310,7 +311,7 @@ class Policy(nn.Module):
                              generator: torch.Generator | list[torch.Generator] | None = None) -> torch.Tensor:
         """obs["state"] (B, To, S) in robot units + instructions [B] -> actions (B, H, A) in robot units.
 
-        `generator` draws the DDIM start noise: one for the batch, or one per sample (what the eval runner
+        `generator` draws the sampler's start noise: one for the batch, or one per sample (what the eval runner
         passes, so an episode's actions do not depend on which other episodes share its batch).
 
         `embodiment` names the robot (default: the active one, see `select_embodiment`); obs["images"] needs
@@ -347,14 +348,15 @@ class Policy(nn.Module):
         if self.cfg.type == "dit":
             w = self.cfg.guidance_scale
 
-            def eps_fn(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            def model_fn(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
                 if not guided:
                     return self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups)[0]
-                e_c, e_u = self._predict(x_t.repeat(2, 1, 1), t.repeat(2), cond, ctx, ctx_mask, pooled,
-                                         groups)[0].chunk(2)
-                return e_u + w * (e_c - e_u)
+                out_c, out_u = self._predict(x_t.repeat(2, 1, 1), t.repeat(2), cond, ctx, ctx_mask, pooled,
+                                             groups)[0].chunk(2)
+                # guidance is linear in the model output, so it is the same for epsilon and for velocity
+                return out_u + w * (out_c - out_u)
 
-            action = self.diffusion.sample(eps_fn, (b, h, a), device, generator, self.cfg.num_inference_steps)
+            action = self.diffusion.sample(model_fn, (b, h, a), device, generator, self.cfg.num_inference_steps)
         else:
             action = self._predict(None, None, cond, ctx, ctx_mask, pooled, groups)[0]
         self.train(was_training)
