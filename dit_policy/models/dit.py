@@ -15,6 +15,9 @@ from einops import rearrange
 from timm.layers import Mlp
 from torch import nn
 
+from dit_policy.config import MoEConfig
+from dit_policy.models.moe import MoEFFN, MoEStats, RoutingCache, expert_hidden
+
 DIT_PRESETS: dict[str, Callable[[], dict]] = {}
 
 
@@ -84,9 +87,14 @@ class Attention(nn.Module):
 
 
 class DiTBlock(nn.Module):
-    """Self-attention over action tokens, cross-attention to context tokens, FFN; each AdaLN-Zero gated."""
+    """Self-attention over action tokens, cross-attention to context tokens, FFN; each AdaLN-Zero gated.
 
-    def __init__(self, dim: int, heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0):
+    With `moe` the FFN is a mixture of experts (`MoEFFN`, still named `mlp`), so the block stays the FSDP wrap
+    unit and its expert Linears keep LoRA-targetable names (mlp.experts.<i>.fc1 / fc2, mlp.shared.fc1 / fc2).
+    """
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0,
+                 moe: MoEConfig | None = None, index: int = 0):
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.attn = Attention(dim, heads, dropout)
@@ -94,16 +102,25 @@ class DiTBlock(nn.Module):
         self.ctx_norm = nn.LayerNorm(dim, eps=1e-6)
         self.cross = Attention(dim, heads, dropout)
         self.norm3 = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
-        self.mlp = Mlp(dim, int(dim * mlp_ratio), act_layer=lambda: nn.GELU(approximate="tanh"), drop=dropout)
+        if moe is not None:
+            self.mlp = MoEFFN(dim, expert_hidden(dim, mlp_ratio, moe), moe, dropout, layer=index)
+        else:
+            self.mlp = Mlp(dim, int(dim * mlp_ratio), act_layer=lambda: nn.GELU(approximate="tanh"), drop=dropout)
         self.adaLN = nn.Sequential(nn.SiLU(), nn.Linear(dim, 9 * dim))
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor | None):
-        # x (B, H, D) action tokens; c (B, D) condition; ctx (B, M, D) context tokens; ctx_mask (B, M)
+    def forward(self, x: torch.Tensor, c: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor | None,
+                route_in: torch.Tensor | None = None, moe_stats: MoEStats | None = None,
+                moe_cache: RoutingCache | None = None):
+        # x (B, H, D) action tokens; c (B, D) condition; ctx (B, M, D) context tokens; ctx_mask (B, M);
+        # route_in (B, D) what a noise router reads; moe_stats / moe_cache: see MoEFFN.forward
         mods = self.adaLN(c)[:, None].chunk(9, dim=-1)  # 9 x (B, 1, D)
         sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mods
         x = x + g1 * self.attn(modulate(self.norm1(x), sh1, sc1))
         x = x + g2 * self.cross(modulate(self.norm2(x), sh2, sc2), self.ctx_norm(ctx), ctx_mask)
-        return x + g3 * self.mlp(modulate(self.norm3(x), sh3, sc3))
+        h = modulate(self.norm3(x), sh3, sc3)
+        if isinstance(self.mlp, MoEFFN):
+            return x + g3 * self.mlp(h, route_in, moe_stats, moe_cache)
+        return x + g3 * self.mlp(h)
 
 
 class DiT(nn.Module):
@@ -116,21 +133,35 @@ class DiT(nn.Module):
                        action tokens cross-attend to them in every block; they are not updated.
         condition c    (B, D) = timestep embedding + pooled observation/language embedding; it drives the
                        AdaLN-Zero shift/scale/gate of every sub-layer and of the final norm.
+    With `moe` enabled, the FFN of blocks i with i % moe.every == moe.every - 1 is a mixture of experts
+    routed per token (router=token) or per sample from the timestep embedding (router=noise; + c with
+    router_cond); see dit_policy.models.moe.
     Input and output projections belong to the embodiment adapters (in the policy), so the trunk is
     shared across robots. With AdaLN-Zero init every block is the identity and the output is zero.
     """
 
     def __init__(self, width: int, depth: int, heads: int, horizon: int, mlp_ratio: float = 4.0,
-                 dropout: float = 0.0):
+                 dropout: float = 0.0, moe: MoEConfig | None = None):
         super().__init__()
         self.width, self.horizon = width, horizon
+        self.moe = moe if moe is not None and moe.enabled else None
         self.pos = nn.Parameter(torch.zeros(1, horizon, width))
         self.t_proj = Timesteps(width, flip_sin_to_cos=True, downscale_freq_shift=0)
         self.t_embed = TimestepEmbedding(width, width)
-        self.blocks = nn.ModuleList(DiTBlock(width, heads, mlp_ratio, dropout) for _ in range(depth))
+        self.blocks = nn.ModuleList(
+            DiTBlock(width, heads, mlp_ratio, dropout, self.moe if self.is_moe_block(i) else None, index=i)
+            for i in range(depth))
         self.final_norm = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
         self.final_adaLN = nn.Sequential(nn.SiLU(), nn.Linear(width, 2 * width))
         self.initialize_weights()
+
+    def is_moe_block(self, i: int) -> bool:
+        return self.moe is not None and i % self.moe.every == self.moe.every - 1
+
+    @property
+    def noise_routed(self) -> bool:
+        """Whether the trunk has MoE layers with the noise router (whose inference can use a RoutingCache)."""
+        return self.moe is not None and self.moe.router == "noise"
 
     def initialize_weights(self) -> None:
         """All trunk init in one place."""
@@ -152,13 +183,26 @@ class DiT(nn.Module):
             nn.init.zeros_(block.adaLN[-1].bias)
         nn.init.zeros_(self.final_adaLN[-1].weight)
         nn.init.zeros_(self.final_adaLN[-1].bias)
+        # MoE routers start near uniform (small logits, as in Switch / Mixtral) so no expert wins by its init
+        for block in self.blocks:
+            if isinstance(block.mlp, MoEFFN):
+                nn.init.normal_(block.mlp.router.weight, std=0.02)
+                nn.init.zeros_(block.mlp.router.bias)
 
     def forward(self, tokens: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, ctx: torch.Tensor,
-                ctx_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """tokens (B, H, D) embedded noisy actions, t (B,) timesteps, cond (B, D), ctx (B, M, D) -> (B, H, D)."""
+                ctx_mask: torch.Tensor | None = None, moe_stats: MoEStats | None = None,
+                moe_cache: RoutingCache | None = None) -> torch.Tensor:
+        """tokens (B, H, D) embedded noisy actions, t (B,) timesteps, cond (B, D), ctx (B, M, D) -> (B, H, D).
+
+        `moe_stats` collects each MoE layer's losses and usage; `moe_cache` (a RoutingCache) makes
+        noise-routed MoE layers route once per t and run their chosen experts densely (inference).
+        """
         x = tokens + self.pos[:, : tokens.shape[1]]  # (B, H, D)
-        c = self.t_embed(self.t_proj(t).to(cond.dtype)) + cond  # (B, D)
+        temb = self.t_embed(self.t_proj(t).to(cond.dtype))  # (B, D)
+        c = temb + cond  # (B, D)
+        route_in = c if self.moe is not None and self.moe.router_cond else temb  # what a noise router reads
+        step = moe_cache.begin(t) if moe_cache is not None and self.noise_routed else None
         for block in self.blocks:
-            x = block(x, c, ctx, ctx_mask)
+            x = block(x, c, ctx, ctx_mask, route_in, moe_stats, step)
         shift, scale = self.final_adaLN(c)[:, None].chunk(2, dim=-1)  # 2 x (B, 1, D)
         return modulate(self.final_norm(x), shift, scale)  # (B, H, D)

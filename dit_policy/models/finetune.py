@@ -20,7 +20,8 @@ Modes (`finetune.mode`), applied to parameters that would train anyway (a frozen
                        shift/scale of the final norm from the condition; the DiT paper's FinalLayer modulation;
                        its output Linear is the per-robot `action_out`, already an adapter).
     lora               adapters + peft LoRA (finetune.lora_rank / lora_alpha) on every Linear of the trunk's
-                       self-attention, cross-attention and FFN (q, kv, proj, fc1, fc2); the base trunk is frozen.
+                       self-attention, cross-attention and FFN (q, kv, proj, fc1, fc2; in an MoE FFN the fc1 /
+                       fc2 of every expert and of the shared expert, not the router); the base trunk is frozen.
                        Saved checkpoints merge W + (alpha / r) B A into plain weights (`merge_trunk_lora`), so
                        `Policy.from_pretrained` loads them without peft; train_state/ keeps the LoRA form (resume).
 In every mode, a tensor created fresh (not in the checkpoint, e.g. a new vision encoder or `null_lang`) trains,
@@ -44,12 +45,15 @@ from torch import nn
 from dit_policy.config import Config, ConfigError, PolicyConfig
 from dit_policy.data.normalize import Normalizer
 from dit_policy.models.dit import dit_dims
+from dit_policy.models.moe import expert_hidden
 from dit_policy.models.policy import Policy, read_checkpoint
 from dit_policy.training.checkpoint import latest_checkpoint
 
 REPORT_NAME = "init_report.json"
 HEAD_PREFIX = "trunk.final_adaLN."
-LORA_TARGET = re.compile(r"blocks\.\d+\.(attn|cross|mlp)\.\w+")  # q, kv, proj of both attentions; fc1, fc2
+# q, kv, proj of both attentions; fc1, fc2 of the dense FFN or of every expert (and the shared one) of an MoE
+# FFN. Not the MoE router: it stays as pretrained (a rank-r update of a D -> E map is no saving).
+LORA_TARGET = re.compile(r"blocks\.\d+\.((attn|cross)\.(q|kv|proj)|mlp\.((experts\.\d+|shared)\.)?fc[12])")
 
 
 # ---- the checkpoint -------------------------------------------------------------------------------------
@@ -85,6 +89,12 @@ def _shape_settings(p: PolicyConfig) -> dict:
         dims = dit_dims(p.dit.size, p.dit.width, p.dit.depth, p.dit.heads)
         out |= {f"policy.dit.{k}": dims[k] for k in ("width", "depth", "heads")}
         out["policy.dit.mlp_ratio"] = p.dit.mlp_ratio
+        moe = p.dit.moe  # expert count / width / placement decide shapes; the router decides how they are read
+        out["policy.dit.moe.experts"] = moe.experts
+        if moe.enabled:
+            out |= {f"policy.dit.moe.{k}": getattr(moe, k)
+                    for k in ("top_k", "every", "router", "router_cond", "shared_expert")}
+            out["policy.dit.moe.expert_hidden"] = expert_hidden(dims["width"], p.dit.mlp_ratio, moe)
     else:
         out |= {"policy.mlp_hidden": p.mlp_hidden, "policy.mlp_layers": p.mlp_layers}
     return out
@@ -95,7 +105,7 @@ def config_conflicts(user: PolicyConfig, ckpt: PolicyConfig) -> list[tuple[str, 
     mine, theirs = _shape_settings(user), _shape_settings(ckpt)
     if mine["policy.type"] != theirs["policy.type"]:
         return [("policy.type", mine["policy.type"], theirs["policy.type"])]
-    return [(k, mine[k], theirs[k]) for k in mine if mine[k] != theirs[k]]
+    return [(k, mine.get(k), theirs.get(k)) for k in {**mine, **theirs} if mine.get(k) != theirs.get(k)]
 
 
 def merge_embodiments(ck_specs: list[dict], ck_norms: dict[str, Normalizer], specs: list[dict],

@@ -26,6 +26,7 @@ from dit_policy.data.normalize import Normalizer
 from dit_policy.diffusion import build_objective
 from dit_policy.models.dit import DiT, dit_dims
 from dit_policy.models.encoders import StateEncoder, TextEncoder
+from dit_policy.models.moe import MoEStats, RoutingCache, moe_stats_metrics
 from dit_policy.models.vision import VisionEncoder, camera_presence, embodiment_camera_sets
 
 
@@ -109,7 +110,7 @@ class Policy(nn.Module):
         })
         if is_dit:
             self.trunk = DiT(d, dims["depth"], dims["heads"], cfg.action_horizon, cfg.dit.mlp_ratio,
-                             cfg.dit.dropout)
+                             cfg.dit.dropout, moe=cfg.dit.moe)
             self.diffusion = build_objective(cfg)  # ddpm | flow: noising, target and sampler
         else:
             layers: list[nn.Module] = []
@@ -254,8 +255,11 @@ class Policy(nn.Module):
         ctx_mask = torch.cat([lang_mask, obs_mask], 1)  # (B, L + To [+ N])
         return cond, ctx, ctx_mask, pooled, groups
 
-    def _predict(self, x_t, t, cond, ctx, ctx_mask, pooled, groups) -> list[torch.Tensor]:
-        """Per group: the objective's output (dit, from x_t (B, H, A*)) or actions (mlp_bc), (n_k, H, A_k)."""
+    def _predict(self, x_t, t, cond, ctx, ctx_mask, pooled, groups, moe_stats: MoEStats | None = None,
+                 moe_cache: RoutingCache | None = None) -> list[torch.Tensor]:
+        """Per group: the objective's output (dit, from x_t (B, H, A*)) or actions (mlp_bc), (n_k, H, A_k).
+
+        `moe_stats` / `moe_cache` go to the trunk (MoE losses and usage in training; noise-routing cache)."""
         b = cond.shape[0]
         if self.cfg.type != "dit":
             hidden = self.head(pooled)  # (B, hidden)
@@ -270,11 +274,14 @@ class Policy(nn.Module):
             adapter = self.adapters[name]
             rows = x_t if idx is None else x_t[idx]
             tok_parts.append((idx, adapter.action_in(rows[..., : adapter.action_dim])))  # (n, H, D)
-        feat = self.trunk(self._scatter(tok_parts, b), t, cond, ctx, ctx_mask)  # (B, H, D)
+        feat = self.trunk(self._scatter(tok_parts, b), t, cond, ctx, ctx_mask, moe_stats, moe_cache)  # (B, H, D)
         return [self.adapters[name].action_out(feat if idx is None else feat[idx]) for name, idx in groups]
 
     # ---- training --------------------------------------------------------------------------------------
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        """(training loss, metrics). metrics["loss"] is the masked denoising (or MLP-BC) error; with MoE layers
+        the returned loss adds aux_loss_coef * moe/aux_loss + z_loss_coef * moe/z_loss (each the mean over
+        MoE layers), and metrics carry each layer's usage sums (moe/block<i>/...) for the training loop."""
         state = batch["obs"]["state"]  # (B, To, S*), normalized
         action = batch["action"]  # (B, H, A*), normalized, zero-padded beyond each robot's dims
         b = state.shape[0]
@@ -290,7 +297,8 @@ class Policy(nn.Module):
             x_t, target, t = self.diffusion.add_noise(action)  # target: the noise (ddpm) or velocity (flow)
         else:
             x_t = None
-        preds = self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups)
+        moe_stats = MoEStats() if self.cfg.type == "dit" and self.trunk.moe is not None else None
+        preds = self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups, moe_stats)
         err_sum, count = action.new_zeros(()), action.new_zeros(())
         metrics = {}
         for (name, idx), pred in zip(groups, preds):
@@ -303,6 +311,10 @@ class Policy(nn.Module):
                 metrics[f"loss/{name}"] = (e / c.clamp(min=1.0)).detach()
         loss = err_sum / count.clamp(min=1.0)
         metrics["loss"] = loss.detach()
+        if moe_stats is not None and moe_stats.layers:
+            aux, z, moe_metrics = moe_stats_metrics(moe_stats)
+            loss = loss + self.cfg.dit.moe.aux_loss_coef * aux + self.cfg.dit.moe.z_loss_coef * z
+            metrics |= moe_metrics
         return loss, metrics
 
     # ---- inference -------------------------------------------------------------------------------------
@@ -347,12 +359,14 @@ class Policy(nn.Module):
             cond, ctx, ctx_mask, pooled, groups = self.encode(state, list(instruction), ids, None, images)
         if self.cfg.type == "dit":
             w = self.cfg.guidance_scale
+            # noise-routed MoE: route once per denoising step of this chunk (the cache dies with the chunk)
+            cache = RoutingCache() if self.trunk.noise_routed and self.cfg.dit.moe.cache else None
 
             def model_fn(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
                 if not guided:
-                    return self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups)[0]
+                    return self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups, moe_cache=cache)[0]
                 out_c, out_u = self._predict(x_t.repeat(2, 1, 1), t.repeat(2), cond, ctx, ctx_mask, pooled,
-                                             groups)[0].chunk(2)
+                                             groups, moe_cache=cache)[0].chunk(2)
                 # guidance is linear in the model output, so it is the same for epsilon and for velocity
                 return out_u + w * (out_c - out_u)
 

@@ -119,6 +119,51 @@ def update_policy(policy, batch: dict, optimizer, scheduler, accelerator: Accele
     return metrics
 
 
+def accumulate_moe(acc: dict[str, torch.Tensor], metrics: dict) -> None:
+    """Add one micro-batch's MoE sums (moe/block<i>/counts, entropy_sum, tokens) and losses into `acc`."""
+    for key, value in metrics.items():
+        if key.startswith("moe/"):
+            value = value.detach().float()
+            acc[key] = acc[key] + value if key in acc else value.clone()
+    if acc:
+        acc["micro_batches"] = acc.get("micro_batches", 0) + 1
+
+
+def reduce_moe(acc: dict[str, torch.Tensor], accelerator: Accelerator) -> dict:
+    """The MoE usage of a logging window, summed over all ranks (one all-reduce; every rank must call it).
+
+    Returns {"aux_loss", "z_loss" (means over micro-batches and ranks), "blocks": {"block<i>": {"load" (share
+    of the routed assignments per expert), "entropy" (mean router entropy per token, nats), "dead" (experts
+    that got no token in the window), "assignments"}}}.
+    """
+    keys = sorted(k for k in acc if k != "micro_batches")
+    sizes = [acc[k].numel() for k in keys]
+    flat = torch.cat([acc[k].reshape(-1) for k in keys] + [torch.tensor([float(acc["micro_batches"])])
+                                                           .to(acc[keys[0]].device)])
+    flat = accelerator.reduce(flat.to(accelerator.device), reduction="sum").cpu()
+    total = dict(zip(keys, flat[:-1].split(sizes)))
+    n = float(flat[-1])
+    out = {"aux_loss": float(total["moe/aux_loss"]) / n, "z_loss": float(total["moe/z_loss"]) / n, "blocks": {}}
+    for key in keys:
+        if key.endswith("/counts"):
+            block = key.split("/")[1]
+            counts = total[key]
+            out["blocks"][block] = {
+                "load": [round(float(c), 6) for c in counts / counts.sum().clamp(min=1.0)],
+                "entropy": float(total[f"moe/{block}/entropy_sum"]) / max(float(total[f"moe/{block}/tokens"]), 1.0),
+                "dead": int((counts == 0).sum()), "assignments": int(counts.sum())}
+    return out
+
+
+def moe_logs(moe: dict) -> dict:
+    """reduce_moe's figures as flat tracker keys (moe/aux_loss, moe/block<i>/load_e<j>, .../entropy, .../dead)."""
+    logs = {"moe/aux_loss": moe["aux_loss"], "moe/z_loss": moe["z_loss"]}
+    for block, fig in moe["blocks"].items():
+        logs |= {f"moe/{block}/load_e{j}": v for j, v in enumerate(fig["load"])}
+        logs |= {f"moe/{block}/entropy": fig["entropy"], f"moe/{block}/dead_experts": fig["dead"]}
+    return logs
+
+
 def to_device(batch: dict, device: torch.device) -> dict:
     out = {}
     for k, v in batch.items():
@@ -241,6 +286,7 @@ def train(cfg: Config) -> dict:
     bar = tqdm(range(start_step, end_step), initial=start_step, total=cfg.train.steps,
                disable=not accelerator.is_main_process, desc="train", dynamic_ncols=True)
     t_loop, last_log, metrics, step = time.time(), time.time(), {}, start_step
+    moe_acc, moe_window, moe_last = {}, None, start_step  # MoE usage summed since the last log; the last window's figures
     policy.train()
     for step in bar:
         for _ in range(cfg.train.grad_accum):
@@ -249,6 +295,7 @@ def train(cfg: Config) -> dict:
                 metrics = update_policy(policy, batch, optimizer, scheduler, accelerator, cfg.train.grad_clip)
             except TrainingError as err:
                 raise TrainingError(f"{err} at step {step}") from None
+            accumulate_moe(moe_acc, metrics)
         if ema is not None:
             ema.step(raw.parameters())
         done = step + 1
@@ -260,6 +307,10 @@ def train(cfg: Config) -> dict:
                     "train/samples_per_s": sps, "data/corrupt_samples": int(batch["corrupt"])}
             if "grad_norm" in metrics:
                 logs["train/grad_norm"] = float(metrics["grad_norm"])
+            if moe_acc:  # all ranks reach this together (same steps), as reduce_moe's all-reduce needs
+                moe_window = reduce_moe(moe_acc, accelerator) | {"window_steps": done - moe_last}
+                moe_acc, moe_last = {}, done
+                logs |= moe_logs(moe_window)
             bar.set_postfix(loss=f"{logs['train/loss']:.4f}", lr=f"{logs['train/lr']:.1e}", sps=f"{sps:.0f}")
             accelerator.log(logs, step=done)
         if done % cfg.train.ckpt_every == 0 or done == end_step:
@@ -270,6 +321,8 @@ def train(cfg: Config) -> dict:
                "num_processes": accelerator.num_processes,
                "final_loss": float(metrics["loss"]) if metrics else None,
                "wall_s": {"data": round(t_data - t_start, 1), "train": round(t_train - t_loop, 1)}}
+    if moe_window is not None:  # the last logging window's expert usage, all ranks
+        summary["moe"] = moe_window
     accelerator.end_training()
     if cfg.eval.after_train and accelerator.is_main_process and end_step == cfg.train.steps:
         summary["report"] = evaluate_run(cfg, run_dir)
