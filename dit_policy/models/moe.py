@@ -77,8 +77,8 @@ def dispatch(x: torch.Tensor, idx: torch.Tensor, weights: torch.Tensor, experts:
     counts = torch.bincount(flat, minlength=len(experts)).tolist()
     parts = x.index_select(0, rows).split(counts)  # per expert: (n_e, ...)
     outs = [expert(part) for expert, part, c in zip(experts, parts, counts) if c or call_all]
-    w = weights.flatten()[order].view(-1, *([1] * (x.dim() - 1)))  # (N * k, 1, ...)
-    ys = torch.cat(outs) * w  # (N * k, ...)
+    ys = torch.cat(outs)  # (N * k, ...) in the experts' dtype (bf16 under autocast / FSDP mixed precision)
+    ys = ys * weights.flatten()[order].view(-1, *([1] * (x.dim() - 1))).to(ys.dtype)  # weighted
     return ys.new_zeros((n, *ys.shape[1:])).index_add(0, rows, ys)  # (N, ...)
 
 
