@@ -41,9 +41,9 @@ def _probe(cfg: MoEConfig) -> MoEFFN:
     return layer
 
 
-def _moe_policy(seed: int = 0, action_norm: str = "min_max", **moe) -> Policy:
+def _moe_policy(seed: int = 0, action_norm: str = "min_max", objective: str = "ddpm", **moe) -> Policy:
     torch.manual_seed(seed)
-    cfg = PolicyConfig(obs_horizon=TO, action_horizon=4, action_exec=2, num_inference_steps=5,
+    cfg = PolicyConfig(obs_horizon=TO, action_horizon=4, action_exec=2, num_inference_steps=5, objective=objective,
                        dit=DiTConfig(size="tiny", moe=MoEConfig(**moe)))
     a_lo, a_hi = np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 1.0])
     stats = {"state": _stats(np.full(EMB["state_dim"], -2.0), np.linspace(1.0, 3.0, EMB["state_dim"])),
@@ -215,11 +215,13 @@ def test_policy_loss_adds_the_weighted_moe_losses_and_every_expert_gets_a_gradie
     assert missing == []  # ... yet every expert is in the graph (what DDP needs)
 
 
-@pytest.mark.parametrize("router_cond", [False, True])
-def test_noise_routed_cached_inference_equals_uncached(router_cond: bool, monkeypatch) -> None:
-    policy = _moe_policy(action_norm="identity", experts=4, top_k=3, every=1, router="noise",
+@pytest.mark.parametrize("router_cond, objective", [(False, "ddpm"), (True, "ddpm"), (False, "flow")])
+def test_noise_routed_cached_inference_equals_uncached(router_cond: bool, objective: str, monkeypatch) -> None:
+    policy = _moe_policy(action_norm="identity", objective=objective, experts=4, top_k=3, every=1, router="noise",
                          router_cond=router_cond, shared_expert=True)
-    _perturb(policy, std=0.3)
+    # off the AdaLN-Zero init so the experts shape the chunk; flow's Euler output is not clipped to [-1, 1],
+    # so smaller weights keep it O(1), where 1e-6 is a few float32 ulps, not a loose bound
+    _perturb(policy, std=0.3 if objective == "ddpm" else 0.1)
     calls = {"dispatch": 0, "router_rows": 0}
     real = moe_mod.dispatch
 
