@@ -2,9 +2,14 @@
 
 Per task, episode indices 0, 1, 2, ... are rolled out with the task's scripted expert from the reset
 seed `metaworld_env.episode_seed("train", seed, task, index)`. An episode is recorded until `extra_steps`
-steps after its first success (or `MAX_EPISODE_STEPS`); failed episodes are dropped and counted, and the
-first `episodes_per_task` successful indices are kept. Because a rollout depends only on its reset seed,
-the output is the same for any number of workers.
+steps after its first success (or the task's `max_episode_steps`); failed episodes are dropped and counted,
+and the first `episodes_per_task` successful indices are kept. Because a rollout depends only on its reset
+seed, the output is the same for any number of workers.
+
+Multimodal tasks (the wall tasks of suite wall3, `dit_policy.envs.metaworld_wall`): the expert picks the
+episode's route from its reset seed (`begin(reset_seed)`), the route is stored as `meta["mode"]`, and an
+episode whose trajectory `classify_route` labels otherwise is dropped as failed (counted in the manifest's
+`provenance.mode_mismatch`, which also gives the kept routes per task and their normalized entropy).
 
 Work is cut into chunks of (task, index range) and spread over a process pool (forkserver, or spawn
 where there is no forkserver); each worker builds one env per task and reuses it. Episodes are written
@@ -46,6 +51,7 @@ from data_tools.shards import (
 )
 from dit_policy.data import codecs
 from dit_policy.envs import metaworld_env as mw
+from dit_policy.envs.metaworld_wall import MODES, classify_route, normalized_entropy
 
 CHUNK_EPISODES = 10  # episodes per work item; fixed so scheduling never depends on the worker count
 MAX_EPISODE_INDEX = 10_000  # episode_seed accepts indices below this
@@ -59,7 +65,8 @@ class GenerationError(RuntimeError):
 class Rollout:
     """One expert rollout: states [T,39] float32 (observed before each action), actions [T,4] float32, and
     per camera one encoded file of the T frames (frame t rendered with state t; empty without cameras, and
-    for failed rollouts, which are never written)."""
+    for failed rollouts, which are never written). `mode`: the route a multimodal expert took (else None);
+    `mode_mismatch`: it succeeded, but `classify_route` disagrees with `mode` (so it counts as failed)."""
 
     task: str
     episode: int
@@ -69,6 +76,8 @@ class Rollout:
     success: bool
     success_step: int | None
     frames: dict[str, bytes] = field(default_factory=dict)
+    mode: str | None = None
+    mode_mismatch: bool = False
 
 
 def rollout(
@@ -83,17 +92,20 @@ def rollout(
 ) -> Rollout:
     """Run `expert` in `env` from the reset seed of (train, seed, task, episode) and record it.
 
-    Stops `extra_steps` steps after the first success, or after `MAX_EPISODE_STEPS` steps. The recorded
+    Stops `extra_steps` steps after the first success, or after `max_episode_steps(task)` steps. The recorded
     actions are the clipped float32 actions actually sent to the env. With a `renderer`, its cameras are
-    rendered before every action and, if the rollout succeeded, encoded with `codec`.
+    rendered before every action and, if the rollout succeeded, encoded with `codec`. An expert with
+    `begin(reset_seed) -> mode` (multimodal) is told the episode's reset seed first.
     """
     reset_seed = mw.episode_seed("train", seed, task, episode)
     obs = mw.reset(env, reset_seed)
+    begin = getattr(expert, "begin", None)
+    mode = begin(reset_seed) if begin is not None else None
     states: list[np.ndarray] = []
     actions: list[np.ndarray] = []
     images: dict[str, list[np.ndarray]] = {c: [] for c in (renderer.cameras if renderer else ())}
     success_step: int | None = None
-    for t in range(mw.MAX_EPISODE_STEPS):
+    for t in range(mw.max_episode_steps(task)):
         action = np.clip(expert.get_action(obs), -1.0, 1.0).astype(np.float32)
         states.append(obs)
         actions.append(action)
@@ -105,10 +117,13 @@ def rollout(
             success_step = t
         if success_step is not None and t >= success_step + extra_steps:
             break
+    state = np.stack(states)  # (T, 39)
     success_ok = success_step is not None
+    mismatch = success_ok and mode is not None and classify_route(state[:, :3]) != mode
+    success_ok = success_ok and not mismatch
     frames = {c: codecs.encode_frames(np.stack(v), codec) for c, v in images.items()} if success_ok else {}
     return Rollout(
-        task, episode, reset_seed, np.stack(states), np.stack(actions), success_ok, success_step, frames
+        task, episode, reset_seed, state, np.stack(actions), success_ok, success_step, frames, mode, mismatch
     )
 
 
@@ -159,8 +174,10 @@ def collect_rollouts(
     cameras: Sequence[str] | None = None,
     image_size: int = 128,
     codec: str = codecs.DEFAULT_CODEC,
+    failed_rollouts: dict[str, list[Rollout]] | None = None,
 ) -> tuple[dict[str, list[Rollout]], dict[str, int]]:
     """The first `episodes_per_task` successful rollouts of each task, and each task's failure count.
+    `failed_rollouts`, if given, is filled with each task's counted failed rollouts.
 
     Runs in rounds: each round attempts, for every task still short, the missing count divided by the
     task's success rate so far, plus a 5% margin. Failures are counted only below the last kept index,
@@ -218,8 +235,23 @@ def collect_rollouts(
         ordered = [done[task][i] for i in sorted(done[task])]
         kept[task] = [r for r in ordered if r.success][:episodes_per_task]
         last = kept[task][-1].episode
-        failures[task] = sum(not r.success for r in ordered if r.episode < last)
+        failed = [r for r in ordered if not r.success and r.episode < last]
+        failures[task] = len(failed)
+        if failed_rollouts is not None:
+            failed_rollouts[task] = failed
     return kept, failures
+
+
+def mode_provenance(kept: dict[str, list[Rollout]], failed: dict[str, list[Rollout]]) -> dict:
+    """The routes of the multimodal tasks' kept demos: per task the count of each route, the routes'
+    normalized entropy, failed rollouts per route, and successes dropped because the classifier disagreed."""
+    multi = [t for t, rs in kept.items() if rs and rs[0].mode is not None]
+    return {
+        "modes": {t: {m: sum(r.mode == m for r in kept[t]) for m in MODES} for t in multi},
+        "mode_entropy": {t: round(normalized_entropy([r.mode for r in kept[t]]), 4) for t in multi},
+        "failed_episodes_per_mode": {t: {m: sum(r.mode == m for r in failed[t]) for m in MODES} for t in multi},
+        "mode_mismatch": {t: sum(r.mode_mismatch for r in failed[t]) for t in multi},
+    }
 
 
 def _episodes(
@@ -247,6 +279,8 @@ def _episodes(
                 "episode": r.episode,
                 "success_step": r.success_step,
             }
+            if r.mode is not None:
+                meta["mode"] = r.mode
             extras = {codecs.file_name(cam, codec): data for cam, data in r.frames.items()}
             yield Episode(
                 key=f"{task}__{r.episode:05d}", meta=meta, state=r.state, action=r.action, extras=extras
@@ -309,7 +343,7 @@ def generate_metaworld(
         "seed": seed,
         "episodes_per_task": episodes_per_task,
         "extra_steps": extra_steps,
-        "max_episode_steps": mw.MAX_EPISODE_STEPS,
+        "max_episode_steps": max(mw.max_episode_steps(t) for t in tasks),
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "command": list(sys.argv),
     }
@@ -319,10 +353,13 @@ def generate_metaworld(
             "metaworld_env.CameraRenderer (no multisampling, shadows or reflections)",
             [c for c in cameras if c in mw.UPSIDE_DOWN_CAMERAS], codec)
         embodiment["cameras"] = camera_entries(cameras, image_size, codec)
+    failed: dict[str, list[Rollout]] = {}
     kept, failures = collect_rollouts(
-        tasks, episodes_per_task, seed, extra_steps, workers, progress, cameras, image_size, codec
+        tasks, episodes_per_task, seed, extra_steps, workers, progress, cameras, image_size, codec, failed
     )
     provenance["failed_episodes"] = failures
+    if any(r.mode is not None for rs in kept.values() for r in rs):
+        provenance.update(mode_provenance(kept, failed))
     instructions = {
         t: {"train": list(mw.INSTRUCTIONS[t][0]), "heldout": list(mw.INSTRUCTIONS[t][1])} for t in tasks
     }

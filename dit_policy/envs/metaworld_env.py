@@ -1,9 +1,10 @@
 """MetaWorld v3 (Sawyer) helpers shared by demo generation and evaluation.
 
-One place defines: the MT10 task list, the language instructions (train paraphrases and held-out
-paraphrases), how an environment is built with its goal observable, how a reset is seeded, and the
-scripted expert of each task. Train and eval reset seeds come from disjoint integer ranges, so an
-evaluation never replays a goal seen in the demonstrations.
+One place defines: the suites' task lists (MT10; wall3, the multimodal wall tasks of
+`dit_policy.envs.metaworld_wall`), the language instructions (train paraphrases and held-out
+paraphrases), how an environment is built with its goal observable, how a reset is seeded, each task's
+episode step limit, and the scripted expert of each task. Train and eval reset seeds come from disjoint
+integer ranges, so an evaluation never replays a goal seen in the demonstrations.
 
 Camera frames come from `make_renderer(env, cameras, size)`: one offscreen OpenGL context per env (EGL by
 default, so it runs headless on the CPU) that renders the named MuJoCo cameras at size x size, with
@@ -18,6 +19,7 @@ import warnings
 
 import numpy as np
 
+from dit_policy.envs.metaworld_wall import WALL_TASKS, RandomRouteExpert
 from dit_policy.envs.render import CameraRenderer, model_camera_names
 
 MT10_TASKS: tuple[str, ...] = (
@@ -33,7 +35,9 @@ MT10_TASKS: tuple[str, ...] = (
     "window-close-v3",
 )
 
-SUITES: dict[str, tuple[str, ...]] = {"mt10": MT10_TASKS}
+# wall3: three tasks whose experts pass a wall by one of two routes, picked at random per episode (multimodal)
+SUITES: dict[str, tuple[str, ...]] = {"mt10": MT10_TASKS, "wall3": WALL_TASKS}
+MULTIMODAL_SUITES: frozenset[str] = frozenset({"wall3"})
 
 # task -> (train paraphrases, held-out paraphrases). Held-out ones never appear in demonstrations.
 INSTRUCTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
@@ -78,6 +82,23 @@ INSTRUCTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
         ("close the window", "slide the window closed", "push the window shut"),
         ("shut the window", "slide the window shut"),
     ),
+    # the wall tasks: no instruction names a route, so both routes are correct under every one of them
+    "reach-wall-v3": (
+        ("reach the goal behind the wall", "move the gripper past the wall to the target",
+         "reach around the wall to the goal"),
+        ("bring the hand to the target beyond the wall", "go to the goal on the far side of the wall"),
+    ),
+    "push-wall-v3": (
+        ("push the puck past the wall to the goal", "slide the puck around the wall to the target",
+         "move the puck along the table to the goal behind the wall"),
+        ("shove the puck to the target on the far side of the wall", "get the puck past the wall onto the goal"),
+    ),
+    "pick-place-wall-v3": (
+        ("pick up the puck and place it at the goal behind the wall", "carry the puck past the wall to the target",
+         "grasp the puck and put it on the goal beyond the wall"),
+        ("lift the puck and set it down at the target past the wall",
+         "take the puck to the goal on the other side of the wall"),
+    ),
 }
 
 EXPERT_CLASS: dict[str, str] = {"peg-insert-side-v3": "SawyerPegInsertionSideV3Policy"}
@@ -105,8 +126,15 @@ EMBODIMENT: dict = {
 }
 
 MAX_EPISODE_STEPS = 200
+# the wall tasks' routes are long: their experts take up to ~160 steps on the far (right) route
+WALL_MAX_EPISODE_STEPS = 300
 _SEED_STRIDE_TASK = 1_000_000  # episodes per task and split can never collide below this
 _SEED_OFFSET = {"train": 0, "eval": 1_000_000_000}
+# A task's seed index: MT10 in sorted order (0-9, the seeds every MT10 dataset was made with), then the wall
+# tasks. Each group of 10 tasks gets its own 2e9 block above the MT10 one, so no two tasks share a reset seed
+# and train stays disjoint from eval (all seeds < 2**32, which env.seed accepts).
+_SEED_TASKS: tuple[str, ...] = (*sorted(MT10_TASKS), *WALL_TASKS)
+_SEED_GROUP = 2_000_000_000
 
 
 def suite_tasks(suite: str) -> tuple[str, ...]:
@@ -115,14 +143,22 @@ def suite_tasks(suite: str) -> tuple[str, ...]:
     return SUITES[suite]
 
 
+def max_episode_steps(task: str) -> int:
+    """The env step limit of one episode of `task` (demo generation and evaluation)."""
+    return WALL_MAX_EPISODE_STEPS if task in WALL_TASKS else MAX_EPISODE_STEPS
+
+
 def episode_seed(split: str, seed: int, task: str, episode: int) -> int:
     """Reset seed for (split, seed, task, episode). Train and eval ranges are disjoint by construction."""
     if split not in _SEED_OFFSET:
         raise ValueError(f"split must be 'train' or 'eval', got '{split}'")
     if not 0 <= episode < 10_000 or not 0 <= seed < 99:
         raise ValueError(f"episode must be in [0, 10000) and seed in [0, 99), got {episode=} {seed=}")
-    task_idx = sorted(INSTRUCTIONS).index(task)
-    return _SEED_OFFSET[split] + seed * 10 * _SEED_STRIDE_TASK + task_idx * _SEED_STRIDE_TASK + episode
+    if task not in _SEED_TASKS:
+        raise ValueError(f"unknown MetaWorld task '{task}'")
+    group, task_idx = divmod(_SEED_TASKS.index(task), 10)
+    return (group * _SEED_GROUP + _SEED_OFFSET[split] + seed * 10 * _SEED_STRIDE_TASK
+            + task_idx * _SEED_STRIDE_TASK + episode)
 
 
 def make_env(task: str, render: bool = False):
@@ -160,7 +196,10 @@ def step(env, action: np.ndarray) -> tuple[np.ndarray, bool]:
 
 
 def make_expert(task: str):
-    """The scripted expert of `task` (metaworld.policies): `expert.get_action(obs) -> [4]`."""
+    """The scripted expert of `task`: `expert.get_action(obs) -> [4]`. MetaWorld's own (metaworld.policies),
+    except for the wall tasks: a `RandomRouteExpert`, whose `begin(reset_seed)` picks each episode's route."""
+    if task in WALL_TASKS:
+        return RandomRouteExpert(task)
     import metaworld.policies as policies
 
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")

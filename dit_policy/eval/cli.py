@@ -5,6 +5,7 @@
     dit-eval --policy expert --suite metaworld-mt10 --out /tmp/eval_expert    # the suite's upper bound
     dit-eval --policy expert --tasks reach-v3 --videos 2 --out /tmp/eval_videos  # + mp4s in OUT/videos/
     dit-eval --policy expert --suite ogbench-scene --tasks open_drawer,lock_window --episodes-per-task 5
+    dit-eval --policy expert --suite metaworld-wall3 --out /tmp/eval_wall   # + the routes around the wall
 
 Bad input (missing checkpoint, unknown suite or task, out-of-range counts) exits with one line
 `dit-eval: error: ...` and no traceback. Top-level imports stay light: spawned env workers re-import
@@ -32,7 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
         default="checkpoint",
         help="'expert' evaluates the scripted experts (OGBench oracles on ogbench-scene); needs no checkpoint",
     )
-    p.add_argument("--suite", default="metaworld-mt10", help="metaworld-mt10 (default) or ogbench-scene")
+    p.add_argument("--suite", default="metaworld-mt10",
+                   help="metaworld-mt10 (default), metaworld-wall3 (multimodal: + routes) or ogbench-scene")
     p.add_argument("--episodes-per-task", type=int, default=10, help="episodes per task and evaluation")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed in [0, 99)")
     p.add_argument("--out", help="directory for report.json, report.md and success.png (default: print only)")
@@ -77,9 +79,10 @@ def _load_policy(args: argparse.Namespace) -> Any:
 
         return OGBenchOraclePolicy()
     if args.policy == "expert":
-        from dit_policy.eval.expert import ExpertPolicy
+        from dit_policy.eval.expert import ExpertPolicy, MultimodalExpertPolicy
+        from dit_policy.eval.suites import is_multimodal
 
-        return ExpertPolicy()
+        return MultimodalExpertPolicy() if is_multimodal(args.suite) else ExpertPolicy()
     import torch
 
     from dit_policy.models.policy import Policy

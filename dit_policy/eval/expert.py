@@ -4,10 +4,15 @@
 held-out paraphrases), and calls that task's scripted expert on the latest state. It therefore follows
 the instruction, not the scene: under the instruction-swap check it runs task B's expert in task A's
 scene.
+
+`MultimodalExpertPolicy` adds the wall tasks' experts (`metaworld_wall`), which take one of two routes per
+episode: the route is drawn from the episode's own generator (the runner passes one per episode, seeded from
+the episode), once, on the episode's first step, and kept for the generator's lifetime.
 """
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Sequence
 from typing import Any
 
@@ -15,6 +20,7 @@ import numpy as np
 import torch
 
 from dit_policy.envs.metaworld_env import EMBODIMENT, INSTRUCTIONS, make_expert
+from dit_policy.envs.metaworld_wall import MODES, WALL_TASKS, WallExpert
 
 
 def instruction_to_task(tasks: Sequence[str] | None = None) -> dict[str, str]:
@@ -54,6 +60,18 @@ class ExpertPolicy:
 
     def predict_action_chunk(self, obs: dict[str, torch.Tensor], instruction: list[str]) -> torch.Tensor:
         """obs["state"] [B, To, S] -> actions [B, 1, A] from each instruction's expert on the last state."""
+        return self._predict(obs, instruction, None)
+
+    def _expert(self, task: str, generator: torch.Generator | None) -> Any:
+        if task in WALL_TASKS:
+            raise ValueError(f"'{task}' has a multimodal expert (a route per episode): use MultimodalExpertPolicy")
+        if task not in self._experts:
+            self._experts[task] = make_expert(task)
+        return self._experts[task]
+
+    def _predict(
+        self, obs: dict[str, torch.Tensor], instruction: list[str], generator: Sequence[torch.Generator] | None
+    ) -> torch.Tensor:
         state = obs["state"]
         if state.ndim != 3 or state.shape[0] != len(instruction):
             raise ValueError(
@@ -62,9 +80,50 @@ class ExpertPolicy:
             )
         last = state[:, -1].detach().cpu().numpy().astype(np.float64)  # (B, S)
         actions = np.zeros((len(instruction), self.action_dim), np.float32)  # (B, A)
+        if generator is not None and len(generator) != len(instruction):
+            raise ValueError(f"{len(generator)} generators for {len(instruction)} instructions")
         for b, text in enumerate(instruction):
-            task = self.task_of(text)
-            if task not in self._experts:
-                self._experts[task] = make_expert(task)
-            actions[b] = self._experts[task].get_action(last[b])
+            expert = self._expert(self.task_of(text), None if generator is None else generator[b])
+            actions[b] = expert.get_action(last[b])
         return torch.from_numpy(actions)[:, None]  # (B, 1, A)
+
+
+class MultimodalExpertPolicy(ExpertPolicy):
+    """`ExpertPolicy` that also runs the wall tasks' two-route experts, one random route per episode.
+
+    The episode is known by its generator (`generator=`, one per batch row, as the runner passes them): the
+    first call that sees a generator draws the episode's route from it (a fair coin over `MODES`), later
+    calls with the same generator keep that route. Other tasks' experts ignore the generators.
+    """
+
+    def __init__(self, tasks: Sequence[str] | None = None) -> None:
+        super().__init__(tasks)
+        # generator -> (task, its route's expert); weak keys: an episode's entry goes with its generator
+        self._routes: weakref.WeakKeyDictionary[torch.Generator, tuple[str, WallExpert]] = (
+            weakref.WeakKeyDictionary()
+        )
+
+    def predict_action_chunk(
+        self,
+        obs: dict[str, torch.Tensor],
+        instruction: list[str],
+        generator: Sequence[torch.Generator] | None = None,
+    ) -> torch.Tensor:
+        """As `ExpertPolicy.predict_action_chunk`; `generator` (one per row) is needed by the wall tasks."""
+        return self._predict(obs, instruction, generator)
+
+    def route_of(self, generator: torch.Generator) -> str | None:
+        """The route the episode of `generator` takes (None: it has not started, or is not a wall task)."""
+        entry = self._routes.get(generator)
+        return entry[1].mode if entry is not None else None
+
+    def _expert(self, task: str, generator: torch.Generator | None) -> Any:
+        if task not in WALL_TASKS:
+            return super()._expert(task, generator)
+        if generator is None:
+            raise ValueError(f"MultimodalExpertPolicy needs generator= (one per episode) for '{task}'")
+        entry = self._routes.get(generator)
+        if entry is None or entry[0] != task:
+            mode = MODES[int(torch.randint(len(MODES), (1,), generator=generator))]
+            entry = self._routes[generator] = (task, WallExpert(task, mode))
+        return entry[1]

@@ -49,7 +49,7 @@ def format_table(report: dict[str, Any]) -> str:
 
     sep = "-" * len(line(header))
     out = [_title(report), line(header), sep, *map(line, rows[:-1]), sep, line(rows[-1])]
-    return "\n".join(out + _chain_lines(report, markdown=False))
+    return "\n".join(out + _chain_lines(report, markdown=False) + _route_lines(report, markdown=False))
 
 
 def _chain_lines(report: dict[str, Any], markdown: bool) -> list[str]:
@@ -68,6 +68,38 @@ def _chain_lines(report: dict[str, Any], markdown: bool) -> list[str]:
     return ["", "chains: task  avg_len  success", *(f"  {t}  {a}  {s}" for t, a, s in rows)]
 
 
+def _route_lines(report: dict[str, Any], markdown: bool) -> list[str]:
+    """Routes of the main rollouts (multimodal suites, `dit_policy.eval.routes`): per task the route
+    frequencies and normalized entropy of the successful rollouts, and the routes of the failed ones."""
+    modes = report.get("modes")
+    if not modes:
+        return []
+    labels = modes["labels"]
+
+    def failed(v: dict[str, Any]) -> str:
+        return ", ".join(f"{lab} {v['failed_frequencies'][lab]:.2f}" for lab in labels
+                         if v["failed_frequencies"][lab] > 0) or "-"
+
+    rows = [
+        (t, str(v["successes"]), *(_fmt(v["frequencies"][lab]) for lab in labels), _fmt(v["entropy"]),
+         str(v["failed"]), failed(v))
+        for t, v in modes["per_task"].items()
+    ]
+    if markdown:
+        lines = [
+            "", "## Routes", "",
+            "Route of each main rollout: where the hand first crosses the wall's plane (left or right of the "
+            "wall, over it, or none: it never got past). Frequencies and entropy are over the successful "
+            f"rollouts; entropy = H / log {len(modes['modes'])} (1: an even split over the demos' routes "
+            f"{', '.join(modes['modes'])}). Mean entropy over tasks: {modes['mean_entropy']:.2f}.", "",
+            f"| task | successes | {' | '.join(labels)} | entropy | failed | failed routes |",
+            "|---|---:|" + "---:|" * len(labels) + "---:|---:|---|",
+        ]
+        return lines + ["| " + " | ".join(r) + " |" for r in rows]
+    header = f"routes of successful rollouts (task  successes  {'  '.join(labels)}  entropy  failed  failed routes)"
+    return ["", header, *("  " + "  ".join(r) for r in rows), f"  mean entropy {modes['mean_entropy']:.2f}"]
+
+
 def format_markdown(report: dict[str, Any]) -> str:
     """Markdown report: a title line and the table task | success | held-out | swap-still-does-A."""
     lines = [
@@ -84,6 +116,7 @@ def format_markdown(report: dict[str, Any]) -> str:
     _, s, h, w = _mean_row(report)
     lines.append(f"| **mean** | **{_fmt(s)}** | **{_fmt(h)}** | **{_fmt(w)}** |")
     lines += _chain_lines(report, markdown=True)
+    lines += _route_lines(report, markdown=True)
     if report.get("wall_s"):
         lines += ["", "wall time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in report["wall_s"].items())]
     if report.get("videos"):

@@ -15,6 +15,9 @@ make_renderer(env, cameras, size). Chains: an Episode with `chain` instructions 
 success with the next instruction (its own `max_steps` budget each), ending at the first failure; the
 backend advances its goal on the same successes.
 
+Trajectories: with `keep_states=True` every episode keeps its states (`EpisodeResult.states`, [steps + 1, S],
+the reset state first), for suites that label how an episode went (the wall suite's routes).
+
 Cameras: a policy that declares `cameras` (and `image_size`) gets obs["images"] = {cam: uint8
 [B, To, 3, h, w]} (oldest first, padded at the start with the first frame like the states); episodes
 picked for recording keep every frame of one camera (`EpisodeResult.frames`). Only slots that ask for
@@ -138,6 +141,7 @@ class EpisodeResult:
     steps: int
     frames: np.ndarray | None = field(default=None, repr=False, compare=False)  # uint8 [steps+1, h, w, 3]
     completed: int = 0
+    states: np.ndarray | None = field(default=None, repr=False, compare=False)  # float32 [steps+1, S]
 
 
 class EnvWorkerError(RuntimeError):
@@ -419,13 +423,14 @@ def _run_wave(
     pool: EnvPool,
     wave: Sequence[Episode],
     max_steps: int,
-    on_done: Callable[[int, bool, int, np.ndarray | None, int], None],
+    on_done: Callable[[int, bool, int, np.ndarray | None, int, np.ndarray | None], None],
     record: Sequence[bool] | None = None,
     video_view: View | None = None,
+    keep_states: bool = False,
 ) -> None:
-    """Roll out `wave` concurrently, all episodes in lock step; call on_done(i, success, steps, frames, completed)
-    per end, frames the recorded uint8 [steps + 1, h, w, 3] video of `video_view` where `record[i]`, else None,
-    completed the goals reached in a row."""
+    """Roll out `wave` concurrently, all episodes in lock step; call on_done(i, success, steps, frames, completed,
+    states) per end, frames the recorded uint8 [steps + 1, h, w, 3] video of `video_view` where `record[i]`, else
+    None, completed the goals reached in a row, states float32 [steps + 1, S] with `keep_states`, else None."""
     import torch
 
     to, _, ta = _check_horizons(policy)
@@ -441,6 +446,7 @@ def _run_wave(
     else:
         states, frames = pool.reset(scenes), None
     history = np.repeat(states[:, None], to, axis=1)  # (n, To, S): the first obs repeated To times
+    traces: dict[int, list[np.ndarray]] = {i: [states[i]] for i in range(n)} if keep_states else {}
     images: dict[str, np.ndarray] = {}  # cam -> (n, To, 3, h, w), padded like the states
     if pviews:
         for cam, size in pviews:
@@ -482,6 +488,9 @@ def _run_wave(
                 active.tolist(), chunk[rows, t % ta]
             )  # (n_active, S), (n_active,)
         history[active] = np.concatenate([history[active, 1:], new_states[:, None]], axis=1)  # (n_a, To, S)
+        if keep_states:
+            for j, i in enumerate(active):
+                traces[int(i)].append(new_states[j])
         for cam, size in pviews:
             new = np.stack([f[(cam, size)] for f in frames]).transpose(0, 3, 1, 2)  # (n_a, 3, h, w)
             images[cam][active] = np.concatenate([images[cam][active, 1:], new[:, None]], axis=1)
@@ -496,8 +505,10 @@ def _run_wave(
         done = (success & final) | (steps[active] - stage_start[active] >= max_steps)
         for i, ok in zip(active[done], success[done]):
             video = videos.pop(int(i), None)
+            trace = traces.pop(int(i), None)
             on_done(
-                int(i), bool(ok), int(steps[i]), np.stack(video) if video is not None else None, int(stage[i])
+                int(i), bool(ok), int(steps[i]), np.stack(video) if video is not None else None, int(stage[i]),
+                np.stack(trace) if trace is not None else None,  # (steps + 1, S)
             )
         active = active[~done]
         t += 1
@@ -530,6 +541,7 @@ def run_episodes(
     record: Sequence[bool] | None = None,
     video_view: View | None = None,
     backend: str = "metaworld",
+    keep_states: bool = False,
 ) -> list[EpisodeResult]:
     """Evaluate `policy` on `episodes` with receding-horizon control. Results are in `episodes` order.
 
@@ -545,6 +557,7 @@ def run_episodes(
         record: per episode, whether to keep its video (`EpisodeResult.frames`, uint8 [steps + 1, h, w, 3]).
         video_view: (camera, size) of the recorded videos; needed when `record` marks any episode.
         backend: env backend of the pool made when `pool` is None ("metaworld" or "ogbench").
+        keep_states: keep every episode's states (`EpisodeResult.states`, float32 [steps + 1, S]).
     """
     _check_horizons(policy)
     if max_steps < 1:
@@ -567,6 +580,7 @@ def run_episodes(
                 desc=desc,
                 record=record,
                 video_view=video_view,
+                keep_states=keep_states,
             )
     from tqdm.auto import tqdm
 
@@ -582,15 +596,16 @@ def run_episodes(
                 n_steps: int,
                 frames: np.ndarray | None,
                 completed: int,
+                states: np.ndarray | None,
                 wave: Sequence[Episode] = wave,
                 start: int = start,
             ) -> None:
                 ep = wave[i]
                 results[start + i] = EpisodeResult(
-                    ep.task, ep.env_task, ep.instruction, ep.seed, ok, n_steps, frames, completed
+                    ep.task, ep.env_task, ep.instruction, ep.seed, ok, n_steps, frames, completed, states
                 )
                 bar.update(1)
 
             wave_record = record[start : start + size] if record is not None else None
-            _run_wave(policy, pool, wave, max_steps, on_done, wave_record, video_view)
+            _run_wave(policy, pool, wave, max_steps, on_done, wave_record, video_view, keep_states)
     return [r for r in results if r is not None]

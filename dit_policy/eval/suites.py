@@ -1,5 +1,7 @@
-"""Language-conditioned evaluation suites on MetaWorld (MT10): per-task success, held-out paraphrases and
-an instruction-swap check. The suite "ogbench-scene" (OGBench scene-v0 subtasks and chains) lives in
+"""Language-conditioned evaluation suites on MetaWorld (MT10, wall3): per-task success, held-out paraphrases and
+an instruction-swap check. The multimodal suite "metaworld-wall3" also reports which route around the wall
+each main rollout took (`dit_policy.eval.routes`: frequencies and entropy of the successful ones, routes of
+the failed ones) in `report["modes"]` and each main episode's "route". The suite "ogbench-scene" (OGBench scene-v0 subtasks and chains) lives in
 `dit_policy.eval.ogbench_suite`; `evaluate` and `resolve_tasks` hand it over.
 
 Three evaluations share one pool of env workers and the same scenes (reset seeds
@@ -22,9 +24,10 @@ from typing import Any
 from dit_policy.envs.metaworld_env import (
     EMBODIMENT,
     INSTRUCTIONS,
-    MAX_EPISODE_STEPS,
+    MULTIMODAL_SUITES,
     SUITES,
     episode_seed,
+    max_episode_steps,
     suite_tasks,
 )
 from dit_policy.eval.report import format_table, write_report
@@ -52,6 +55,11 @@ SUITE_PREFIX = "metaworld-"
 OGBENCH_SUITE = "ogbench-scene"
 DEFAULT_VIDEO_CAMERA = "corner2"  # videos of state-only policies
 DEFAULT_VIDEO_SIZE = 224
+
+
+def is_multimodal(suite: str) -> bool:
+    """Whether `suite` is a MetaWorld suite whose experts take one of several routes (its report has "modes")."""
+    return suite.startswith(SUITE_PREFIX) and suite.removeprefix(SUITE_PREFIX) in MULTIMODAL_SUITES
 
 
 def available_suites() -> list[str]:
@@ -175,7 +183,7 @@ def evaluate(
 
     Args:
         policy: the policy (runner.ChunkPolicy duck type); ExpertPolicy gives the suite's upper bound.
-        suite: "metaworld-mt10", or "ogbench-scene" (see `ogbench_suite.evaluate_ogbench`; `swap` and the
+        suite: "metaworld-mt10", "metaworld-wall3" (multimodal: + route report), or "ogbench-scene" (see `ogbench_suite.evaluate_ogbench`; `swap` and the
             video options do not apply there).
         episodes_per_task: episodes per task in each evaluation.
         seed: evaluation seed in [0, 99); picks the reset seeds.
@@ -187,7 +195,8 @@ def evaluate(
         progress: show tqdm progress bars.
         checkpoint: checkpoint path or name recorded in the report.
         max_concurrent: the most episodes in flight at once (None: all of one evaluation).
-        max_steps: env step limit per episode (default: the suite's; per subtask for ogbench-scene).
+        max_steps: env step limit per episode (default: the suite's, its tasks' longest `max_episode_steps`;
+            per subtask for ogbench-scene).
         videos: record the first `videos` episodes of each task of the main evaluation as mp4 files in
             out_dir/videos/ (needs out_dir); 0 renders nothing extra.
         video_camera: camera of the videos (default: the policy's first camera, else "corner2").
@@ -200,7 +209,8 @@ def evaluate(
          "checkpoint", "seed", "max_steps", "heldout": {"mean_success", "per_task"} | None,
          "instruction_swap": {"still_does_scene_task", "pairs": {"A<-B": rate}, "per_task"} | None,
          "wall_s": {"main", "heldout", "swap", "total"}, "episodes": [per-episode dicts],
-         "videos": {task: [paths relative to out_dir]}}
+         "videos": {task: [paths relative to out_dir]}}, and on a multimodal suite "modes" (see
+        `dit_policy.eval.routes`) and a "route" in each main episode's dict.
     """
     if suite == OGBENCH_SUITE:
         from dit_policy.eval.ogbench_suite import evaluate_ogbench
@@ -223,7 +233,8 @@ def evaluate(
         )
     task_list = resolve_tasks(suite, tasks)
     _check_counts(episodes_per_task, seed)
-    max_steps = MAX_EPISODE_STEPS if max_steps is None else max_steps
+    max_steps = max(max_episode_steps(t) for t in task_list) if max_steps is None else max_steps
+    multimodal = is_multimodal(suite)
     if videos < 0:
         raise ValueError(f"videos must be >= 0, got {videos}")
     if videos and out_dir is None:
@@ -257,6 +268,7 @@ def evaluate(
                 desc=f"{suite} {kind}",
                 record=record if videos else None,
                 video_view=video_view if videos else None,
+                keep_states=multimodal and kind == "main",
             )
             wall[kind] = time.perf_counter() - t0
     wall["total"] = time.perf_counter() - t_start
@@ -281,6 +293,12 @@ def evaluate(
             rel = f"videos/{video_name(r.env_task, j % episodes_per_task, r.instruction, r.success)}"
             write_video(os.path.join(out_dir, rel), r.frames, video_fps)
             report["videos"].setdefault(r.env_task, []).append(rel)
+    labels: list[str] = []
+    if multimodal:
+        from dit_policy.eval.routes import route_labels, route_report
+
+        labels = route_labels(main)
+        report["modes"] = route_report(task_list, main, labels)
     report["episodes"] = [
         {
             "eval": kind,
@@ -289,6 +307,8 @@ def evaluate(
         for kind, results in runs.items()
         for r in results
     ]
+    for episode, label in zip(report["episodes"], labels):  # the main episodes come first, in order
+        episode["route"] = label
     if out_dir is not None:
         write_report(report, out_dir)
     return report
