@@ -243,7 +243,7 @@ def inspect_dataset(dataset_dir: str | Path) -> str:
             f"provenance  {prov.get('generator', '?')} seed={prov.get('seed', '?')} "
             f"created={prov.get('created', '?')} failed_episodes={prov.get('failed_episodes', {})}"
         )
-        for task, counts in prov.get("modes", {}).items():  # multimodal experts (the wall tasks): their routes
+        for task, counts in prov.get("modes", {}).items():  # multimodal experts (wall tasks): routes taken
             out.append(f"modes       {task}: {counts} (normalized entropy {prov['mode_entropy'][task]:.3f})")
     all_lengths = [n for v in lengths.values() for n in v]
     if all_lengths:

@@ -249,7 +249,9 @@ def mode_provenance(kept: dict[str, list[Rollout]], failed: dict[str, list[Rollo
     return {
         "modes": {t: {m: sum(r.mode == m for r in kept[t]) for m in MODES} for t in multi},
         "mode_entropy": {t: round(normalized_entropy([r.mode for r in kept[t]]), 4) for t in multi},
-        "failed_episodes_per_mode": {t: {m: sum(r.mode == m for r in failed[t]) for m in MODES} for t in multi},
+        "failed_episodes_per_mode": {
+            t: {m: sum(r.mode == m for r in failed[t]) for m in MODES} for t in multi
+        },
         "mode_mismatch": {t: sum(r.mode_mismatch for r in failed[t]) for t in multi},
     }
 

@@ -91,7 +91,8 @@ INSTRUCTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "push-wall-v3": (
         ("push the puck past the wall to the goal", "slide the puck around the wall to the target",
          "move the puck along the table to the goal behind the wall"),
-        ("shove the puck to the target on the far side of the wall", "get the puck past the wall onto the goal"),
+        ("shove the puck to the target on the far side of the wall",
+         "get the puck past the wall onto the goal"),
     ),
     "pick-place-wall-v3": (
         ("pick up the puck and place it at the goal behind the wall", "carry the puck past the wall to the target",

@@ -18,8 +18,9 @@ chooses a target for the hand from the current phase (grasp -> go to the side ->
 the goal) and moves there with a clipped P-controller (`metaworld.policies.policy.move`).
 
 `classify_route(hand_xyz)` labels a trajectory by where the hand first crosses the wall's plane
-(y = WALL.y): "left" (x < WALL.x_min), "right" (x > WALL.x_max), "over" (within the wall's span and above
-its top), or "none" (it never crosses). It needs only the states, so it labels demos and rollouts alike.
+(y = WALL.y): "over" (the fingertips above the wall's top), else "left" (x < WALL.x_min) or "right"
+(x > WALL.x_max), or "none" (it never crosses). It needs only the states, so it labels demos and rollouts
+alike. (MetaWorld's own reach-wall and pick-place-wall experts come out "over", its push-wall one "left".)
 """
 
 from __future__ import annotations
@@ -63,6 +64,7 @@ SIDE_MARGIN = 0.07  # how far beyond a wall end the hand passes (clears the open
 PASS_X: dict[str, float] = {"left": WALL.x_min - SIDE_MARGIN, "right": WALL.x_max + SIDE_MARGIN}
 FRONT_Y = WALL.y - 0.08  # the hand lines up with a pass point here, in front of the wall
 BEYOND_Y = WALL.y + 0.05  # ... and goes to the goal once past this (a held puck clears the wall's back)
+HAND_TO_FINGERTIPS = 0.045  # the state's hand position is this far above the fingertips (tcp_center)
 X_TOL = 0.02  # close enough to a pass point's x to go past the wall
 DRAG_SPEED = 0.75  # push-wall: the largest action component while dragging the puck
 HELD_GRIPPER = 0.8  # gripper_dist (state[3]) below this: the fingers are closed (1 = fully open)
@@ -120,7 +122,7 @@ class WallExpert:
 
     def _push(self, obs: np.ndarray, hand: np.ndarray, puck: np.ndarray, goal: np.ndarray) -> np.ndarray:
         # grasp as MetaWorld's push-wall expert does: above the puck, down onto it, close; then drag it along
-        # the table (the hand 3 cm above the resting puck's centre) around the wall by `mode`, then to the goal
+        # the table (the hand 3 cm above the resting puck's centre) around the wall by `mode`, then to goal
         grip = puck + np.array([-0.005, 0.0, 0.0])
         if not _held(obs, grip):
             if np.linalg.norm(hand[:2] - grip[:2]) > 0.02:
@@ -135,7 +137,9 @@ class WallExpert:
         delta = np.clip(_move(hand, goal if target is None else target, 10.0), -DRAG_SPEED, DRAG_SPEED)
         return _action(delta, 0.6)
 
-    def _pick_place(self, obs: np.ndarray, hand: np.ndarray, puck: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    def _pick_place(
+        self, obs: np.ndarray, hand: np.ndarray, puck: np.ndarray, goal: np.ndarray
+    ) -> np.ndarray:
         # grasp as MetaWorld's pick-place-wall expert does, lift to CRUISE_Z, carry the puck around the wall
         # by `mode` below the wall's top, then over the goal and to its height
         grip = puck + np.array([-0.005, 0.0, 0.0])
@@ -161,7 +165,7 @@ class WallExpert:
 
 def _held(obs: np.ndarray, grip: np.ndarray) -> bool:
     """Whether the fingers are closed on the puck: closed (gripper_dist < HELD_GRIPPER) with the puck between
-    them. Tolerates the lag of a dragged puck that the approach's 1.5-2 cm test would take for a lost grasp."""
+    them. Tolerates the lag of a dragged puck, which the approach's 1.5-2 cm test takes for a lost grasp."""
     return bool(obs[3] < HELD_GRIPPER and np.linalg.norm(obs[:2] - grip[:2]) <= 0.04
                 and abs(obs[2] - grip[2]) <= 0.08)
 
@@ -206,9 +210,10 @@ class ModeAverageExpert:
 
 def classify_route(hand_xyz: np.ndarray, wall: WallGeometry = WALL) -> str:
     """The route of a trajectory of hand positions [T, 3] (MetaWorld state[:, :3]): where it first crosses
-    the wall's plane y = wall.y going forward. "left" / "right": beyond that end of the wall; "over": within
-    its span above its top; "none": it never crosses (or crosses inside the wall, which the physics forbids).
-    The crossing point is interpolated linearly between the two states either side of the plane."""
+    the wall's plane y = wall.y going forward. "over": the fingertips above the wall's top (or, within the
+    wall's span, the hand above it: the only way through there); else "left" / "right": beyond that end of
+    the wall; "none": it never crosses (or crosses inside the wall, which the physics forbids). The crossing
+    point is interpolated linearly between the two states either side of the plane."""
     xyz = np.asarray(hand_xyz, np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise ValueError(f"hand_xyz must be [T, 3], got {tuple(xyz.shape)}")
@@ -219,6 +224,8 @@ def classify_route(hand_xyz: np.ndarray, wall: WallGeometry = WALL) -> str:
     a, b = xyz[hits[0]], xyz[hits[0] + 1]
     w = (wall.y - a[1]) / (b[1] - a[1])  # b[1] > wall.y >= ... > a[1], so no division by zero
     x, z = a[0] + w * (b[0] - a[0]), a[2] + w * (b[2] - a[2])
+    if z > wall.top + HAND_TO_FINGERTIPS:
+        return "over"
     if x < wall.x_min:
         return "left"
     if x > wall.x_max:

@@ -64,13 +64,17 @@ class ExpertPolicy:
 
     def _expert(self, task: str, generator: torch.Generator | None) -> Any:
         if task in WALL_TASKS:
-            raise ValueError(f"'{task}' has a multimodal expert (a route per episode): use MultimodalExpertPolicy")
+            raise ValueError(f"'{task}' has a multimodal expert (a route per episode): "
+                             "use MultimodalExpertPolicy")
         if task not in self._experts:
             self._experts[task] = make_expert(task)
         return self._experts[task]
 
     def _predict(
-        self, obs: dict[str, torch.Tensor], instruction: list[str], generator: Sequence[torch.Generator] | None
+        self,
+        obs: dict[str, torch.Tensor],
+        instruction: list[str],
+        generator: Sequence[torch.Generator] | None,
     ) -> torch.Tensor:
         state = obs["state"]
         if state.ndim != 3 or state.shape[0] != len(instruction):

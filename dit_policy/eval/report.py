@@ -96,7 +96,8 @@ def _route_lines(report: dict[str, Any], markdown: bool) -> list[str]:
             "|---|---:|" + "---:|" * len(labels) + "---:|---:|---|",
         ]
         return lines + ["| " + " | ".join(r) + " |" for r in rows]
-    header = f"routes of successful rollouts (task  successes  {'  '.join(labels)}  entropy  failed  failed routes)"
+    header = (f"routes of successful rollouts (task  successes  {'  '.join(labels)}  entropy  failed  "
+              "failed routes)")
     return ["", header, *("  " + "  ".join(r) for r in rows), f"  mean entropy {modes['mean_entropy']:.2f}"]
 
 

@@ -32,12 +32,14 @@ def route_labels(results: Sequence[EpisodeResult]) -> list[str]:
     labels = []
     for r in results:
         if r.states is None:
-            raise ValueError(f"episode {r.env_task} seed {r.seed} kept no states: run it with keep_states=True")
+            raise ValueError(f"episode {r.env_task} seed {r.seed} kept no states (run with keep_states=True)")
         labels.append(classify_route(r.states[:, :3]))  # (T, 3) hand xyz
     return labels
 
 
-def route_report(tasks: Sequence[str], results: Sequence[EpisodeResult], labels: Sequence[str]) -> dict[str, Any]:
+def route_report(
+    tasks: Sequence[str], results: Sequence[EpisodeResult], labels: Sequence[str]
+) -> dict[str, Any]:
     """The `report["modes"]` block (see the module doc) of `results` with their route `labels`."""
     if len(labels) != len(results):
         raise ValueError(f"{len(labels)} route labels for {len(results)} episodes")

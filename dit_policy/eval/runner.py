@@ -428,9 +428,10 @@ def _run_wave(
     video_view: View | None = None,
     keep_states: bool = False,
 ) -> None:
-    """Roll out `wave` concurrently, all episodes in lock step; call on_done(i, success, steps, frames, completed,
-    states) per end, frames the recorded uint8 [steps + 1, h, w, 3] video of `video_view` where `record[i]`, else
-    None, completed the goals reached in a row, states float32 [steps + 1, S] with `keep_states`, else None."""
+    """Roll out `wave` concurrently, all episodes in lock step; call on_done(i, success, steps, frames,
+    completed, states) per end: frames the recorded uint8 [steps + 1, h, w, 3] video of `video_view` where
+    `record[i]`, else None; completed the goals reached in a row; states float32 [steps + 1, S] with
+    `keep_states`, else None."""
     import torch
 
     to, _, ta = _check_horizons(policy)
@@ -507,7 +508,11 @@ def _run_wave(
             video = videos.pop(int(i), None)
             trace = traces.pop(int(i), None)
             on_done(
-                int(i), bool(ok), int(steps[i]), np.stack(video) if video is not None else None, int(stage[i]),
+                int(i),
+                bool(ok),
+                int(steps[i]),
+                np.stack(video) if video is not None else None,
+                int(stage[i]),
                 np.stack(trace) if trace is not None else None,  # (steps + 1, S)
             )
         active = active[~done]

@@ -1,8 +1,9 @@
-"""Language-conditioned evaluation suites on MetaWorld (MT10, wall3): per-task success, held-out paraphrases and
-an instruction-swap check. The multimodal suite "metaworld-wall3" also reports which route around the wall
-each main rollout took (`dit_policy.eval.routes`: frequencies and entropy of the successful ones, routes of
-the failed ones) in `report["modes"]` and each main episode's "route". The suite "ogbench-scene" (OGBench scene-v0 subtasks and chains) lives in
-`dit_policy.eval.ogbench_suite`; `evaluate` and `resolve_tasks` hand it over.
+"""Language-conditioned evaluation suites on MetaWorld (MT10, wall3): per-task success, held-out paraphrases
+and an instruction-swap check. The multimodal suite "metaworld-wall3" also reports which route around the
+wall each main rollout took (`dit_policy.eval.routes`: frequencies and entropy of the successful ones, routes
+of the failed ones) in `report["modes"]` and each main episode's "route". The suite "ogbench-scene"
+(OGBench scene-v0 subtasks and chains) lives in `dit_policy.eval.ogbench_suite`; `evaluate` and
+`resolve_tasks` hand it over.
 
 Three evaluations share one pool of env workers and the same scenes (reset seeds
 `episode_seed("eval", seed, task, i)`, a range disjoint from every training demo):
@@ -58,7 +59,7 @@ DEFAULT_VIDEO_SIZE = 224
 
 
 def is_multimodal(suite: str) -> bool:
-    """Whether `suite` is a MetaWorld suite whose experts take one of several routes (its report has "modes")."""
+    """Whether `suite` is a MetaWorld suite whose experts take one of several routes (its report: "modes")."""
     return suite.startswith(SUITE_PREFIX) and suite.removeprefix(SUITE_PREFIX) in MULTIMODAL_SUITES
 
 
@@ -183,8 +184,8 @@ def evaluate(
 
     Args:
         policy: the policy (runner.ChunkPolicy duck type); ExpertPolicy gives the suite's upper bound.
-        suite: "metaworld-mt10", "metaworld-wall3" (multimodal: + route report), or "ogbench-scene" (see `ogbench_suite.evaluate_ogbench`; `swap` and the
-            video options do not apply there).
+        suite: "metaworld-mt10", "metaworld-wall3" (multimodal: + routes), or "ogbench-scene" (see
+            `ogbench_suite.evaluate_ogbench`; `swap` and the video options do not apply there).
         episodes_per_task: episodes per task in each evaluation.
         seed: evaluation seed in [0, 99); picks the reset seeds.
         out_dir: if given, write report.json, report.md and success.png there.
