@@ -249,12 +249,13 @@ def run_benchmark(args: argparse.Namespace) -> dict:
                 "data": cfg.data.root,
             }
     demo_entropy: dict[str, float] = {}
+    demo_data = None
     for run in runs.values():
         if "error" in run:
             continue
         ckpt = Path(run["checkpoint"])
-        if not demo_entropy:  # the demos the first checkpoint was trained on (its config's data.root)
-            demo_entropy = _demo_entropy(ckpt)
+        if demo_data is None:  # the demos the first checkpoint was trained on
+            demo_entropy, demo_data = _demo_entropy(ckpt, args.data)
         report = evaluate_checkpoint(ckpt, args)
         run.update(_route_summary(report, demo_entropy))
         run["eval_wall_s"] = report["wall_s"]["eval_total"]
@@ -266,6 +267,7 @@ def run_benchmark(args: argparse.Namespace) -> dict:
         "suite": SUITE,
         "eval_seed": args.seed,
         "episodes_per_task": args.episodes_per_task,
+        "demo_data": demo_data,
         "demo_entropy": demo_entropy,
         "demo_mean_entropy": float(np.mean(list(demo_entropy.values()))) if demo_entropy else None,
         "runs": runs,
@@ -275,29 +277,37 @@ def run_benchmark(args: argparse.Namespace) -> dict:
     }
 
 
-def _demo_entropy(ckpt: Path) -> dict[str, float]:
-    """Normalized route entropy per task of the demos a checkpoint was trained on (from their manifest)."""
+def _demo_entropy(ckpt: Path, data: str | None) -> tuple[dict[str, float], str | None]:
+    """Normalized route entropy per task of the demos (from their manifest) and the dataset it came from:
+    --data, else the data of the checkpoint's run (its run dir's config.yaml), else multimodal.yaml's."""
     import yaml
 
-    cfg = yaml.safe_load((ckpt / "config.yaml").read_text())
-    roots = [s["path"] for s in cfg["data"].get("sources") or []] or [cfg["data"]["root"]]
-    out: dict[str, float] = {}
+    roots = [data] if data else []
+    run_cfg = ckpt.parent.parent / "config.yaml"
+    for cfg_path in (run_cfg, CONFIG):
+        if cfg_path.is_file():
+            d = yaml.safe_load(cfg_path.read_text()).get("data", {})
+            roots += [s["path"] for s in d.get("sources") or []] or ([d["root"]] if d.get("root") else [])
     for root in roots:
         path = Path(root) / "manifest.json"
         if path.is_file():
-            out.update(json.loads(path.read_text())["provenance"].get("mode_entropy", {}))
-    return out
+            entropy = json.loads(path.read_text())["provenance"].get("mode_entropy")
+            if entropy:
+                return entropy, str(root)
+    return {}, None
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--check-demos", action="store_true", help="measure the demos' multimodality only")
-    parser.add_argument("--episodes-per-task", type=int, default=20, help="eval episodes per task (default 20)")
+    parser.add_argument("--episodes-per-task", type=int, default=20, help="eval episodes per task")
     parser.add_argument("--seed", type=int, default=0, help="eval seed (scenes disjoint from the demos)")
     parser.add_argument("--workers", type=int, default=2, help="env worker processes")
-    parser.add_argument("--demos-per-task", type=int, default=20, help="--check-demos: demos generated per task")
+    parser.add_argument("--demos-per-task", type=int, default=20, help="--check-demos: demos per task")
     parser.add_argument("--demo-seed", type=int, default=0, help="--check-demos: seed of the generated demos")
-    parser.add_argument("--data", default=None, help="--check-demos: read (or generate into) this dataset")
+    parser.add_argument("--data", default=None, help="the demos: --check-demos reads (or generates into) it; "
+                        "training reads their route entropy from it (default: the runs' data)")
     parser.add_argument("--variants", default=",".join(VARIANTS), help=f"some of {list(VARIANTS)}")
     parser.add_argument("--checkpoints", default=None, help="name=DIR,... evaluate these instead of training")
     parser.add_argument("--run-root", default="runs", help="parent of the benchmark's run dirs")

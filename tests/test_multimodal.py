@@ -40,6 +40,12 @@ def _rollout(task: str, controller, seed: int) -> tuple[bool, str]:
     return ok, wall.classify_route(np.stack(hand))
 
 
+def _coin(seed: int) -> str:
+    """The route MultimodalExpertPolicy draws for the episode whose generator is seeded with `seed`."""
+    generator = torch.Generator().manual_seed(seed)
+    return wall.MODES[int(torch.randint(len(wall.MODES), (1,), generator=generator))]
+
+
 def test_wall_geometry_matches_the_model() -> None:
     env = mw.make_env("reach-wall-v3")
     obs = mw.reset(env, 0)
@@ -51,6 +57,8 @@ def test_wall_geometry_matches_the_model() -> None:
     assert (x - hx, x + hx, y, hy, z + hz) == pytest.approx(
         (wall.WALL.x_min, wall.WALL.x_max, wall.WALL.y, wall.WALL.half_thickness, wall.WALL.top), abs=1e-9
     )
+    # the two routes' pass points are symmetric about the wall's centre: their mean heads into the wall
+    assert (wall.PASS_X["left"] + wall.PASS_X["right"]) / 2 == pytest.approx(wall.WALL.x_center, abs=1e-12)
 
 
 def test_classify_route_on_hand_made_trajectories() -> None:
@@ -98,14 +106,15 @@ def test_both_routes_succeed_and_the_mode_average_fails(task: str) -> None:
 
 def test_episode_seeds_of_mt10_are_unchanged_and_wall_seeds_disjoint() -> None:
     def old(split: str, seed: int, task: str, ep: int) -> int:  # the formula every MT10 dataset was made with
-        return {"train": 0, "eval": 10**9}[split] + seed * 10**7 + sorted(mw.MT10_TASKS).index(task) * 10**6 + ep
+        offset = {"train": 0, "eval": 10**9}[split]
+        return offset + seed * 10**7 + sorted(mw.MT10_TASKS).index(task) * 10**6 + ep
 
     for split in ("train", "eval"):
         for task in mw.MT10_TASKS:
             assert mw.episode_seed(split, 3, task, 17) == old(split, 3, task, 17)
     wall_seeds = {mw.episode_seed(sp, s, t, e) for sp in ("train", "eval") for s in (0, 98)
                   for t in wall.WALL_TASKS for e in (0, 9999)}
-    assert min(wall_seeds) >= 2 * 10**9 and max(wall_seeds) < 2**32  # above every MT10 seed; env.seed takes it
+    assert min(wall_seeds) >= 2 * 10**9 and max(wall_seeds) < 2**32  # above every MT10 seed, env.seed takes
     train = {mw.episode_seed("train", s, t, 0) for s in (0, 98) for t in wall.WALL_TASKS}
     assert max(train) < min(mw.episode_seed("eval", 0, t, 0) for t in wall.WALL_TASKS)
     assert mw.max_episode_steps("reach-v3") == 200 and mw.max_episode_steps("push-wall-v3") == 300
@@ -113,8 +122,8 @@ def test_episode_seeds_of_mt10_are_unchanged_and_wall_seeds_disjoint() -> None:
 
 def test_generated_demos_record_routes_that_the_classifier_agrees_with(tmp_path: Path) -> None:
     root = tmp_path / "wall"
-    manifest = generate_metaworld(root, suite="wall3", tasks=["reach-wall-v3"], episodes_per_task=6, workers=1,
-                                  seed=0, progress=False)
+    manifest = generate_metaworld(root, suite="wall3", tasks=["reach-wall-v3"], episodes_per_task=6,
+                                  workers=1, seed=0, progress=False)
     _, episodes = read_dataset(root)
     modes = [e["meta"]["mode"] for e in episodes.values()]
     assert len(modes) == 6 and set(modes) == set(wall.MODES)  # both routes among 6 coin flips of seed 0
@@ -139,7 +148,7 @@ def test_multimodal_expert_policy_draws_one_route_per_episode() -> None:
     env = mw.make_env("reach-wall-v3")
     state = torch.from_numpy(mw.reset(env, 0))[None, None].repeat(2, 1, 1)  # (2, 1, 39)
     gens = [torch.Generator().manual_seed(s) for s in (1, 2)]
-    expected = [wall.MODES[int(torch.randint(2, (1,), generator=torch.Generator().manual_seed(s)))] for s in (1, 2)]
+    expected = [_coin(s) for s in (1, 2)]
     first = policy.predict_action_chunk({"state": state}, [text, text], generator=gens)  # (2, 1, 4)
     assert [policy.route_of(g) for g in gens] == expected
     again = policy.predict_action_chunk({"state": state}, [text, text], generator=gens)
@@ -151,16 +160,17 @@ def test_multimodal_expert_policy_draws_one_route_per_episode() -> None:
         ExpertPolicy().predict_action_chunk({"state": state[:1]}, [text])
 
 
-def test_wall3_report_has_route_frequencies_and_entropy(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_wall3_report_has_route_frequencies_and_entropy(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     out = tmp_path / "eval"
     report = cli.run(["--policy", "expert", "--suite", "metaworld-wall3", "--tasks", "reach-wall-v3",
-                      "--episodes-per-task", "4", "--no-heldout", "--no-swap", "--workers", "2", "--no-progress",
-                      "--out", str(out)])
+                      "--episodes-per-task", "4", "--no-heldout", "--no-swap", "--workers", "2",
+                      "--no-progress", "--out", str(out)])
     assert report["per_task"] == {"reach-wall-v3": 1.0} and report["max_steps"] == 300
     # the route of episode i is the coin its generator gave (noise_seed of the episode)
     episodes = build_episodes(["reach-wall-v3"], 4, 0)
-    expected = [wall.MODES[int(torch.randint(2, (1,), generator=torch.Generator().manual_seed(noise_seed(e))))]
-                for e in episodes]
+    expected = [_coin(noise_seed(e)) for e in episodes]
     routes = [e["route"] for e in report["episodes"]]
     assert routes == expected
     block = report["modes"]["per_task"]["reach-wall-v3"]

@@ -95,7 +95,8 @@ INSTRUCTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
          "get the puck past the wall onto the goal"),
     ),
     "pick-place-wall-v3": (
-        ("pick up the puck and place it at the goal behind the wall", "carry the puck past the wall to the target",
+        ("pick up the puck and place it at the goal behind the wall",
+         "carry the puck past the wall to the target",
          "grasp the puck and put it on the goal beyond the wall"),
         ("lift the puck and set it down at the target past the wall",
          "take the puck to the goal on the other side of the wall"),

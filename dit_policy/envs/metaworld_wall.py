@@ -6,8 +6,8 @@ and the goal (y ~ 0.85-0.90), both near x = 0. MetaWorld's own experts take one 
 pick-place-wall lift over the wall, push-wall passes its left end). The experts here take one of two routes,
 picked at random per episode and both correct under the same instruction:
 
-    left   pass the wall's left end  (x = -0.02) at x = LEFT_X, low (below the wall's top)
-    right  pass the wall's right end (x = +0.22) at x = RIGHT_X, low
+    left   pass the wall's left end  (x = -0.02) at x = PASS_X["left"]  = -0.09, below the wall's top
+    right  pass the wall's right end (x = +0.22) at x = PASS_X["right"] = +0.29, below the wall's top
 
 The two pass points lie symmetrically about the wall's centre, so the mean of the two routes' actions
 (`ModeAverageExpert`, what MSE regression learns where the modes overlap) steers the hand (and puck) into
@@ -68,7 +68,8 @@ HAND_TO_FINGERTIPS = 0.045  # the state's hand position is this far above the fi
 X_TOL = 0.02  # close enough to a pass point's x to go past the wall
 DRAG_SPEED = 0.75  # push-wall: the largest action component while dragging the puck
 HELD_GRIPPER = 0.8  # gripper_dist (state[3]) below this: the fingers are closed (1 = fully open)
-CRUISE_Z = {"reach-wall-v3": 0.08, "push-wall-v3": None, "pick-place-wall-v3": 0.10}  # hand z beside the wall
+# hand height beside the wall (push-wall drags the puck along the table instead)
+CRUISE_Z = {"reach-wall-v3": 0.08, "pick-place-wall-v3": 0.10}
 
 
 def choose_mode(reset_seed: int) -> str:
