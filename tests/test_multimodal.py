@@ -191,3 +191,16 @@ def test_mt10_report_has_no_route_fields() -> None:
                       swap=False, progress=False)
     assert "modes" not in report and all("route" not in e for e in report["episodes"])
     assert report["max_steps"] == 200
+
+
+def test_multimodal_config_loads_and_names_the_suite() -> None:
+    from dit_policy.config import load_config
+    from dit_policy.eval.suites import available_suites, is_multimodal
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = load_config(root / "configs" / "multimodal.yaml")
+    assert cfg.data.generate.enabled and cfg.data.generate.suite == "wall3"
+    assert cfg.eval.suite == "metaworld-wall3" in available_suites() and is_multimodal(cfg.eval.suite)
+    assert cfg.eval.episodes_per_task >= 20 and cfg.policy.type == "dit"
+    assert load_config(root / "configs" / "multimodal.yaml", ["policy.type=mlp_bc"]).policy.type == "mlp_bc"
+    assert not is_multimodal("metaworld-mt10")
