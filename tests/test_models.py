@@ -258,18 +258,73 @@ def _with_garbage_in_padding(batch: dict) -> dict:
     return {**batch, "action": action}
 
 
-@pytest.mark.parametrize("type", ["dit", "mlp_bc"])
-def test_loss_ignores_padded_action_values(type: str) -> None:
-    policy = _policy(type, 4)
-    if type == "mlp_bc":
-        _perturb(policy)  # the regression head never sees actions, so any weights will do
+def test_mlp_bc_loss_ignores_padded_action_values() -> None:
+    policy = _policy("mlp_bc", 4)
+    _perturb(policy)  # the regression head never sees actions, so any weights will do
     batch = _batch(4)
     assert batch["action_is_pad"].any()
+    loss, _ = policy(batch)
+    loss2, _ = policy(_with_garbage_in_padding(batch))
+    torch.testing.assert_close(loss2, loss, rtol=0, atol=0)  # same ops; masked terms are exact zeros
+
+
+def _dit_loss_and_eps(policy: Policy, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """Loss and the epsilon prediction (B, H, A) of one forward under a fixed noise draw."""
+    seen: dict = {}
+    hook = policy.adapters["toy"].action_out.register_forward_hook(lambda m, i, o: seen.update(eps=o))
     torch.manual_seed(5)
     loss, _ = policy(batch)
-    torch.manual_seed(5)
-    loss2, _ = policy(_with_garbage_in_padding(batch))
-    torch.testing.assert_close(loss2, loss, rtol=0, atol=0)
+    hook.remove()
+    return loss.detach(), seen["eps"].detach()
+
+
+def test_dit_padded_action_steps_do_not_reach_real_steps(monkeypatch) -> None:
+    """Padded steps are masked out of the trunk's self-attention: with trained-like weights, garbage in them
+    leaves the loss and every real step's prediction unchanged (1e-5), and without the mask it would not."""
+    policy = _policy("dit", 4)
+    _perturb(policy)  # at init the zero output layer would hide any leak
+    batch = _batch(4)
+    pad = batch["action_is_pad"]
+    assert pad.any() and (~pad).any()
+    garbage = _with_garbage_in_padding(batch)
+    loss, eps = _dit_loss_and_eps(policy, batch)
+    loss_g, eps_g = _dit_loss_and_eps(policy, garbage)
+    torch.testing.assert_close(loss_g, loss, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(eps_g[~pad], eps[~pad], rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(eps_g[pad], eps[pad], atol=1e-3)  # the garbage did reach the padded steps
+
+    # the same garbage with the trunk's pad mask switched off (all False) moves the real steps
+    trunk_forward = policy.trunk.forward
+
+    def unmasked(tokens, t, cond, ctx, ctx_mask=None, action_pad=None):
+        assert action_pad is not None and torch.equal(action_pad, pad)  # the policy passes action_is_pad
+        return trunk_forward(tokens, t, cond, ctx, ctx_mask, torch.zeros_like(action_pad))
+
+    monkeypatch.setattr(policy.trunk, "forward", unmasked)
+    _, eps_clean = _dit_loss_and_eps(policy, batch)
+    _, eps_leak = _dit_loss_and_eps(policy, garbage)
+    leak = (eps_leak - eps_clean)[~pad].abs().max().item()
+    assert leak > 1e-3, leak  # so the check above could fail
+    unpadded = ~pad.any(1)  # samples without padding see no mask either way
+    torch.testing.assert_close(eps_clean[unpadded], eps[unpadded], rtol=1e-5, atol=1e-6)
+
+
+def test_dit_trunk_action_pad_mask() -> None:
+    torch.manual_seed(0)
+    trunk = DiT(width=32, depth=2, heads=2, horizon=4)
+    _perturb(trunk)
+    x, c, ctx, mask = _trunk_inputs()
+    t = torch.tensor([3, 40, 90])
+    pad = torch.tensor([[False, False, True, True], [False, False, False, True], [True, True, True, True]])
+    out = trunk(x, t, c, ctx, mask, pad)
+    x2 = torch.where(pad[..., None], torch.randn_like(x) * 100, x)  # change only the padded tokens
+    out2 = trunk(x2, t, c, ctx, mask, pad)
+    real = ~pad
+    torch.testing.assert_close(out2[real], out[real], rtol=1e-5, atol=1e-6)
+    assert torch.isfinite(out).all() and torch.isfinite(out2).all()  # padded queries and the all-padded row
+    # an all-padded sample is not masked at all (nothing to protect), the same as passing no mask for it
+    torch.testing.assert_close(out[2], trunk(x, t, c, ctx, mask)[2], rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(trunk(x2, t, c, ctx, mask)[real], out[real], atol=1e-3)  # unmasked: it leaks
 
 
 def test_dit_loss_is_the_mean_error_over_valid_steps(monkeypatch) -> None:

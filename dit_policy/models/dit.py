@@ -97,11 +97,13 @@ class DiTBlock(nn.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio), act_layer=lambda: nn.GELU(approximate="tanh"), drop=dropout)
         self.adaLN = nn.Sequential(nn.SiLU(), nn.Linear(dim, 9 * dim))
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor | None):
-        # x (B, H, D) action tokens; c (B, D) condition; ctx (B, M, D) context tokens; ctx_mask (B, M)
+    def forward(self, x: torch.Tensor, c: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor | None,
+                x_mask: torch.Tensor | None = None):
+        # x (B, H, D) action tokens; c (B, D) condition; ctx (B, M, D) context tokens; ctx_mask (B, M);
+        # x_mask (B, H) True = an action token other action tokens may attend to (None = all)
         mods = self.adaLN(c)[:, None].chunk(9, dim=-1)  # 9 x (B, 1, D)
         sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mods
-        x = x + g1 * self.attn(modulate(self.norm1(x), sh1, sc1))
+        x = x + g1 * self.attn(modulate(self.norm1(x), sh1, sc1), mask=x_mask)
         x = x + g2 * self.cross(modulate(self.norm2(x), sh2, sc2), self.ctx_norm(ctx), ctx_mask)
         return x + g3 * self.mlp(modulate(self.norm3(x), sh3, sc3))
 
@@ -111,7 +113,11 @@ class DiT(nn.Module):
 
     Token sequence and attention:
         action tokens  a_1..a_H (B, H, D): embedded noisy actions + learned position embedding;
-                       they self-attend to each other (no causal mask) in every block.
+                       they self-attend to each other (no causal mask) in every block. Padded steps
+                       (`action_pad`, True past the end of a demonstration in training) are masked out as
+                       keys, so they cannot influence the real steps' outputs; a padded step's query still
+                       attends to the real steps (no all-masked row), and its output is left to the loss
+                       mask. A sample whose steps are all padded keeps all its keys (nothing to protect).
         context tokens (B, M, D): language tokens and observation tokens, projected to D by the policy;
                        action tokens cross-attend to them in every block; they are not updated.
         condition c    (B, D) = timestep embedding + pooled observation/language embedding; it drives the
@@ -154,11 +160,18 @@ class DiT(nn.Module):
         nn.init.zeros_(self.final_adaLN[-1].bias)
 
     def forward(self, tokens: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, ctx: torch.Tensor,
-                ctx_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """tokens (B, H, D) embedded noisy actions, t (B,) timesteps, cond (B, D), ctx (B, M, D) -> (B, H, D)."""
+                ctx_mask: torch.Tensor | None = None, action_pad: torch.Tensor | None = None) -> torch.Tensor:
+        """tokens (B, H, D) embedded noisy actions, t (B,) timesteps, cond (B, D), ctx (B, M, D) -> (B, H, D).
+
+        `ctx_mask` (B, M): True = a context token to attend to. `action_pad` (B, H): True = a padded action
+        step, which no action token attends to (None: no padding, as at inference).
+        """
         x = tokens + self.pos[:, : tokens.shape[1]]  # (B, H, D)
         c = self.t_embed(self.t_proj(t).to(cond.dtype)) + cond  # (B, D)
+        x_mask = None
+        if action_pad is not None:  # keys to attend to; an all-padded sample keeps them all (no empty row)
+            x_mask = ~action_pad | action_pad.all(dim=1, keepdim=True)  # (B, H)
         for block in self.blocks:
-            x = block(x, c, ctx, ctx_mask)
+            x = block(x, c, ctx, ctx_mask, x_mask)
         shift, scale = self.final_adaLN(c)[:, None].chunk(2, dim=-1)  # 2 x (B, 1, D)
         return modulate(self.final_norm(x), shift, scale)  # (B, H, D)

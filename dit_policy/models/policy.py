@@ -61,6 +61,9 @@ class Policy(nn.Module):
         context   [language tokens; state tokens] (B, L + To, D) -> cross-attention keys/values
     Then `dit`: noisy actions (B, H, A_e) -> action_in_e -> shared DiT trunk -> action_out_e -> the objective's
     model output (epsilon for ddpm, velocity for flow; `policy.objective`, dit_policy.diffusion).
+    Padded action steps (`action_is_pad`, past the end of a demonstration) are out of the loss and masked
+    out of the trunk's self-attention as keys, so their values cannot change the real steps' predictions or
+    the loss; at inference nothing is padded.
     `mlp_bc`: [pooled state; pooled language] -> shared MLP -> head_out_e -> actions (B, H, A_e), MSE.
     A batch may mix embodiments (`embodiment_id`); each sample only ever touches its own robot's dims, so
     padded state/action dims of a mixed batch receive no gradient.
@@ -254,8 +257,11 @@ class Policy(nn.Module):
         ctx_mask = torch.cat([lang_mask, obs_mask], 1)  # (B, L + To [+ N])
         return cond, ctx, ctx_mask, pooled, groups
 
-    def _predict(self, x_t, t, cond, ctx, ctx_mask, pooled, groups) -> list[torch.Tensor]:
-        """Per group: the objective's output (dit, from x_t (B, H, A*)) or actions (mlp_bc), (n_k, H, A_k)."""
+    def _predict(self, x_t, t, cond, ctx, ctx_mask, pooled, groups, action_pad=None) -> list[torch.Tensor]:
+        """Per group: the objective's output (dit, from x_t (B, H, A*)) or actions (mlp_bc), (n_k, H, A_k).
+
+        `action_pad` (B, H), True = padded step: masked out of the trunk's self-attention (training only).
+        """
         b = cond.shape[0]
         if self.cfg.type != "dit":
             hidden = self.head(pooled)  # (B, hidden)
@@ -270,7 +276,7 @@ class Policy(nn.Module):
             adapter = self.adapters[name]
             rows = x_t if idx is None else x_t[idx]
             tok_parts.append((idx, adapter.action_in(rows[..., : adapter.action_dim])))  # (n, H, D)
-        feat = self.trunk(self._scatter(tok_parts, b), t, cond, ctx, ctx_mask)  # (B, H, D)
+        feat = self.trunk(self._scatter(tok_parts, b), t, cond, ctx, ctx_mask, action_pad)  # (B, H, D)
         return [self.adapters[name].action_out(feat if idx is None else feat[idx]) for name, idx in groups]
 
     # ---- training --------------------------------------------------------------------------------------
@@ -290,7 +296,7 @@ class Policy(nn.Module):
             x_t, target, t = self.diffusion.add_noise(action)  # target: the noise (ddpm) or velocity (flow)
         else:
             x_t = None
-        preds = self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups)
+        preds = self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups, batch["action_is_pad"])
         err_sum, count = action.new_zeros(()), action.new_zeros(())
         metrics = {}
         for (name, idx), pred in zip(groups, preds):
