@@ -104,7 +104,11 @@ def test_padded_dims_get_zero_gradient(two_robots, typ):
     pad_s = ~batch["state_dim_mask"][:, None, :].expand_as(batch["obs"]["state"])
     assert pad_a.any() and pad_s.any()
     assert (batch["action"].grad[pad_a] == 0).all() and (batch["obs"]["state"].grad[pad_s] == 0).all()
-    assert batch["action"].grad[~pad_a].abs().sum() > 0 or typ == "dit"  # dit: actions only enter via noise
+    valid = ~batch["action_is_pad"]  # (B, H)
+    for k, (name, (_, a_dim)) in enumerate(ROBOTS.items()):  # every robot's real action dims reach the loss:
+        rows = batch["embodiment_id"] == k  # dit through x_t = sqrt(abar_t) a + ..., mlp_bc as the target
+        grad = batch["action"].grad[rows][valid[rows]][:, :a_dim]  # (n valid steps, A_k)
+        assert grad.abs().sum() > 1e-3, (typ, name)  # measured 0.13-0.51
     assert batch["obs"]["state"].grad[~pad_s].abs().sum() > 0
     assert set(metrics) >= {"loss", "loss/arm_a", "loss/arm_b"}
     # and garbage in padded dims changes nothing (same noise draw)
