@@ -125,16 +125,49 @@ def test_cli_errors_are_one_line(tmp_path):
 
 
 def test_eval_harness_on_a_trained_checkpoint(debug_overrides, tmp_path):
-    from dit_policy.eval.suites import evaluate
+    """The report of a trained checkpoint agrees with its episodes, and the episodes with the policy calls."""
+    import functools
+    import math
+
+    from dit_policy.envs.metaworld_env import INSTRUCTIONS, episode_seed
+    from dit_policy.eval.suites import evaluate, wilson_interval
 
     cfg = load_config(DEBUG, debug_overrides + ["name=evalme"])
     train(cfg)
     policy = Policy.from_pretrained(latest_checkpoint(cfg.run_dir))
+    rows: list[int] = []  # batch size of every policy call
+    predict = policy.predict_action_chunk
+
+    @functools.wraps(predict)
+    def counting(obs, instruction, *args, **kw):
+        rows.append(len(instruction))
+        return predict(obs, instruction, *args, **kw)
+
+    policy.predict_action_chunk = counting
+    max_steps = 22  # not a multiple of action_exec (4): the last chunk of a failed episode is cut short
     report = evaluate(policy, episodes_per_task=1, seed=0, out_dir=tmp_path / "eval", workers=1,
-                      tasks=DEBUG_TASKS, progress=False)
-    assert set(report["per_task"]) == set(DEBUG_TASKS)
-    assert 0.0 <= report["mean_success"] <= 1.0 and report["episodes_per_task"] == 1
-    assert (tmp_path / "eval" / "report.json").is_file() and (tmp_path / "eval" / "success.png").stat().st_size
+                      tasks=DEBUG_TASKS, progress=False, max_steps=max_steps)
+    episodes = report["episodes"]
+    assert [e["eval"] for e in episodes] == ["main"] * 2 + ["heldout"] * 2 + ["swap"] * 2
+    for e in episodes:
+        k = DEBUG_TASKS.index(e["env_task"])
+        asked = DEBUG_TASKS[(k + 1) % 2] if e["eval"] == "swap" else e["env_task"]
+        assert e["task"] == asked and e["seed"] == episode_seed("eval", 0, e["env_task"], 0)
+        assert e["instruction"] in INSTRUCTIONS[asked][1 if e["eval"] == "heldout" else 0]
+        assert 1 <= e["steps"] <= max_steps and (e["success"] or e["steps"] == max_steps)  # fails run out
+    assert [e["env_task"] for e in episodes[:2]] == DEBUG_TASKS
+    # the policy was asked for one chunk per action_exec steps of every episode (receding horizon)
+    assert sum(rows) == sum(math.ceil(e["steps"] / policy.action_exec) for e in episodes)
+    main = episodes[:2]
+    n_ok = sum(e["success"] for e in main)
+    assert report["num_episodes"] == 2 and report["episodes_per_task"] == 1 and report["max_steps"] == max_steps
+    assert report["per_task"] == {e["env_task"]: float(e["success"]) for e in main}
+    assert report["mean_success"] == n_ok / 2 and report["ci95"] == list(wilson_interval(n_ok, 2))
+    assert report["heldout"]["per_task"] == {e["env_task"]: float(e["success"]) for e in episodes[2:4]}
+    assert report["instruction_swap"]["per_task"] == {e["env_task"]: float(e["success"]) for e in episodes[4:]}
+    written = json.loads((tmp_path / "eval" / "report.json").read_text())
+    assert written["episodes"] == episodes and written["per_task"] == report["per_task"]
+    assert (tmp_path / "eval" / "success.png").stat().st_size > 1000
 
 
 def test_debug_with_cameras_generates_and_trains(tmp_path):
