@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -86,16 +87,65 @@ def test_non_finite_loss_stops_with_the_step(debug_overrides, monkeypatch):
         train(load_config(DEBUG, debug_overrides + ["name=nan"]))
 
 
+LAUNCH_2 = [sys.executable, "-m", "accelerate.commands.launch", "--config_file", "launch/cpu_2proc.yaml"]
+
+
+def _rank_weights(run_dir) -> list[dict]:
+    """Each rank's final weights, written by tests/ddp_probe.py after train() returned."""
+    return [load_file(str(run_dir / "rank_weights" / f"rank{r}.safetensors")) for r in (0, 1)]
+
+
+def _assert_ranks_agree(run_dir, last_step: int, earlier_step: int) -> None:
+    rank0, rank1 = _rank_weights(run_dir)
+    assert rank0.keys() == rank1.keys()
+    for k in rank0:  # DDP broadcasts rank 0's init and all-reduces the gradients: both ranks apply the same
+        torch.testing.assert_close(rank1[k], rank0[k], rtol=0, atol=0, msg=k)  # update with the same ops
+    saved = load_file(str(run_dir / "checkpoints" / f"step_{last_step}" / "train_state" / "model.safetensors"))
+    earlier = load_file(str(run_dir / "checkpoints" / f"step_{earlier_step}" / "train_state" / "model.safetensors"))
+    assert saved.keys() == rank0.keys() and all(torch.equal(saved[k], rank0[k]) for k in saved)
+    assert any(not torch.equal(earlier[k], rank0[k]) for k in earlier)  # and the weights did train
+
+
 def test_two_process_ddp_launch(debug_overrides):
-    proc = _run([sys.executable, "-m", "accelerate.commands.launch", "--config_file", "launch/cpu_2proc.yaml",
-                 "train.py", "--config", str(DEBUG), *debug_overrides, "name=ddp"])
+    proc = _run([*LAUNCH_2, "-m", "tests.ddp_probe", "train", "--config", str(DEBUG), *debug_overrides, "name=ddp"])
     assert proc.returncode == 0, proc.stderr[-3000:]
-    run = [o for o in debug_overrides if o.startswith("run_root=")][0].split("=", 1)[1]
-    summary = json.loads((__import__("pathlib").Path(run) / "ddp" / "summary.json").read_text())
+    run = Path([o for o in debug_overrides if o.startswith("run_root=")][0].split("=", 1)[1]) / "ddp"
+    summary = json.loads((run / "summary.json").read_text())
     assert summary["num_processes"] == 2 and summary["end_step"] == 4
-    ckpt = __import__("pathlib").Path(run) / "ddp" / "checkpoints" / "step_4"
+    ckpt = run / "checkpoints" / "step_4"
     assert (ckpt / "train_state" / "random_states_1.pkl").is_file()  # both ranks saved their RNG
     Policy.from_pretrained(ckpt)
+    _assert_ranks_agree(run, 4, 2)
+
+
+def test_two_processes_at_half_batch_match_one_process(debug_overrides, tmp_path):
+    """update_policy under the 2-process Accelerator, each rank on half of a fixed batch of 8 (and its fixed
+    noise), matches 1 process on all 8: the losses and gradient norms of 3 AdamW steps agree, and so does
+    every weight to 1e-5, far inside how much the weights move. The stream cannot give both world sizes the same samples (see tests/ddp_probe.py)."""
+    out = tmp_path / "fixed"
+    probe = ["-m", "tests.ddp_probe", "fixed-batch", "--config", str(DEBUG), "--out", str(out), "--batch", "8",
+             "--steps", "3", *debug_overrides]
+    one = _run([sys.executable, *probe])
+    assert one.returncode == 0, one.stderr[-3000:]
+    two = _run([*LAUNCH_2, *probe])
+    assert two.returncode == 0, two.stderr[-3000:]
+    logs = {n: json.loads((out / f"{n}.json").read_text()) for n in ("world1_rank0", "world2_rank0", "world2_rank1")}
+    assert [v["batch"] for v in logs.values()] == [8, 4, 4]
+    halves = torch.tensor([logs["world2_rank0"]["losses"], logs["world2_rank1"]["losses"]])  # (2, steps)
+    # equal valid steps per half: the mean of the ranks' masked means is the whole batch's masked mean
+    torch.testing.assert_close(halves.mean(0), torch.tensor(logs["world1_rank0"]["losses"]), rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(halves[0], halves[1])  # the ranks did hold different samples
+    # the all-reduced gradient is the ranks' mean, i.e. the whole batch's (AdamW alone would hide a sum)
+    one_norm = torch.tensor(logs["world1_rank0"]["grad_norms"])
+    for r in (0, 1):
+        torch.testing.assert_close(torch.tensor(logs[f"world2_rank{r}"]["grad_norms"]), one_norm, rtol=1e-4, atol=0)
+    init, one_w = load_file(str(out / "initial.safetensors")), load_file(str(out / "world1_rank0.safetensors"))
+    two_w = [load_file(str(out / f"world2_rank{r}.safetensors")) for r in (0, 1)]
+    moved = max((one_w[k] - init[k]).abs().max().item() for k in init)
+    assert moved > 1e-3, moved  # measured 2.5e-3: 100x the tolerance below (measured gap: 1e-7)
+    for k in init:
+        torch.testing.assert_close(two_w[1][k], two_w[0][k], rtol=0, atol=0, msg=k)  # same update on both ranks
+        torch.testing.assert_close(two_w[0][k], one_w[k], rtol=0, atol=1e-5, msg=k)
 
 
 def test_two_process_ddp_on_a_mixture_whose_batches_miss_a_robot(tmp_path):
@@ -103,15 +153,15 @@ def test_two_process_ddp_on_a_mixture_whose_batches_miss_a_robot(tmp_path):
     from tests.test_mixture import _dataset
 
     a, b = _dataset(tmp_path, "arm_a", 8, 0), _dataset(tmp_path, "arm_b", 4, 1)
-    proc = _run([sys.executable, "-m", "accelerate.commands.launch", "--config_file", "launch/cpu_2proc.yaml",
-                 "train.py", "--config", str(DEBUG), f"run_root={tmp_path / 'runs'}", "name=ddp_mix",
-                 f"data.sources=[{{path: {a}, weight: 1.0}}, {{path: {b}, weight: 0.02}}]",
-                 "train.batch_size=2", "train.steps=6", "train.ckpt_every=6"])
+    proc = _run([*LAUNCH_2, "-m", "tests.ddp_probe", "train", "--config", str(DEBUG), f"run_root={tmp_path / 'runs'}",
+                 "name=ddp_mix", f"data.sources=[{{path: {a}, weight: 1.0}}, {{path: {b}, weight: 0.02}}]",
+                 "train.batch_size=2", "train.steps=6", "train.ckpt_every=3"])
     assert proc.returncode == 0, proc.stderr[-3000:]
-    summary = json.loads((tmp_path / "runs" / "ddp_mix" / "summary.json").read_text())
+    run = tmp_path / "runs" / "ddp_mix"
+    summary = json.loads((run / "summary.json").read_text())
     assert summary["num_processes"] == 2 and summary["end_step"] == 6
-    assert Policy.from_pretrained(tmp_path / "runs" / "ddp_mix" / "checkpoints" / "step_6").embodiment_names == \
-        ["arm_a", "arm_b"]
+    assert Policy.from_pretrained(run / "checkpoints" / "step_6").embodiment_names == ["arm_a", "arm_b"]
+    _assert_ranks_agree(run, 6, 3)
 
 
 def test_cli_errors_are_one_line(tmp_path):
