@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-import time
+import socket
 
+import numpy as np
 import pytest
 import timm
 import torch
 from omegaconf import OmegaConf
+from PIL import Image
 from safetensors.torch import save_file
 
 from dit_policy.models.vision import (
@@ -84,16 +86,35 @@ def test_shapes_real_models(model, size):
     assert tokens.shape == (B, 2 * TO * _patches(model, size), D) and pooled.shape == (B, D)
 
 
-def test_uint8_float_and_resize_agree():
+def test_uint8_and_float_inputs_agree():
     enc = VisionEncoder(_cfg(norm="batch"), D, TO).eval()
     u8 = _images(["front"], 64, uint8=True)
     with torch.no_grad():
         a, _ = enc(u8)
         b, _ = enc({"front": u8["front"].float() / 255})
-        big = torch.nn.functional.interpolate(u8["front"].flatten(0, 1).float() / 255, size=96)
-        c, _ = enc({"front": big.unflatten(0, (B, TO))})  # resized back to image_size=64
-    torch.testing.assert_close(a, b, rtol=0, atol=0)
-    assert c.shape == a.shape
+    torch.testing.assert_close(a, b, rtol=0, atol=0)  # the same ops: x.float() / 255
+
+
+def _pil_resize(images: torch.Tensor, size: int) -> torch.Tensor:
+    """(B, To, 3, H, W) uint8 -> (B, To, 3, size, size) uint8 by PIL's antialiased bilinear resize."""
+    frames = [Image.fromarray(f.permute(1, 2, 0).numpy()).resize((size, size), Image.BILINEAR)
+              for f in images.flatten(0, 1)]
+    out = torch.from_numpy(np.stack([np.asarray(f) for f in frames])).permute(0, 3, 1, 2)  # (B*To, 3, s, s)
+    return out.unflatten(0, images.shape[:2]).contiguous()
+
+
+def test_resize_agrees_with_a_reference_resize():
+    """Frames of another size are resized to image_size like PIL's antialiased bilinear resize does it."""
+    enc = VisionEncoder(_cfg(norm="batch"), D, TO).eval()
+    big = _images(["front"], 96, uint8=True)["front"]  # (B, To, 3, 96, 96), resized to image_size=64
+    ref = _pil_resize(big, 64)
+    with torch.no_grad():
+        pixels = (enc._pixels("front", big) * enc.std + enc.mean) * 255  # (B*To, 3, 64, 64), un-normalized
+        err = (pixels - ref.flatten(0, 1).float()).abs()
+        assert err.max() <= 1.5 and err.mean() < 0.5, (err.max(), err.mean())  # PIL rounds to uint8: <= 1 here
+        c, _ = enc({"front": big})
+        d, _ = enc({"front": ref})
+    torch.testing.assert_close(c, d, rtol=0, atol=1e-3)  # measured 2.5e-4 (tokens ~0.07 on average)
 
 
 def test_bad_inputs():
@@ -177,10 +198,17 @@ def test_pretrained_hub_unreachable(monkeypatch, tmp_path):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     monkeypatch.setattr(hf_constants, "HF_HUB_OFFLINE", True)  # read once at import: patch the constant too
     monkeypatch.setattr(hf_constants, "HF_HUB_CACHE", str(tmp_path))  # an empty cache, whatever this machine has
-    start = time.monotonic()
+    attempts: list = []  # offline means the error comes at once: no DNS lookup, no connection, no retries
+
+    def no_network(*args, **kwargs):
+        attempts.append(args)
+        raise OSError("network disabled by the test")
+
+    monkeypatch.setattr(socket, "getaddrinfo", no_network)
+    monkeypatch.setattr(socket.socket, "connect", no_network)
     with pytest.raises(OSError, match=r"hub is unreachable.*policy\.vision\.pretrained=/path/to/weights\.safetensors"):
         build_backbone(_cfg(pretrained="true"))
-    assert time.monotonic() - start < 30
+    assert attempts == []
 
 
 # ---- what trains -----------------------------------------------------------------------------------------
