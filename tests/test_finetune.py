@@ -118,7 +118,8 @@ def _data(cfg):
 
 @pytest.mark.parametrize("mode", ["full", "adapters", "adapters_and_head", "lora"])
 def test_mode_trains_exactly_its_params(setup, tmp_path, mode):
-    cfg = _cfg(setup, tmp_path, mode, f"finetune.mode={mode}", "finetune.lora_rank=2")
+    # no weight decay: it alone would move every trainable tensor a little, gradient or not
+    cfg = _cfg(setup, tmp_path, mode, f"finetune.mode={mode}", "finetune.lora_rank=2", "train.weight_decay=0")
     set_seed(cfg.train.seed)  # what train() builds before step 0, for the tensors not in the checkpoint
     init = build_finetune_policy(cfg, *_data(cfg), tmp_path / "scratch", main_process=False).state_dict()
     train(cfg)
@@ -132,7 +133,11 @@ def test_mode_trains_exactly_its_params(setup, tmp_path, mode):
     assert rep["trainable"]["params"] == sum(raw[k].numel() for k in trainable)
     for k, v in raw.items():
         if k in trainable:
-            assert not torch.equal(v, init[k]), f"{k} did not train"
+            # AdamW moves a tensor by ~lr * |g| / (|g| + 1e-8) per step: ~1e-3 (lr) for a clear gradient, ~9e-5
+            # at least (measured) for LoRA A matrices, whose gradient goes through the zero-initialized B; a
+            # rounding residue of a zero gradient (|g| <= 1e-12) would move it < 1e-6 in these 3 steps
+            moved = (v - init[k]).abs().max().item()
+            assert moved > 1e-5, f"{k} did not train ({moved:.2e})"
             continue
         torch.testing.assert_close(v, init[k], rtol=0, atol=0, msg=k)
         if _plain(k) in ck:  # frozen: bit-identical to the checkpoint, raw and exported
@@ -142,7 +147,8 @@ def test_mode_trains_exactly_its_params(setup, tmp_path, mode):
     if mode == "lora":
         assert not any("lora_" in k or "base_layer" in k for k in ema)  # merged into plain weights
         assert len(rep["lora"]["targets"]) == len(LORA_MODULES) * 2  # tiny DiT: 2 blocks
-        assert all(not torch.equal(ema[k], ck[k]) for k in ck if k.endswith("mlp.fc1.weight"))
+        fc1 = [k for k in ck if k.endswith("mlp.fc1.weight")]  # the merged (alpha / r) B A: measured 2e-3
+        assert fc1 and all((ema[k] - ck[k]).abs().max() > 1e-5 for k in fc1)
     # the exported checkpoint is a plain one that serves both robots in their own dims and units
     policy = Policy.from_pretrained(last)
     assert policy.embodiment_names == [OLD, NEW]
