@@ -24,12 +24,7 @@ from dit_policy.models.vision import VisionConfig
 HW = 32
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> Any:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _stats(dim: int) -> dict[str, list[float]]:

@@ -16,7 +16,7 @@ from dit_policy.eval.expert import ExpertPolicy  # noqa: E402
 from dit_policy.eval.ogbench_suite import OGBenchOraclePolicy, evaluate_ogbench  # noqa: E402
 from dit_policy.eval.suites import available_suites, resolve_tasks  # noqa: E402
 
-torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_thread")  # not at import: that would change the whole session
 SUBTASKS = ["open_drawer", "lock_window"]
 
 
