@@ -75,8 +75,6 @@ def fixed_batch(spec: dict, b: int, horizon: int, obs_horizon: int, seed: int = 
         "action_is_pad": pad,
         "instruction": [INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in range(b)],
         "embodiment_id": torch.zeros(b, dtype=torch.long),
-        "noise": torch.randn(b, horizon, a_dim, generator=g),
-        "t": torch.randint(0, 100, (b,), generator=g),
     }
 
 
@@ -96,11 +94,12 @@ def run_fixed_batch(cfg, out: Path, b: int, steps: int) -> None:
         _save(policy, out / "initial.safetensors")
     full = fixed_batch(specs[0], b, cfg.policy.action_horizon, cfg.policy.obs_horizon)
     part = slice(rank * b // world, (rank + 1) * b // world)
-    noise, t = full.pop("noise")[part], full.pop("t")[part]
     batch = {k: ({"state": v["state"][part]} if k == "obs" else v[part]) for k, v in full.items()}
-    sched = policy.diffusion.train_scheduler
-    # the slice's own fixed noise instead of a per-rank random draw
-    policy.diffusion.add_noise = lambda x0, generator=None: (sched.add_noise(x0, noise, t), noise, t)
+    # the whole batch noised once by the policy's objective (ddpm | flow), with a fixed generator; each rank
+    # trains on its slice of it instead of a per-rank random draw
+    noised = policy.diffusion.add_noise(full["action"], generator=torch.Generator().manual_seed(1))
+    x_t, target, t = (x[part] for x in noised)
+    policy.diffusion.add_noise = lambda x0, generator=None: (x_t, target, t)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
                                   betas=(0.9, 0.95))
     scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -116,7 +115,7 @@ def run_fixed_batch(cfg, out: Path, b: int, steps: int) -> None:
     accelerator.wait_for_everyone()
     _save(accelerator.unwrap_model(policy), out / f"world{world}_rank{rank}.safetensors")
     (out / f"world{world}_rank{rank}.json").write_text(json.dumps({"losses": losses, "grad_norms": grad_norms,
-                                                                   "batch": len(noise)}))
+                                                                   "batch": len(t)}))
     accelerator.end_training()
 
 

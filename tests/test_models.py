@@ -269,7 +269,7 @@ def test_mlp_bc_loss_ignores_padded_action_values() -> None:
 
 
 def _dit_loss_and_eps(policy: Policy, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-    """Loss and the epsilon prediction (B, H, A) of one forward under a fixed noise draw."""
+    """Loss and the model output (B, H, A: epsilon or velocity) of one forward under a fixed noise draw."""
     seen: dict = {}
     hook = policy.adapters["toy"].action_out.register_forward_hook(lambda m, i, o: seen.update(eps=o))
     torch.manual_seed(5)
@@ -278,10 +278,11 @@ def _dit_loss_and_eps(policy: Policy, batch: dict) -> tuple[torch.Tensor, torch.
     return loss.detach(), seen["eps"].detach()
 
 
-def test_dit_padded_action_steps_do_not_reach_real_steps(monkeypatch) -> None:
+@pytest.mark.parametrize("objective", ["ddpm", "flow"])
+def test_dit_padded_action_steps_do_not_reach_real_steps(monkeypatch, objective: str) -> None:
     """Padded steps are masked out of the trunk's self-attention: with trained-like weights, garbage in them
     leaves the loss and every real step's prediction unchanged (1e-5), and without the mask it would not."""
-    policy = _policy("dit", 4)
+    policy = _policy("dit", 4, objective=objective)
     _perturb(policy)  # at init the zero output layer would hide any leak
     batch = _batch(4)
     pad = batch["action_is_pad"]

@@ -88,7 +88,7 @@ def test_ddpm_loss_equals_diffusers_ddpm_with_the_same_draws() -> None:
     t = torch.randint(0, 100, (action.shape[0],))
     x_t = _diffusers_schedulers()[0].add_noise(action, noise, t)
     cond, ctx, ctx_mask, pooled, groups = policy.encode(batch["obs"]["state"], batch["instruction"])
-    pred = policy._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups)[0]
+    pred = policy._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups, batch["action_is_pad"])[0]  # padded: masked
     valid = (~batch["action_is_pad"]).to(pred.dtype)[..., None].expand_as(pred)
     expected = ((pred - noise) ** 2 * valid).sum() / valid.sum()
     torch.testing.assert_close(loss, expected, rtol=0, atol=0)
