@@ -109,13 +109,14 @@ class DiTBlock(nn.Module):
         self.adaLN = nn.Sequential(nn.SiLU(), nn.Linear(dim, 9 * dim))
 
     def forward(self, x: torch.Tensor, c: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor | None,
-                route_in: torch.Tensor | None = None, moe_stats: MoEStats | None = None,
-                moe_cache: RoutingCache | None = None):
+                x_mask: torch.Tensor | None = None, route_in: torch.Tensor | None = None,
+                moe_stats: MoEStats | None = None, moe_cache: RoutingCache | None = None):
         # x (B, H, D) action tokens; c (B, D) condition; ctx (B, M, D) context tokens; ctx_mask (B, M);
+        # x_mask (B, H) True = an action token other action tokens may attend to (None = all);
         # route_in (B, D) what a noise router reads; moe_stats / moe_cache: see MoEFFN.forward
         mods = self.adaLN(c)[:, None].chunk(9, dim=-1)  # 9 x (B, 1, D)
         sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mods
-        x = x + g1 * self.attn(modulate(self.norm1(x), sh1, sc1))
+        x = x + g1 * self.attn(modulate(self.norm1(x), sh1, sc1), mask=x_mask)
         x = x + g2 * self.cross(modulate(self.norm2(x), sh2, sc2), self.ctx_norm(ctx), ctx_mask)
         h = modulate(self.norm3(x), sh3, sc3)
         if isinstance(self.mlp, MoEFFN):
@@ -128,7 +129,11 @@ class DiT(nn.Module):
 
     Token sequence and attention:
         action tokens  a_1..a_H (B, H, D): embedded noisy actions + learned position embedding;
-                       they self-attend to each other (no causal mask) in every block.
+                       they self-attend to each other (no causal mask) in every block. Padded steps
+                       (`action_pad`, True past the end of a demonstration in training) are masked out as
+                       keys, so they cannot influence the real steps' outputs; a padded step's query still
+                       attends to the real steps (no all-masked row), and its output is left to the loss
+                       mask. A sample whose steps are all padded keeps all its keys (nothing to protect).
         context tokens (B, M, D): language tokens and observation tokens, projected to D by the policy;
                        action tokens cross-attend to them in every block; they are not updated.
         condition c    (B, D) = timestep embedding + pooled observation/language embedding; it drives the
@@ -190,10 +195,12 @@ class DiT(nn.Module):
                 nn.init.zeros_(block.mlp.router.bias)
 
     def forward(self, tokens: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, ctx: torch.Tensor,
-                ctx_mask: torch.Tensor | None = None, moe_stats: MoEStats | None = None,
-                moe_cache: RoutingCache | None = None) -> torch.Tensor:
+                ctx_mask: torch.Tensor | None = None, action_pad: torch.Tensor | None = None,
+                moe_stats: MoEStats | None = None, moe_cache: RoutingCache | None = None) -> torch.Tensor:
         """tokens (B, H, D) embedded noisy actions, t (B,) timesteps, cond (B, D), ctx (B, M, D) -> (B, H, D).
 
+        `ctx_mask` (B, M): True = a context token to attend to. `action_pad` (B, H): True = a padded action
+        step, which no action token attends to (None: no padding, as at inference).
         `moe_stats` collects each MoE layer's losses and usage; `moe_cache` (a RoutingCache) makes
         noise-routed MoE layers route once per t and run their chosen experts densely (inference).
         """
@@ -202,7 +209,10 @@ class DiT(nn.Module):
         c = temb + cond  # (B, D)
         route_in = c if self.moe is not None and self.moe.router_cond else temb  # what a noise router reads
         step = moe_cache.begin(t) if moe_cache is not None and self.noise_routed else None
+        x_mask = None
+        if action_pad is not None:  # keys to attend to; an all-padded sample keeps them all (no empty row)
+            x_mask = ~action_pad | action_pad.all(dim=1, keepdim=True)  # (B, H)
         for block in self.blocks:
-            x = block(x, c, ctx, ctx_mask, route_in, moe_stats, step)
+            x = block(x, c, ctx, ctx_mask, x_mask, route_in, moe_stats, step)
         shift, scale = self.final_adaLN(c)[:, None].chunk(2, dim=-1)  # 2 x (B, 1, D)
         return modulate(self.final_norm(x), shift, scale)  # (B, H, D)
