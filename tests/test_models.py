@@ -297,9 +297,9 @@ def test_dit_padded_action_steps_do_not_reach_real_steps(monkeypatch, objective:
     # the same garbage with the trunk's pad mask switched off (all False) moves the real steps
     trunk_forward = policy.trunk.forward
 
-    def unmasked(tokens, t, cond, ctx, ctx_mask=None, action_pad=None):
+    def unmasked(tokens, t, cond, ctx, ctx_mask=None, action_pad=None, *moe):
         assert action_pad is not None and torch.equal(action_pad, pad)  # the policy passes action_is_pad
-        return trunk_forward(tokens, t, cond, ctx, ctx_mask, torch.zeros_like(action_pad))
+        return trunk_forward(tokens, t, cond, ctx, ctx_mask, torch.zeros_like(action_pad), *moe)
 
     monkeypatch.setattr(policy.trunk, "forward", unmasked)
     _, eps_clean = _dit_loss_and_eps(policy, batch)
