@@ -398,6 +398,8 @@ class EvalConfig:
         workers: env worker processes.
         heldout: also evaluate with held-out instruction paraphrases.
         swap: also run the instruction-swap check.
+        tasks: a subset of the suite's tasks (null = all), like dit-eval's --tasks; checked before training.
+        max_steps: env step limit per episode (per subtask on ogbench-scene); null = the suite's.
     """
 
     after_train: bool = False
@@ -407,6 +409,14 @@ class EvalConfig:
     workers: int = 2
     heldout: bool = True
     swap: bool = True
+    tasks: list[str] | None = None
+    max_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        _check(self.episodes_per_task >= 1, "eval.episodes_per_task", "must be >= 1")
+        _check(0 <= self.seed < 99, "eval.seed", "must be in [0, 99)")
+        _check(self.workers >= 1, "eval.workers", "must be >= 1")
+        _check(self.max_steps is None or self.max_steps >= 1, "eval.max_steps", "must be >= 1")
 
 
 @dataclass

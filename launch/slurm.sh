@@ -9,7 +9,8 @@
 #SBATCH --output=runs/slurm-%j.out
 set -euo pipefail
 GPUS_PER_NODE=${GPUS_PER_NODE:-8}
-MASTER=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)
+# awk, not head -n 1: head exits after one line, and under pipefail scontrol's SIGPIPE would fail the job
+MASTER=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | awk 'NR == 1')
 srun bash -c "accelerate launch \
   --multi_gpu --num_machines $SLURM_NNODES --num_processes $((SLURM_NNODES * GPUS_PER_NODE)) \
   --machine_rank \$SLURM_NODEID --main_process_ip $MASTER --main_process_port 29500 \

@@ -22,7 +22,7 @@ from diffusers.training_utils import EMAModel
 from torch.optim.lr_scheduler import LambdaLR
 from tqdm.auto import tqdm
 
-from dit_policy.config import Config, to_yaml
+from dit_policy.config import Config, ConfigError, to_yaml
 from dit_policy.data.mixture import build_stream, embodiments_and_normalizers, served_cameras
 from dit_policy.data.stream import make_loader
 from dit_policy.models.policy import Policy
@@ -100,6 +100,21 @@ def prepare_run_dir(cfg: Config, accelerator: Accelerator) -> Path:
         (run_dir / "config.yaml").write_text(to_yaml(cfg))
     accelerator.wait_for_everyone()
     return run_dir
+
+
+def check_eval(cfg: Config) -> None:
+    """Refuse an unknown `eval.suite` or `eval.tasks` before training, not after the last step."""
+    if not cfg.eval.after_train:
+        return
+    from dit_policy.eval.suites import available_suites, resolve_tasks
+
+    if cfg.eval.suite not in available_suites():
+        raise ConfigError(f"config key 'eval.suite': unknown suite '{cfg.eval.suite}', expected one of "
+                          f"{available_suites()}")
+    try:
+        resolve_tasks(cfg.eval.suite, cfg.eval.tasks)
+    except ValueError as err:
+        raise ConfigError(f"config key 'eval.tasks': {err}") from None
 
 
 def update_policy(policy, batch: dict, optimizer, scheduler, accelerator: Accelerator, grad_clip: float) -> dict:
@@ -215,6 +230,7 @@ def _plain(cfg: Config) -> dict:
 def train(cfg: Config) -> dict:
     """Run one experiment end to end; returns a summary dict (steps, wall time, final loss, report)."""
     t_start = time.time()
+    check_eval(cfg)
     accelerator = make_accelerator(cfg)
     set_threads(cfg.train.threads, accelerator)
     run_dir = prepare_run_dir(cfg, accelerator)
@@ -343,7 +359,8 @@ def evaluate_run(cfg: Config, run_dir: Path) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     report = evaluate(policy, suite=cfg.eval.suite, episodes_per_task=cfg.eval.episodes_per_task,
                       seed=cfg.eval.seed, out_dir=out, workers=cfg.eval.workers, heldout=cfg.eval.heldout,
-                      swap=cfg.eval.swap, checkpoint=str(ckpt))
+                      swap=cfg.eval.swap, checkpoint=str(ckpt), tasks=cfg.eval.tasks,
+                      max_steps=cfg.eval.max_steps)
     print(format_table(report), flush=True)
     print(f"Evaluation report: {out / 'report.json'}", flush=True)
     return report
