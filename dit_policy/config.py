@@ -341,7 +341,9 @@ class TrainConfig:
         steps: optimizer steps of the whole run (the lr schedule spans them).
         stop_at: end this invocation early at this step, checkpointed, e.g. for time-sliced jobs (null = run on).
         batch_size: samples per process per micro-batch.
-        grad_accum: micro-batches per optimizer step.
+        grad_accum: micro-batches per optimizer step. Each micro-batch's loss is the mean over its own valid
+            (unpadded) action steps and the k means are averaged, as DDP averages ranks: one step of k*b samples
+            when the micro-batches hold equally many valid steps (tested), close to it otherwise.
         lr: peak learning rate (AdamW).
         min_lr_ratio: final lr / peak lr at the end of the cosine.
         warmup_steps: linear warm-up steps.
@@ -380,6 +382,8 @@ class TrainConfig:
         _check(self.batch_size >= 1, "train.batch_size", "must be >= 1")
         _check(self.grad_accum >= 1, "train.grad_accum", "must be >= 1")
         _check(self.lr > 0, "train.lr", "must be > 0")
+        if self.mixed_precision == "False":  # YAML reads a bare `no` (train.mixed_precision=no) as false
+            self.mixed_precision = "no"
         _check(self.mixed_precision in ("no", "bf16", "fp16"), "train.mixed_precision", "no | bf16 | fp16")
         _check(0.0 <= self.ema_decay < 1.0, "train.ema_decay", "must be in [0, 1)")
         _check(self.ckpt_every >= 1, "train.ckpt_every", "must be >= 1")
