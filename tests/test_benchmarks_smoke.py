@@ -1,0 +1,117 @@
+"""Smoke runs of benchmarks/*.py at their smallest settings: each one runs, exits 0 and prints its JSON with the
+keys it documents, so a refactor cannot silently break a benchmark. The numbers themselves are not checked
+(speed belongs to the benchmarks, and these runs are far too small to mean anything)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import DEBUG_TASKS, REPO
+
+BENCHMARKS = sorted(p.name for p in (REPO / "benchmarks").glob("*.py"))
+
+
+def _bench(script: str, *args: str) -> dict:
+    """Run benchmarks/<script>; the JSON object it prints last on stdout (after any table or log lines)."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO), "WANDB_MODE": "offline"}
+    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / script), *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = proc.stdout.splitlines()
+    start = max(i for i, line in enumerate(lines) if line == "{")  # json.dumps(indent=...) of a dict
+    return json.loads("\n".join(lines[start:]))
+
+
+def test_every_benchmark_has_a_smoke_test():
+    tested = {name.removeprefix("test_").removesuffix("_benchmark") + ".py"
+              for name in globals() if name.startswith("test_") and name.endswith("_benchmark")}
+    assert tested == set(BENCHMARKS)
+
+
+def test_codecs_benchmark():
+    from benchmarks.codecs import SETTINGS
+
+    out = _bench("codecs.py", "--tasks", "reach-v3", "--cameras", "corner2", "--size", "32", "--repeats", "1")
+    assert (out["tasks"], out["cameras"], out["size"], out["raw_bytes_per_frame"]) == (
+        ["reach-v3"], ["corner2"], 32, 32 * 32 * 3)
+    assert len(out["episode_lengths"]) == 1 and out["render_fps_fast"] > 0 and out["render_fps_default"] > 0
+    assert [r["codec"] for r in out["codecs"]] == [codec for codec, _ in SETTINGS]
+    for row in out["codecs"]:
+        assert {"bytes_per_frame", "decode_fps", "decode_fps_median", "encode_fps", "mean_abs_error",
+                "psnr_db", "opts"} <= set(row), row
+        if row["codec"] == "png":  # lossless: integer frames decode to the same integers
+            assert row["mean_abs_error"] == 0 and row["psnr_db"] is None
+
+
+def test_convert_lerobot_benchmark():
+    out = _bench("convert_lerobot.py", "--episodes", "4", "--frames", "5", "--repeats", "1", "--video",
+                 "--size", "16", "--episodes-per-video", "2")
+    assert (out["benchmark"], out["episodes"], out["frames"], out["state_dim"]) == ("convert_lerobot", 4, 20, 14)
+    assert out["cameras"] == ["top 16x16 h264"] and out["repeats"] == 1 and out["shards"] >= 1
+    for key in ("episodes_per_s", "frames_per_s", "episodes_per_s_streaming", "seconds_total_median",
+                "seconds_open_and_check_median", "seconds_build_source", "source_bytes", "shard_bytes"):
+        assert out[key] > 0, key
+
+
+@pytest.mark.slow  # ~5-15 s: the frozen text encoder and the stream's 40 timed batches
+def test_speed_benchmark(debug_data):
+    out = _bench("speed.py", "--config", "configs/debug.yaml", "--data", str(debug_data), "--train-steps", "1",
+                 "--latency-calls", "1", "train.threads=1")
+    assert (out["benchmark"], out["policy"], out["dit_size"], out["batch_size"]) == ("speed", "dit", "tiny", 16)
+    for key in ("train_step_s_median", "train_steps_per_s", "train_samples_per_s", "predict_latency_ms_b1_median",
+                "predict_latency_ms_b1_p90", "data_stream_samples_per_s", "data_over_train_ratio"):
+        assert out[key] > 0, key
+    params = out["params"]
+    parts = ("trunk", "mlp_head", "adapters", "language_projection", "vision")
+    assert params["total_trainable"] == sum(params[k] for k in parts) and params["text_encoder_frozen"] > 0
+
+
+@pytest.mark.slow  # generate -> train -> evaluate: the env workers' start-up dominates (~20-40 s)
+def test_learning_mt10_benchmark(debug_data, tmp_path):
+    result = tmp_path / "result.json"
+    out = _bench("learning_mt10.py", "--config", "configs/debug.yaml", "--out", str(result),
+                 f"data.root={debug_data}", "data.generate.enabled=false", f"run_root={tmp_path / 'runs'}",
+                 "train.steps=2", "train.ckpt_every=2", "train.threads=1", "eval.after_train=true",
+                 "eval.episodes_per_task=1", "eval.workers=1", f"eval.tasks=[{','.join(DEBUG_TASKS)}]",
+                 "eval.max_steps=8")
+    assert json.loads(result.read_text()) == out
+    assert (out["benchmark"], out["policy"], out["steps"], out["data_generated"]) == ("learning_mt10", "dit", 2,
+                                                                                        False)
+    assert list(out["per_task"]) == DEBUG_TASKS and 0 <= out["mean_success"] <= 1 and len(out["ci95"]) == 2
+    assert out["heldout_mean_success"] is not None and out["swap_still_does_scene_task"] is not None
+    assert set(out["wall_s"]) == {"data", "train", "eval", "total"} and out["final_loss"] > 0
+    assert Path(out["run_dir"]) == tmp_path / "runs" / "bench_dit"
+
+
+@pytest.mark.slow  # three evaluations, each starting env workers (~40-80 s)
+def test_finetune_new_robot_benchmark(debug_data, tmp_path):
+    from data_tools.ogbench_gen import generate_ogbench
+    from dit_policy.config import load_config
+    from dit_policy.training.checkpoint import latest_checkpoint
+    from dit_policy.training.loop import train
+
+    pre = load_config(REPO / "configs" / "debug.yaml", [f"data.root={debug_data}", f"run_root={tmp_path / 'pre'}",
+                                                         "data.generate.enabled=false", "train.steps=2",
+                                                         "train.ckpt_every=2", "train.threads=1"])
+    train(pre)
+    scene = tmp_path / "scene"
+    generate_ogbench(scene, episodes=1, workers=1, seed=0, subtasks_per_episode=1, progress=False)
+    out = _bench("finetune_new_robot.py", "--pretrained", str(latest_checkpoint(pre.run_dir)), "--modes", "full",
+                 "--steps", "1", "--no-scratch", "--scene-data", str(scene), "--episodes-per-task", "1",
+                 "--workers", "1", "--no-chains", "--scene-tasks", "open_drawer", "--mt10-tasks", "reach-v3",
+                 "--run-root", str(tmp_path / "runs"), "--prefix", "smoke", "train.batch_size=4",
+                 "data.num_workers=0", "data.shuffle_buffer=50", "train.warmup_steps=1", "train.threads=1")
+    assert json.loads((tmp_path / "runs" / "smoke_results.json").read_text()) == out
+    assert (out["benchmark"], out["steps"], out["complete"], list(out["runs"])) == (
+        "finetune_new_robot", 1, True, ["full"])
+    assert out["scene_data"]["episodes"] == 1 and list(out["pretrained_mt10"]["per_task"]) == ["reach-v3"]
+    full = out["runs"]["full"]
+    assert full["mode"] == "full" and 0 < full["params"]["trainable"] <= full["params"]["total"]
+    assert list(full["scene"]["per_task"]) == ["open_drawer"] and list(full["mt10"]["per_task"]) == ["reach-v3"]
+    assert full["mt10_kept"] is None or full["mt10_kept"] >= 0  # None when the pretrained MT10 success is 0
