@@ -26,6 +26,7 @@ from tests.conftest import REPO
 pytestmark = pytest.mark.usefixtures("one_thread")
 CONFIGS = sorted((REPO / "configs").glob("*.yaml"))
 LAUNCH = sorted((REPO / "launch").glob("*.yaml"))
+RENDERED = {"metaworld_mt10_image.yaml"}  # generates camera demos first: slow
 SAWYER, UR5E = "sawyer_metaworld", "ur5e_ogbench_scene"
 # What every shrunk run changes: one step of 4 samples, a tiny trunk, a small shuffle buffer, no logger/eval.
 SHRINK = ["logger=none", "eval.after_train=false", "train.steps=1", "train.ckpt_every=1", "train.warmup_steps=1",
@@ -93,7 +94,8 @@ def _shrunk_config(path: Path, request, tmp_path: Path):
     return load_config(path, [*SHRINK, *overrides, f"run_root={tmp_path / 'runs'}"]), overrides, robots
 
 
-@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in RENDERED else p
+                                  for p in CONFIGS], ids=lambda p: p.name)
 def test_config_trains_one_step_shrunk(path: Path, request, tmp_path):
     cfg, overrides, robots = _shrunk_config(path, request, tmp_path)
     summary = train(cfg)

@@ -53,6 +53,7 @@ def _image_policy() -> Policy:
     return Policy(cfg, EMBODIMENT, norm)
 
 
+@pytest.mark.slow
 def test_image_policy_gets_padded_frame_history() -> None:
     policy = _image_policy()
     assert policy.cameras == ["corner2"] and policy.image_size == HW
@@ -76,6 +77,7 @@ def test_image_policy_gets_padded_frame_history() -> None:
     assert not all(torch.equal(s["corner2"][:, -1], first[:, -1]) for s in seen[1:])  # the arm moves
 
 
+@pytest.mark.slow
 def test_expert_videos_are_playable_and_linked(tmp_path: Path) -> None:
     import av
 

@@ -35,6 +35,7 @@ def oracle_report(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, A
     return report, out
 
 
+@pytest.mark.slow
 def test_oracle_subtasks_and_report(oracle_report: tuple[dict[str, Any], Path]) -> None:
     report, out = oracle_report
     for key in (
@@ -59,6 +60,7 @@ def test_oracle_subtasks_and_report(oracle_report: tuple[dict[str, Any], Path]) 
     assert "| open_drawer |" in (out / "report.md").read_text()
 
 
+@pytest.mark.slow
 def test_oracle_chains(oracle_report: tuple[dict[str, Any], Path]) -> None:
     chains = oracle_report[0]["chains"]
     assert set(chains["per_task"]) == {"task1"}
@@ -69,6 +71,7 @@ def test_oracle_chains(oracle_report: tuple[dict[str, Any], Path]) -> None:
         assert all(0 <= n <= len(c["subtasks"]) for n in c["completed"]), name
 
 
+@pytest.mark.slow
 def test_one_env_reused_across_subtasks_and_chains_gives_the_same_report(
     oracle_report: tuple[dict[str, Any], Path],
 ) -> None:
@@ -87,6 +90,7 @@ def test_policy_without_the_embodiment_is_refused() -> None:
         evaluate_ogbench(ExpertPolicy(), tasks=["open_drawer"], episodes_per_task=1, progress=False)
 
 
+@pytest.mark.slow
 def test_embodiment_is_selected_and_restored() -> None:
     class TwoRobots(OGBenchOraclePolicy):
         def __init__(self) -> None:
@@ -120,6 +124,7 @@ def test_suite_names_and_task_filter() -> None:
         resolve_tasks("ogbench-scene", ["reach-v3"])
 
 
+@pytest.mark.slow
 def test_cli_ogbench(capsys: pytest.CaptureFixture[str]) -> None:
     report = cli.run(
         [
@@ -150,6 +155,7 @@ def _stats(dim: int) -> dict[str, list[float]]:
             "q01": [-1.0] * dim, "q99": [1.0] * dim}
 
 
+@pytest.mark.slow
 def test_image_policy_sees_its_ur5e_cameras(tmp_path: Path) -> None:
     """A two-robot image policy (Sawyer: corner2, UR5e: front) gets rendered front frames on ogbench-scene."""
     from dit_policy.config import DiTConfig, PolicyConfig

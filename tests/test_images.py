@@ -218,6 +218,7 @@ def _expected_episode(episode: int = 0) -> tuple[np.ndarray, dict[str, np.ndarra
     return np.stack(states), {c: np.stack(v) for c, v in raw.items()}
 
 
+@pytest.mark.slow
 def test_generate_cameras_roundtrip(png_dataset: Path) -> None:
     manifest = load_manifest(png_dataset)
     assert manifest["embodiment"]["cameras"] == [
@@ -264,6 +265,7 @@ def _rewrite_member(shard: Path, name: str, change) -> None:
             tf.addfile(m, io.BytesIO(data))
 
 
+@pytest.mark.slow
 def test_validate_checks_camera_files(png_dataset: Path, tmp_path: Path, capsys) -> None:
     report = validate_dataset(png_dataset)
     assert report.ok, report.problems
@@ -304,6 +306,7 @@ def test_validate_checks_camera_files(png_dataset: Path, tmp_path: Path, capsys)
     assert any("unknown codec 'webp'" in r for w, r in validate_dataset(bad).problems if w == "manifest.json")
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not HAVE_AV, reason="needs PyAV")
 def test_generate_default_codec(tmp_path: Path) -> None:
     out = tmp_path / "h264"

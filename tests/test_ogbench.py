@@ -241,6 +241,7 @@ def camera_dataset(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_camera_frames_round_trip(camera_dataset: Path, dataset: Path) -> None:
     from dit_policy.data.codecs import decode_frames
 
@@ -264,6 +265,7 @@ def test_camera_frames_round_trip(camera_dataset: Path, dataset: Path) -> None:
         np.testing.assert_array_equal(state, state_only[s["__key__"]]["state.npy"][: len(state)])
 
 
+@pytest.mark.slow
 def test_camera_dataset_streams_images(camera_dataset: Path) -> None:
     from dit_policy.data.mixture import build_stream, embodiments_and_normalizers
 

@@ -29,6 +29,12 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 DEBUG = REPO / "configs" / "debug.yaml"
 
 
+@pytest.fixture
+def debug_overrides(debug_overrides) -> list[str]:
+    """conftest's overrides + one intra-op thread (train() would otherwise set the machine's core count)."""
+    return [*debug_overrides, "train.threads=1"]
+
+
 def _weights(ckpt: Path, ema: bool = False) -> dict:
     return load_file(str(ckpt / ("model.safetensors" if ema else "train_state/model.safetensors")))
 
@@ -37,7 +43,7 @@ def _weights(ckpt: Path, ema: bool = False) -> dict:
 def test_after_train_evaluates_and_prints_the_per_task_table(debug_overrides, capsys):
     """The default job's tail: train, evaluate the final EMA checkpoint, print the table, write the report."""
     cfg = load_config(DEBUG, debug_overrides + [
-        "name=after", "train.steps=2", "train.ckpt_every=2", "train.threads=1", "eval.after_train=true",
+        "name=after", "train.steps=2", "train.ckpt_every=2", "eval.after_train=true",
         "eval.episodes_per_task=1", "eval.workers=1", f"eval.tasks=[{','.join(DEBUG_TASKS)}]", "eval.max_steps=24"])
     summary = train(cfg)
     out = capsys.readouterr().out

@@ -106,6 +106,7 @@ def _assert_ranks_agree(run_dir, last_step: int, earlier_step: int) -> None:
     assert any(not torch.equal(earlier[k], rank0[k]) for k in earlier)  # and the weights did train
 
 
+@pytest.mark.slow
 def test_two_process_ddp_launch(debug_overrides):
     proc = _run([*LAUNCH_2, "-m", "tests.ddp_probe", "train", "--config", str(DEBUG), *debug_overrides, "name=ddp"])
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -118,6 +119,7 @@ def test_two_process_ddp_launch(debug_overrides):
     _assert_ranks_agree(run, 4, 2)
 
 
+@pytest.mark.slow
 def test_two_processes_at_half_batch_match_one_process(debug_overrides, tmp_path):
     """update_policy under the 2-process Accelerator, each rank on half of a fixed batch of 8 (and its fixed
     noise), matches 1 process on all 8: the losses and gradient norms of 3 AdamW steps agree, and so does
@@ -148,6 +150,7 @@ def test_two_processes_at_half_batch_match_one_process(debug_overrides, tmp_path
         torch.testing.assert_close(two_w[0][k], one_w[k], rtol=0, atol=1e-5, msg=k)
 
 
+@pytest.mark.slow
 def test_two_process_ddp_on_a_mixture_whose_batches_miss_a_robot(tmp_path):
     """A rare robot is absent from most 2-sample batches, so its adapter gets no gradient there; DDP must expect it."""
     from tests.test_mixture import _dataset
@@ -164,6 +167,7 @@ def test_two_process_ddp_on_a_mixture_whose_batches_miss_a_robot(tmp_path):
     _assert_ranks_agree(run, 6, 3)
 
 
+@pytest.mark.slow
 def test_cli_errors_are_one_line(tmp_path):
     missing = _run([sys.executable, "train.py", "--config", str(DEBUG), f"data.root={tmp_path / 'nothing'}",
                     "data.generate.enabled=false", f"run_root={tmp_path}"])
@@ -174,6 +178,7 @@ def test_cli_errors_are_one_line(tmp_path):
     assert len(unknown.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_eval_harness_on_a_trained_checkpoint(debug_overrides, tmp_path):
     """The report of a trained checkpoint agrees with its episodes, and the episodes with the policy calls."""
     import functools
@@ -220,6 +225,7 @@ def test_eval_harness_on_a_trained_checkpoint(debug_overrides, tmp_path):
     assert (tmp_path / "eval" / "success.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_debug_with_cameras_generates_and_trains(tmp_path):
     """The image path end to end: demos rendered with a camera, decoded in the stream, a timm encoder."""
     cfg = load_config(DEBUG, [f"data.root={tmp_path / 'cam_data'}", f"run_root={tmp_path / 'runs'}", "name=cams",
