@@ -115,3 +115,63 @@ def test_finetune_new_robot_benchmark(debug_data, tmp_path):
     assert full["mode"] == "full" and 0 < full["params"]["trainable"] <= full["params"]["total"]
     assert list(full["scene"]["per_task"]) == ["open_drawer"] and list(full["mt10"]["per_task"]) == ["reach-v3"]
     assert full["mt10_kept"] is None or full["mt10_kept"] >= 0  # None when the pretrained MT10 success is 0
+
+
+@pytest.mark.slow  # two 2-step trainings besides the latency calls (~10 s)
+def test_moe_benchmark(debug_data, tmp_path):
+    out = _bench("moe.py", "all", "--config", "configs/debug.yaml", "--calls", "1", "--warmup", "0",
+                 f"data.root={debug_data}", "data.generate.enabled=false", f"run_root={tmp_path}", "train.steps=2",
+                 "train.ckpt_every=2", "train.threads=1")
+    assert out["benchmark"] == "moe" and "policy.dit.moe.experts=4" in out["moe_overrides"]
+    dense, moe = out["latency_batch1"]["dense"], out["latency_batch1"]["moe"]
+    assert dense["ms"] > 0 and dense["params"]["trunk_active_per_token"] == dense["params"]["trunk_total"]
+    assert moe["moe"]["router"] == "noise" and moe["ms_uncached"] > 0 and moe["ms_cached"] > 0
+    assert moe["cache_speedup"] > 0 and moe["params"]["trunk_active_per_token"] < moe["params"]["trunk_total"]
+    learned = out["learning"]
+    assert set(learned) == {"dense", "moe"}  # no success figures: the debug config does not evaluate
+    for name, run in learned.items():
+        assert run["steps"] == 2 and run["final_loss"] > 0 and Path(run["run_dir"]) == tmp_path / f"bench_moe_{name}"
+    usage = learned["moe"]["expert_usage"]
+    assert usage["per_layer"] and all(len(layer["load"]) == 4 for layer in usage["per_layer"].values())
+    assert "expert_usage" not in learned["dense"]
+
+
+@pytest.mark.slow  # two trainings and two evaluations, each starting an env worker (~20 s)
+def test_objectives_benchmark(debug_data, tmp_path):
+    out = _bench("objectives.py", "--config", "configs/debug.yaml", "--objectives", "ddpm,flow", "--steps-list", "1",
+                 "--tasks", "reach-v3", "--episodes-per-task", "1", "--latency-calls", "1", f"data.root={debug_data}",
+                 "data.generate.enabled=false", f"run_root={tmp_path}", "train.steps=2", "train.ckpt_every=2",
+                 "train.threads=1", "eval.workers=1")
+    assert (out["benchmark"], out["steps_list"], out["tasks"]) == ("objectives", [1], ["reach-v3"])
+    assert set(out["runs"]) == {"ddpm", "flow"} and out["runs"]["ddpm"]["flow"] is None
+    assert out["runs"]["flow"]["flow"] is not None and all(r["steps"] == 2 for r in out["runs"].values())
+    assert [(r["objective"], r["steps"], r["episodes"]) for r in out["table"]] == [("ddpm", 1, 1), ("flow", 1, 1)]
+    for row in out["table"]:
+        assert 0 <= row["success"] <= 1 and row["latency_ms_b1"] > 0 and list(row["per_task"]) == ["reach-v3"]
+
+
+@pytest.mark.slow  # generates wall3 demos and rolls out four controllers per task (~5-10 s)
+def test_multimodal_check_demos():
+    out = _bench("multimodal.py", "--check-demos", "--demos-per-task", "2", "--episodes-per-task", "1",
+                 "--workers", "1")
+    assert (out["benchmark"], out["suite"], out["demo_data"]) == ("multimodal_check_demos", "metaworld-wall3",
+                                                                  "temporary")
+    assert set(out["demos_per_task"].values()) == {2} and 0 <= out["mean_demo_entropy"] <= 1
+    for task, entry in out["per_task"].items():
+        assert set(entry) == {"demos", "expert_per_mode", "mode_average", "metaworld_expert"}, task
+        assert set(entry["expert_per_mode"]) == {"left", "right"} and entry["demos"]["episodes"] == 2
+
+
+@pytest.mark.slow  # three variants trained and evaluated on wall3 (~15 s)
+def test_multimodal_benchmark(tmp_path):
+    out = _bench("multimodal.py", "--episodes-per-task", "1", "--workers", "1", "--no-heldout", "--run-root",
+                 str(tmp_path / "runs"), f"data.root={tmp_path / 'wall3'}", "data.generate.episodes_per_task=2",
+                 "data.generate.workers=1", "train.steps=2", "train.ckpt_every=2", "train.threads=1",
+                 "train.batch_size=8", "data.num_workers=0", "data.shuffle_buffer=50", "policy.dit.size=tiny")
+    assert (out["benchmark"], out["suite"], out["demo_data"]) == ("multimodal", "metaworld-wall3",
+                                                                  str(tmp_path / "wall3"))
+    assert list(out["runs"]) == ["mlp_bc", "dit_ddpm", "dit_flow"] and out["best_dit"] in ("dit_ddpm", "dit_flow")
+    for name, run in out["runs"].items():
+        assert run["trained_here"] and run["steps"] == 2 and "error" not in run, name
+        assert 0 <= run["mean_success"] <= 1 and set(run["per_task"]) == set(out["demo_entropy"])
+        assert {"rollout_entropy", "routes_successful", "routes_failed", "eval_wall_s"} <= set(run)

@@ -316,6 +316,7 @@ def _launch(args: list[str]) -> subprocess.CompletedProcess:
                           timeout=600)
 
 
+@pytest.mark.slow
 def test_two_process_ddp_with_moe_where_batches_leave_experts_unused(debug_overrides, tmp_path):
     """Noise routing, batches of 1: each rank routes a step's tokens to 1 of 4 experts, so most experts get no
     token on a rank; DDP (without find_unused_parameters) must still see all of them reach the loss."""
@@ -332,6 +333,7 @@ def test_two_process_ddp_with_moe_where_batches_leave_experts_unused(debug_overr
     Policy.from_pretrained(tmp_path / "runs" / "ddp_moe" / "checkpoints" / "step_4")
 
 
+@pytest.mark.slow
 def test_fsdp2_with_dit_block_as_wrap_unit_trains_an_moe_trunk_like_one_process():
     """fully_shard on every DiTBlock (launch/fsdp.yaml's wrap policy) on 2 CPU processes: ranks route to
     different experts, and the sharded training equals one process averaging both ranks' gradients."""
