@@ -401,6 +401,7 @@ def test_lora_covers_every_expert(moe_ckpt, debug_data, tmp_path):
     torch.testing.assert_close(after[k], before[k], rtol=0, atol=0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["full", "adapters", "adapters_and_head", "lora"])
 def test_every_finetune_mode_runs_on_an_moe_checkpoint(moe_ckpt, debug_data, tmp_path, mode):
     from dit_policy.training.checkpoint import latest_checkpoint

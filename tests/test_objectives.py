@@ -280,6 +280,7 @@ def test_checkpoint_without_objective_loads_as_ddpm(tmp_path) -> None:
     torch.testing.assert_close(b, a, rtol=0, atol=0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("objective", ["ddpm", "flow"])
 def test_objective_round_trip_train_save_load_finetune(objective: str, debug_overrides, tmp_path) -> None:
     """train() 4 steps (EMA, language dropout), load the checkpoint, predict with guidance, save again and

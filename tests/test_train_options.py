@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import struct
+import time
 from pathlib import Path
 
 import pytest
@@ -223,6 +224,8 @@ def _wandb_records(path: Path) -> list:
             pos += block - pos % block
             continue
         _, length, kind = struct.unpack("<IHB", data[pos:pos + 7])
+        if pos + 7 + length > len(data):  # a record still being written
+            break
         chunk, pos = data[pos + 7:pos + 7 + length], pos + 7 + length
         if kind == 0:  # zero padding up to the block end
             pos += -pos % block
@@ -242,6 +245,19 @@ def _wandb_records(path: Path) -> list:
     return out
 
 
+def _finished_log(wandb_dir: Path, wait_s: float = 120.0) -> list:
+    """The records of the run's transaction log once it holds the exit record: wandb-core writes it
+    asynchronously, and run.finish() can return before the last records land (seen here: an empty file right
+    after train(), complete half a second later)."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        logs = list(wandb_dir.glob("offline-run-*/run-*.wandb"))
+        records = _wandb_records(logs[0]) if len(logs) == 1 else []
+        if any(r.WhichOneof("record_type") == "exit" for r in records) or time.monotonic() > deadline:
+            return records
+        time.sleep(0.2)
+
+
 def _items(items) -> dict:
     return {item.key or "/".join(item.nested_key): json.loads(item.value_json) for item in items}
 
@@ -251,10 +267,9 @@ def test_wandb_offline_run_writes_its_files_and_metrics(debug_overrides, monkeyp
     cfg = load_config(DEBUG, debug_overrides + ["name=wb", "logger=wandb", "train.steps=2", "train.ckpt_every=2"])
     summary = train(cfg)
     runs = list((cfg.run_dir / "wandb").glob("offline-run-*"))
-    assert len(runs) == 1 and (runs[0] / "files" / "output.log").is_file()
-    logs = list(runs[0].glob("run-*.wandb"))
-    assert len(logs) == 1
-    records = _wandb_records(logs[0])
+    assert len(runs) == 1 and len(list(runs[0].glob("run-*.wandb"))) == 1
+    records = _finished_log(cfg.run_dir / "wandb")
+    assert (runs[0] / "files" / "output.log").is_file()
     kinds = [r.WhichOneof("record_type") for r in records]
     history = [_items(r.history.item) for r in records if r.WhichOneof("record_type") == "history"]
     assert [h["_step"] for h in history] == [1, 2]
