@@ -246,7 +246,9 @@ class _VideoReader:
                     break
                 self.consumed = frame.time
                 if frame.time >= lo:
-                    out.append(frame.to_ndarray(format="rgb24"))  # (h, w, 3)
+                    # (h, w, 3); threads=1: see dit_policy.data.codecs._h264_decode (no swscale thread pool
+                    # left behind for forked processes to deadlock on)
+                    out.append(frame.to_ndarray(format="rgb24", threads=1))
         except (av.error.FFmpegError, IndexError) as e:
             self.close()
             msg = f"does not decode ({type(e).__name__}: {e})"

@@ -231,7 +231,10 @@ def _h264_decode(chunk: memoryview, out: np.ndarray, threads: int = 1) -> None:
                     raise ValueError(f"video holds more than the {t} frames in its header")
                 if (frame.height, frame.width) != (h, w):
                     raise ValueError(f"video frame is {frame.height}x{frame.width}, expected {h}x{w}")
-                out[n] = frame.to_ndarray(format="rgb24")
+                # threads=1: PyAV caches its (swscale) reformatter per thread with a slice-thread pool by
+                # default; a DataLoader worker forked after this process decoded would inherit the pool without
+                # its threads and hang forever in the next conversion (measured: a deadlock on every fork)
+                out[n] = frame.to_ndarray(format="rgb24", threads=1)
                 n += 1
     except (av.error.FFmpegError, IndexError) as e:
         raise ValueError(f"video does not decode ({type(e).__name__}: {e})") from None
