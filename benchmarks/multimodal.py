@@ -69,17 +69,10 @@ def _rollouts(work: tuple[str, str, int, int]) -> dict:
     env, ctrl = mw.make_env(task), _controller(task, kind)
     out: dict = {"success": [], "steps": [], "route": []}
     for i in range(n):
-        obs = mw.reset(env, mw.episode_seed("eval", seed, task, i))
-        hand = [obs[:3]]
-        ok = False
-        for _ in range(mw.max_episode_steps(task)):
-            obs, ok = mw.step(env, ctrl.get_action(obs))
-            hand.append(obs[:3])
-            if ok:
-                break
-        out["success"].append(bool(ok))
-        out["steps"].append(len(hand) - 1)
-        out["route"].append(wall.classify_route(np.stack(hand)))  # (T, 3)
+        ok, steps, route = mw.route_rollout(env, task, ctrl, mw.episode_seed("eval", seed, task, i))
+        out["success"].append(ok)
+        out["steps"].append(steps)
+        out["route"].append(route)
     return {"task": task, "kind": kind, **out}
 
 

@@ -28,16 +28,8 @@ def _line(*points: tuple[float, float, float], n: int = 20) -> np.ndarray:
 
 
 def _rollout(task: str, controller, seed: int) -> tuple[bool, str]:
-    env = mw.make_env(task)
-    obs = mw.reset(env, seed)
-    hand = [obs[:3]]
-    ok = False
-    for _ in range(mw.max_episode_steps(task)):
-        obs, ok = mw.step(env, controller.get_action(obs))
-        hand.append(obs[:3])
-        if ok:
-            break
-    return ok, wall.classify_route(np.stack(hand))
+    ok, _, route = mw.route_rollout(mw.make_env(task), task, controller, seed)
+    return ok, route
 
 
 def _coin(seed: int) -> str:

@@ -19,7 +19,7 @@ import warnings
 
 import numpy as np
 
-from dit_policy.envs.metaworld_wall import WALL_TASKS, RandomRouteExpert
+from dit_policy.envs.metaworld_wall import WALL_TASKS, RandomRouteExpert, classify_route
 from dit_policy.envs.render import CameraRenderer, model_camera_names
 
 MT10_TASKS: tuple[str, ...] = (
@@ -195,6 +195,20 @@ def step(env, action: np.ndarray) -> tuple[np.ndarray, bool]:
     """Step with an action clipped to [-1, 1]. Returns (state [39] float32, success)."""
     obs, _, _, _, info = env.step(np.clip(action, -1.0, 1.0))
     return obs.astype(np.float32), bool(info["success"])
+
+
+def route_rollout(env, task: str, controller, seed: int) -> tuple[bool, int, str]:
+    """Run `controller` (get_action(state) -> action) from reset `seed` until success or the task's step
+    limit. Returns (success, steps taken, the hand trajectory's route by `classify_route`)."""
+    obs = reset(env, seed)
+    hand = [obs[:3]]
+    ok = False
+    for _ in range(max_episode_steps(task)):
+        obs, ok = step(env, controller.get_action(obs))
+        hand.append(obs[:3])
+        if ok:
+            break
+    return ok, len(hand) - 1, classify_route(np.stack(hand))  # hand (steps + 1, 3)
 
 
 def make_expert(task: str):
