@@ -127,25 +127,25 @@ def rollout(
     )
 
 
-_ENV_CACHE: dict[str, tuple] = {}  # per process: task -> (env, expert), built on first use
+_ENV_CACHE: dict[tuple, tuple] = {}  # per process: (task, routes) -> (env, expert), built on first use
 _RENDERER_CACHE: dict[tuple, mw.CameraRenderer] = {}  # per process: (task, cameras, size) -> renderer
 MAX_RENDERERS = 2  # per process; a GL context holds ~70 MB and takes ~0.4 s to make, chunks come task by task
 
 
-def _env_and_expert(task: str) -> tuple:
-    if task not in _ENV_CACHE:
-        _ENV_CACHE[task] = (mw.make_env(task), mw.make_expert(task))
-    return _ENV_CACHE[task]
+def _env_and_expert(task: str, routes: bool = True) -> tuple:
+    if (task, routes) not in _ENV_CACHE:
+        _ENV_CACHE[task, routes] = (mw.make_env(task), mw.make_expert(task, routes))
+    return _ENV_CACHE[task, routes]
 
 
-def _renderer(task: str, cameras: tuple[str, ...], size: int) -> mw.CameraRenderer | None:
+def _renderer(task: str, cameras: tuple[str, ...], size: int, routes: bool = True) -> mw.CameraRenderer | None:
     if not cameras:
         return None
-    key = (task, cameras, size)
+    key = (task, cameras, size, routes)
     if key not in _RENDERER_CACHE:
         while len(_RENDERER_CACHE) >= MAX_RENDERERS:  # close the oldest (dicts keep insertion order)
             _RENDERER_CACHE.pop(next(iter(_RENDERER_CACHE))).close()
-        _RENDERER_CACHE[key] = mw.make_renderer(_env_and_expert(task)[0], list(cameras), size)
+        _RENDERER_CACHE[key] = mw.make_renderer(_env_and_expert(task, routes)[0], list(cameras), size)
     return _RENDERER_CACHE[key]
 
 
@@ -157,10 +157,11 @@ def _clear_caches() -> None:
 
 
 def _run_chunk(work: tuple) -> list[Rollout]:
-    """Worker entry point: roll out episodes [start, stop) of `task` (rendering `cameras`, if any)."""
-    task, start, stop, seed, extra_steps, cameras, size, codec = work
-    env, expert = _env_and_expert(task)
-    renderer = _renderer(task, cameras, size)
+    """Worker entry point: roll out episodes [start, stop) of `task` (rendering `cameras`, if any); `routes`:
+    the wall tasks' two-route experts (else MetaWorld's own, see `metaworld_env.make_expert`)."""
+    task, start, stop, seed, extra_steps, cameras, size, codec, routes = work
+    env, expert = _env_and_expert(task, routes)
+    renderer = _renderer(task, cameras, size, routes)
     return [rollout(env, expert, task, ep, seed, extra_steps, renderer, codec) for ep in range(start, stop)]
 
 
@@ -175,9 +176,11 @@ def collect_rollouts(
     image_size: int = 128,
     codec: str = codecs.DEFAULT_CODEC,
     failed_rollouts: dict[str, list[Rollout]] | None = None,
+    routes: bool = True,
 ) -> tuple[dict[str, list[Rollout]], dict[str, int]]:
     """The first `episodes_per_task` successful rollouts of each task, and each task's failure count.
-    `failed_rollouts`, if given, is filled with each task's counted failed rollouts.
+    `failed_rollouts`, if given, is filled with each task's counted failed rollouts. `routes=False` runs
+    MetaWorld's own single-route experts on the wall tasks (suite mt50) instead of the two-route ones.
 
     Runs in rounds: each round attempts, for every task still short, the missing count divided by the
     task's success rate so far, plus a 5% margin. Failures are counted only below the last kept index,
@@ -209,7 +212,7 @@ def collect_rollouts(
                 rate = successes(task) / next_index[task] if next_index[task] else 1.0  # observed so far
                 stop = min(attempts_cap, next_index[task] + math.ceil(1.05 * missing / max(rate, 0.25)))
                 work += [
-                    (task, s, min(s + CHUNK_EPISODES, stop), seed, extra_steps, cams, image_size, codec)
+                    (task, s, min(s + CHUNK_EPISODES, stop), seed, extra_steps, cams, image_size, codec, routes)
                     for s in range(next_index[task], stop, CHUNK_EPISODES)
                 ]
                 next_index[task] = stop
@@ -357,7 +360,8 @@ def generate_metaworld(
         embodiment["cameras"] = camera_entries(cameras, image_size, codec)
     failed: dict[str, list[Rollout]] = {}
     kept, failures = collect_rollouts(
-        tasks, episodes_per_task, seed, extra_steps, workers, progress, cameras, image_size, codec, failed
+        tasks, episodes_per_task, seed, extra_steps, workers, progress, cameras, image_size, codec, failed,
+        routes=suite in mw.MULTIMODAL_SUITES,
     )
     provenance["failed_episodes"] = failures
     if any(r.mode is not None for rs in kept.values() for r in rs):

@@ -404,6 +404,8 @@ class EvalConfig:
         swap: also run the instruction-swap check.
         tasks: a subset of the suite's tasks (null = all), like dit-eval's --tasks; checked before training.
         max_steps: env step limit per episode (per subtask on ogbench-scene); null = the suite's.
+        max_concurrent: the most episodes in flight at once, each with its own env (a MetaWorld env holds
+            ~23 MB); null = all episodes of one evaluation (like dit-eval's --max-concurrent).
     """
 
     after_train: bool = False
@@ -415,9 +417,11 @@ class EvalConfig:
     swap: bool = True
     tasks: list[str] | None = None
     max_steps: int | None = None
+    max_concurrent: int | None = None
 
     def __post_init__(self) -> None:
         _check(self.episodes_per_task >= 1, "eval.episodes_per_task", "must be >= 1")
+        _check(self.max_concurrent is None or self.max_concurrent >= 1, "eval.max_concurrent", "must be >= 1")
         _check(0 <= self.seed < 99, "eval.seed", "must be in [0, 99)")
         _check(self.workers >= 1, "eval.workers", "must be >= 1")
         _check(self.max_steps is None or self.max_steps >= 1, "eval.max_steps", "must be >= 1")

@@ -19,6 +19,7 @@ import warnings
 
 import numpy as np
 
+from dit_policy.envs.metaworld_mt50 import MT50_INSTRUCTIONS, MT50_TASKS
 from dit_policy.envs.metaworld_wall import WALL_TASKS, RandomRouteExpert, classify_route
 from dit_policy.envs.render import CameraRenderer, model_camera_names
 
@@ -36,7 +37,7 @@ MT10_TASKS: tuple[str, ...] = (
 )
 
 # wall3: three tasks whose experts pass a wall by one of two routes, picked at random per episode (multimodal)
-SUITES: dict[str, tuple[str, ...]] = {"mt10": MT10_TASKS, "wall3": WALL_TASKS}
+SUITES: dict[str, tuple[str, ...]] = {"mt10": MT10_TASKS, "wall3": WALL_TASKS, "mt50": MT50_TASKS}
 MULTIMODAL_SUITES: frozenset[str] = frozenset({"wall3"})
 
 # task -> (train paraphrases, held-out paraphrases). Held-out ones never appear in demonstrations.
@@ -103,6 +104,8 @@ INSTRUCTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     ),
 }
 
+INSTRUCTIONS.update(MT50_INSTRUCTIONS)  # the other 37 MT50 tasks (MT10's and the wall tasks' are above)
+
 EXPERT_CLASS: dict[str, str] = {"peg-insert-side-v3": "SawyerPegInsertionSideV3Policy"}
 
 STATE_NAMES: list[str] = (
@@ -137,6 +140,11 @@ _SEED_OFFSET = {"train": 0, "eval": 1_000_000_000}
 # and train stays disjoint from eval (all seeds < 2**32, which env.seed accepts).
 _SEED_TASKS: tuple[str, ...] = (*sorted(MT10_TASKS), *WALL_TASKS)
 _SEED_GROUP = 2_000_000_000
+# The other 37 MT50 tasks (in MT50 order) get one compact block above both groups: 10,000 episodes per
+# (split, seed, task) slot, 40 task slots, so its seeds span [4.0e9, 4.08e9) (< 2**32, and disjoint).
+_COMPACT_SEED_TASKS: tuple[str, ...] = tuple(t for t in MT50_TASKS if t not in _SEED_TASKS)
+_COMPACT_SEED_BASE = 4_000_000_000
+_COMPACT_SLOTS = 40
 
 
 def suite_tasks(suite: str) -> tuple[str, ...]:
@@ -156,6 +164,10 @@ def episode_seed(split: str, seed: int, task: str, episode: int) -> int:
         raise ValueError(f"split must be 'train' or 'eval', got '{split}'")
     if not 0 <= episode < 10_000 or not 0 <= seed < 99:
         raise ValueError(f"episode must be in [0, 10000) and seed in [0, 99), got {episode=} {seed=}")
+    if task in _COMPACT_SEED_TASKS:
+        split_seed = (0 if split == "train" else 99) + seed  # (split, seed) -> [0, 198)
+        slot = split_seed * _COMPACT_SLOTS + _COMPACT_SEED_TASKS.index(task)
+        return _COMPACT_SEED_BASE + slot * 10_000 + episode
     if task not in _SEED_TASKS:
         raise ValueError(f"unknown MetaWorld task '{task}'")
     group, task_idx = divmod(_SEED_TASKS.index(task), 10)
@@ -211,17 +223,22 @@ def route_rollout(env, task: str, controller, seed: int) -> tuple[bool, int, str
     return ok, len(hand) - 1, classify_route(np.stack(hand))  # hand (steps + 1, 3)
 
 
-def make_expert(task: str):
+def expert_class_name(task: str) -> str:
+    """The name of `task`'s expert class in `metaworld.policies` (resolves the name only; imports nothing)."""
+    base = task.removesuffix("-v3")
+    return EXPERT_CLASS.get(task, "Sawyer" + "".join(w.capitalize() for w in base.split("-")) + "V3Policy")
+
+
+def make_expert(task: str, routes: bool = True):
     """The scripted expert of `task`: `expert.get_action(obs) -> [4]`. MetaWorld's own (metaworld.policies),
-    except for the wall tasks: a `RandomRouteExpert`, whose `begin(reset_seed)` picks each episode's route."""
-    if task in WALL_TASKS:
+    except for the wall tasks with `routes`: a `RandomRouteExpert`, whose `begin(reset_seed)` picks each
+    episode's route. `routes=False` gives MetaWorld's own expert there too (one fixed route; suite mt50)."""
+    if task in WALL_TASKS and routes:
         return RandomRouteExpert(task)
     import metaworld.policies as policies
 
     warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
-    base = task.removesuffix("-v3")
-    name = EXPERT_CLASS.get(task, "Sawyer" + "".join(w.capitalize() for w in base.split("-")) + "V3Policy")
-    return getattr(policies, name)()
+    return getattr(policies, expert_class_name(task))()
 
 
 # The MuJoCo cameras of every MetaWorld v3 Sawyer scene (xyz_base.xml), in model order.

@@ -34,7 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="'expert' evaluates the scripted experts (OGBench oracles on ogbench-scene); needs no checkpoint",
     )
     p.add_argument("--suite", default="metaworld-mt10",
-                   help="metaworld-mt10 (default), metaworld-wall3 (multimodal: + routes) or ogbench-scene")
+                   help="metaworld-mt10 (default), metaworld-mt50, metaworld-wall3 (multimodal: + routes) "
+                   "or ogbench-scene")
     p.add_argument("--episodes-per-task", type=int, default=10, help="episodes per task and evaluation")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed in [0, 99)")
     p.add_argument("--out", help="directory for report.json, report.md and success.png (default: print only)")
@@ -82,7 +83,7 @@ def _load_policy(args: argparse.Namespace) -> Any:
         from dit_policy.eval.expert import ExpertPolicy, MultimodalExpertPolicy
         from dit_policy.eval.suites import is_multimodal
 
-        return MultimodalExpertPolicy() if is_multimodal(args.suite) else ExpertPolicy()
+        return MultimodalExpertPolicy() if is_multimodal(args.suite) else ExpertPolicy(single_route_walls=True)
     import torch
 
     from dit_policy.models.policy import Policy

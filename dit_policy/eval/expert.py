@@ -39,14 +39,17 @@ class ExpertPolicy:
 
     Args:
         tasks: tasks whose instructions it understands (default: every task in INSTRUCTIONS).
+        single_route_walls: run MetaWorld's own expert on the wall tasks (its one fixed route, as suite
+            metaworld-mt50 does); False refuses them (wall3's experts take two routes: MultimodalExpertPolicy).
     """
 
     obs_horizon: int = 1
     action_horizon: int = 1
     action_exec: int = 1
 
-    def __init__(self, tasks: Sequence[str] | None = None) -> None:
+    def __init__(self, tasks: Sequence[str] | None = None, single_route_walls: bool = False) -> None:
         self._task_of = instruction_to_task(tasks)
+        self._single_route_walls = single_route_walls
         self._experts: dict[str, Any] = {}  # task -> metaworld.policies expert, built on first use
         self.action_dim = int(EMBODIMENT["action_dim"])
         self.embodiment_names = [EMBODIMENT["name"]]
@@ -63,11 +66,11 @@ class ExpertPolicy:
         return self._predict(obs, instruction, None)
 
     def _expert(self, task: str, generator: torch.Generator | None) -> Any:
-        if task in WALL_TASKS:
+        if task in WALL_TASKS and not self._single_route_walls:
             raise ValueError(f"'{task}' has a multimodal expert (a route per episode): "
                              "use MultimodalExpertPolicy")
         if task not in self._experts:
-            self._experts[task] = make_expert(task)
+            self._experts[task] = make_expert(task, routes=False)
         return self._experts[task]
 
     def _predict(

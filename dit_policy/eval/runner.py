@@ -34,7 +34,9 @@ request order of None or {(camera, size): uint8 [size, size, 3]} (upright).
 Slot `i` of a wave lives on worker `i % W`. A worker keeps a pool of envs per task: a reset releases
 every env it holds back into its task's pool and re-assigns, so envs are built once (by `make_env`) and
 reused across episodes, waves and evaluations that share an `EnvPool`; an env's renderers (one OpenGL
-context per size) are built on first use and closed when the env is next assigned without views.
+context per size) are built on first use and closed when the env is next assigned without views. A worker
+holding more than `MAX_WORKER_ENVS` envs drops, at a reset, the idle envs of tasks that reset does not use
+(a many-task suite run in waves, e.g. MT50: ~23 MB per MetaWorld env), so memory follows the wave size.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ import numpy as np
 from dit_policy.envs.metaworld_env import MAX_EPISODE_STEPS
 
 BACKENDS = ("metaworld", "ogbench")
+MAX_WORKER_ENVS = 64  # envs a worker keeps beyond those a reset needs (see the module doc)
 
 View = tuple[str, int]  # (camera, size)
 Frames = dict[View, np.ndarray]  # (camera, size) -> uint8 [size, size, 3]
@@ -167,6 +170,11 @@ class _Views:
             if (size, cams) not in self.renderers:
                 self.renderers[(size, cams)] = make_renderer(env, list(cams), size)
 
+    def close(self) -> None:
+        for renderer in self.renderers.values():
+            renderer.close()
+        self.renderers.clear()
+
     def render(self) -> Frames | None:
         if not self.views:
             return None
@@ -188,6 +196,20 @@ def load_backend(name: str) -> Any:
 
         return ogbench_suite.BACKEND
     raise ValueError(f"unknown env backend '{name}', expected one of {list(BACKENDS)}")
+
+
+def _drop_unused(free: dict[str, list[Any]], kinds: set[str], needed: int, views: dict[int, Any]) -> None:
+    """Close idle envs of kinds not in `kinds` while the worker would hold more than MAX_WORKER_ENVS."""
+    total = sum(map(len, free.values()))
+    for kind in [k for k in free if k not in kinds]:
+        if total <= MAX_WORKER_ENVS - needed:
+            return
+        for env in free.pop(kind):
+            renderers = views.pop(id(env), None)
+            if renderers is not None:
+                renderers.close()
+            env.close()
+            total -= 1
 
 
 def _worker_main(conn: Connection, backend: str = "metaworld") -> None:
@@ -219,6 +241,7 @@ def _worker_main(conn: Connection, backend: str = "metaworld") -> None:
                 for kind, env in held.values():
                     free.setdefault(kind, []).append(env)
                 held.clear()
+                _drop_unused(free, {kind_of(item[1]) for item in payload}, len(payload), views)
                 states = []
                 for slot, task, seed, *rest in payload:
                     kind = kind_of(task)
