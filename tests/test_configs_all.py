@@ -72,6 +72,9 @@ def _recipe(name: str, request, tmp_path: Path) -> tuple[list[str], list[str]]:
     if name == "multimodal.yaml":  # its own generate block (suite wall3), 2 demos of one wall task
         return [f"data.root={tmp_path / 'wall3'}", "data.generate.episodes_per_task=2",
                 "data.generate.tasks=[reach-wall-v3]", "data.generate.workers=1"], [SAWYER]
+    if name == "metaworld_mt50.yaml":  # its own generate block (suite mt50), 1 demo of one non-MT10 task
+        return [f"data.root={tmp_path / 'mt50'}", "data.generate.episodes_per_task=1",
+                "data.generate.tasks=[assembly-v3]", "data.generate.workers=1"], [SAWYER]
     if name == "mix_metaworld_ogbench.yaml":
         return [f"data.sources=[{{path: {fx('debug_data')}, weight: 1.0}}, {{path: {fx('scene_data')}, "
                 f"weight: 1.0}}]"], [SAWYER, UR5E]
