@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 import torch
 
-from dit_policy.envs.metaworld_env import INSTRUCTIONS
+from dit_policy.envs.metaworld_env import INSTRUCTIONS, MetaWorldBackend
 from dit_policy.eval import cli
 from dit_policy.eval.expert import ExpertPolicy
 from dit_policy.eval.runner import EnvPool, EnvWorkerError, Episode, noise_seed, run_episodes, takes_generator
-from dit_policy.eval.suites import build_episodes, evaluate, format_table, resolve_tasks, wilson_interval
+from dit_policy.eval.suites import evaluate, format_table, resolve_tasks, wilson_interval
+from dit_policy.eval.suites.metaworld import build_episodes
 
 TASKS = ["reach-v3", "drawer-close-v3"]
 
@@ -33,7 +34,7 @@ def expert_report(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, A
 
 @pytest.fixture(scope="module")
 def pool() -> Any:
-    with EnvPool(workers=2) as p:
+    with EnvPool(workers=2, backend=MetaWorldBackend()) as p:
         yield p
 
 
@@ -156,7 +157,8 @@ def test_waves_and_expert_shapes(pool: EnvPool) -> None:
 def test_worker_error_is_raised_not_hung() -> None:
     before = set(mp.active_children())
     with pytest.raises(EnvWorkerError, match="unknown MetaWorld task 'nope-v3'"):
-        run_episodes(ExpertPolicy(), [Episode("reach-v3", 0, "reach the red goal", "nope-v3")], workers=1)
+        run_episodes(ExpertPolicy(), [Episode("reach-v3", 0, "reach the red goal", "nope-v3")], workers=1,
+                     max_steps=200, backend=MetaWorldBackend())
     assert set(mp.active_children()) <= before  # the worker was joined
 
 
@@ -167,7 +169,8 @@ def test_policy_error_closes_workers() -> None:
 
     before = set(mp.active_children())
     with pytest.raises(ValueError, match="must return"):
-        run_episodes(Broken(), [Episode("reach-v3", 0, "reach the red goal")], workers=1)
+        run_episodes(Broken(), [Episode("reach-v3", 0, "reach the red goal")], workers=1, max_steps=200,
+                     backend=MetaWorldBackend())
     assert set(mp.active_children()) <= before
 
 

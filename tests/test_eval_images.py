@@ -13,7 +13,7 @@ import torch
 
 from dit_policy.config import DiTConfig, PolicyConfig
 from dit_policy.data.normalize import Normalizer
-from dit_policy.envs.metaworld_env import EMBODIMENT
+from dit_policy.envs.metaworld_env import EMBODIMENT, MetaWorldBackend
 from dit_policy.eval.expert import ExpertPolicy
 from dit_policy.eval.report import format_markdown
 from dit_policy.eval.runner import EnvPool, Episode, run_episodes
@@ -66,7 +66,8 @@ def test_image_policy_gets_padded_frame_history() -> None:
 
     policy.predict_action_chunk = capture  # type: ignore[method-assign]
     results = run_episodes(
-        policy, [Episode("reach-v3", 1_000_000, "reach the red goal")], workers=1, max_steps=8
+        policy, [Episode("reach-v3", 1_000_000, "reach the red goal")], workers=1, max_steps=8,
+        backend=MetaWorldBackend(),
     )
     assert results[0].steps == 8 and results[0].frames is None
     assert len(seen) == 4  # ceil(8 / Ta)
@@ -110,7 +111,7 @@ def test_expert_videos_are_playable_and_linked(tmp_path: Path) -> None:
 
 
 def test_state_only_replies_have_no_images() -> None:
-    with EnvPool(workers=1) as pool:
+    with EnvPool(workers=1, backend=MetaWorldBackend()) as pool:
         states, frames = pool._request("reset", [[(0, "reach-v3", 1_000_000, ())]])[0]
         assert states.shape == (1, 39) and frames is None
         _, _, frames = pool._request("step", [([0], np.zeros((1, 4), np.float32))])[0]

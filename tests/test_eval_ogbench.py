@@ -13,8 +13,8 @@ pytest.importorskip("ogbench")
 
 from dit_policy.eval import cli  # noqa: E402
 from dit_policy.eval.expert import ExpertPolicy  # noqa: E402
-from dit_policy.eval.ogbench_suite import OGBenchOraclePolicy, evaluate_ogbench  # noqa: E402
 from dit_policy.eval.suites import available_suites, resolve_tasks  # noqa: E402
+from dit_policy.eval.suites.ogbench_scene import OGBenchOraclePolicy, evaluate_ogbench  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # not at import: that would change the whole session
 SUBTASKS = ["open_drawer", "lock_window"]

@@ -18,7 +18,8 @@ from dit_policy.envs import metaworld_wall as wall
 from dit_policy.eval import cli
 from dit_policy.eval.expert import ExpertPolicy, MultimodalExpertPolicy
 from dit_policy.eval.runner import noise_seed
-from dit_policy.eval.suites import build_episodes, evaluate
+from dit_policy.eval.suites import evaluate
+from dit_policy.eval.suites.metaworld import build_episodes
 
 
 def _line(*points: tuple[float, float, float], n: int = 20) -> np.ndarray:
@@ -187,12 +188,14 @@ def test_mt10_report_has_no_route_fields() -> None:
 
 def test_multimodal_config_loads_and_names_the_suite() -> None:
     from dit_policy.config import load_config
-    from dit_policy.eval.suites import available_suites, is_multimodal
+    from dit_policy.eval.expert import MultimodalExpertPolicy
+    from dit_policy.eval.suites import available_suites, get_suite
 
     root = Path(__file__).resolve().parents[1]
     cfg = load_config(root / "configs" / "multimodal.yaml")
     assert cfg.data.generate.enabled and cfg.data.generate.suite == "wall3"
-    assert cfg.eval.suite == "metaworld-wall3" in available_suites() and is_multimodal(cfg.eval.suite)
+    assert cfg.eval.suite == "metaworld-wall3" in available_suites()
+    assert isinstance(get_suite(cfg.eval.suite).expert(), MultimodalExpertPolicy)  # the two-route experts
     assert cfg.eval.episodes_per_task >= 20 and cfg.policy.type == "dit"
     assert load_config(root / "configs" / "multimodal.yaml", ["policy.type=mlp_bc"]).policy.type == "mlp_bc"
-    assert not is_multimodal("metaworld-mt10")
+    assert not isinstance(get_suite("metaworld-mt10").expert(), MultimodalExpertPolicy)

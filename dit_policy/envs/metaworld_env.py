@@ -253,3 +253,20 @@ def make_renderer(env, cameras: list[str], size: int = 128, fast: bool = True) -
 def render(renderer: CameraRenderer) -> dict[str, np.ndarray]:
     """camera -> upright uint8 [h, w, 3] frame of the renderer's env in its current state."""
     return renderer.render()
+
+
+class MetaWorldBackend:
+    """The evaluation runner's env backend for MetaWorld (`dit_policy.envs.backend`): one env per task,
+    reset by seed, success from MetaWorld's own `info["success"]`. Stateless, so it pickles into workers."""
+
+    def make_env(self, task: str):
+        return make_env(task)
+
+    def reset(self, env, seed: int) -> np.ndarray:
+        return reset(env, seed)
+
+    def step(self, env, action: np.ndarray) -> tuple[np.ndarray, bool]:
+        return step(env, action)
+
+    def make_renderer(self, env, cameras: list[str], size: int) -> CameraRenderer:
+        return make_renderer(env, cameras, size)

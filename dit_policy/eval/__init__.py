@@ -1,7 +1,8 @@
-"""Evaluation: receding-horizon runner over parallel env workers, MetaWorld suites, reports, expert oracle.
+"""Evaluation: receding-horizon runner over parallel env workers, registered suites, reports, experts.
 
-    from dit_policy.eval import evaluate, ExpertPolicy
-    report = evaluate(ExpertPolicy(), "metaworld-mt10", episodes_per_task=10, out_dir="eval_out")
+    from dit_policy.eval import evaluate, get_suite, list_suites
+    suite = get_suite(list_suites()[0])
+    report = evaluate(suite.expert(), suite.name, episodes_per_task=10, out_dir="eval_out")
 
 Names are imported lazily so that env worker processes (which import this package) stay light.
 """
@@ -18,10 +19,15 @@ _EXPORTS = {
     "EnvWorkerError": "runner",
     "run_episodes": "runner",
     "evaluate": "suites",
-    "build_episodes": "suites",
     "resolve_tasks": "suites",
     "available_suites": "suites",
-    "wilson_interval": "suites",
+    "get_suite": "suites",
+    "list_suites": "suites",
+    "register_suite": "suites",
+    "Suite": "suite",
+    "EvalOptions": "suite",
+    "wilson_interval": "metrics",
+    "base_report": "metrics",
     "format_table": "report",
     "format_markdown": "report",
     "write_report": "report",

@@ -6,6 +6,7 @@
     dit-eval --policy expert --tasks reach-v3 --videos 2 --out /tmp/eval_videos  # + mp4s in OUT/videos/
     dit-eval --policy expert --suite ogbench-scene --tasks open_drawer,lock_window --episodes-per-task 5
     dit-eval --policy expert --suite metaworld-wall3 --out /tmp/eval_wall   # + the routes around the wall
+    dit-eval --list-suites                                                    # the registered suites
 
 Bad input (missing checkpoint, unknown suite or task, out-of-range counts) exits with one line
 `dit-eval: error: ...` and no traceback. Top-level imports stay light: spawned env workers re-import
@@ -31,20 +32,25 @@ def build_parser() -> argparse.ArgumentParser:
         "--policy",
         choices=("checkpoint", "expert"),
         default="checkpoint",
-        help="'expert' evaluates the scripted experts (OGBench oracles on ogbench-scene); needs no checkpoint",
+        help="'expert' evaluates the suite's scripted experts (its ceiling); needs no checkpoint",
     )
-    p.add_argument("--suite", default="metaworld-mt10",
-                   help="metaworld-mt10 (default), metaworld-wall3 (multimodal: + routes) or ogbench-scene")
+    from dit_policy.eval.suites import DEFAULT_SUITE, list_suites
+
+    p.add_argument("--suite", default=DEFAULT_SUITE,
+                   help=f"a registered suite: {', '.join(list_suites())} (default: {DEFAULT_SUITE}; "
+                        f"--list-suites describes them)")
+    p.add_argument("--list-suites", action="store_true",
+                   help="print the registered suites (name, tasks, step limit, embodiment) and exit")
     p.add_argument("--episodes-per-task", type=int, default=10, help="episodes per task and evaluation")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed in [0, 99)")
     p.add_argument("--out", help="directory for report.json, report.md and success.png (default: print only)")
     p.add_argument("--workers", type=int, default=2, help="env worker processes (default: 2)")
     p.add_argument("--max-concurrent", type=int, default=None,
-                   help="most episodes in flight (default: all on metaworld-mt10, 48 on ogbench-scene, whose "
-                        "envs take ~165 MB each)")
+                   help="most episodes in flight (default: the suite's, e.g. all of one evaluation, or fewer "
+                        "where each env takes much memory)")
     p.add_argument("--no-heldout", action="store_true", help="skip the held-out paraphrase evaluation")
-    p.add_argument("--no-swap", action="store_true", help="skip the instruction-swap check")
-    p.add_argument("--no-chains", action="store_true", help="ogbench-scene: skip the eval-task chains")
+    p.add_argument("--no-swap", action="store_true", help="skip the instruction-swap check (suites with one)")
+    p.add_argument("--no-chains", action="store_true", help="skip the instruction chains (suites with them)")
     p.add_argument("--tasks", help="comma-separated subset of the suite's tasks, e.g. reach-v3,push-v3")
     p.add_argument(
         "--inference-steps",
@@ -63,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--video-camera",
         default=None,
-        help="camera of the videos (default: the policy's first, else corner2)",
+        help="camera of the videos (default: the policy's first, else the suite's)",
     )
     return p
 
@@ -72,17 +78,10 @@ def _error(msg: str) -> SystemExit:
     return SystemExit(f"dit-eval: error: {msg}")
 
 
-def _load_policy(args: argparse.Namespace) -> Any:
-    """The policy to evaluate: the scripted experts or `Policy.from_pretrained(--checkpoint)`."""
-    if args.policy == "expert" and args.suite == "ogbench-scene":
-        from dit_policy.eval.ogbench_suite import OGBenchOraclePolicy
-
-        return OGBenchOraclePolicy()
+def _load_policy(args: argparse.Namespace, suite: Any) -> Any:
+    """The policy to evaluate: the suite's scripted expert or `Policy.from_pretrained(--checkpoint)`."""
     if args.policy == "expert":
-        from dit_policy.eval.expert import ExpertPolicy, MultimodalExpertPolicy
-        from dit_policy.eval.suites import is_multimodal
-
-        return MultimodalExpertPolicy() if is_multimodal(args.suite) else ExpertPolicy()
+        return suite.expert()
     import torch
 
     from dit_policy.models.policy import Policy
@@ -97,18 +96,37 @@ def _load_policy(args: argparse.Namespace) -> Any:
     return policy
 
 
+def format_suites() -> str:
+    """The `--list-suites` table: name, number of tasks, step limit and embodiment of every suite."""
+    from dit_policy.eval.suites import get_suite, list_suites
+
+    rows = [get_suite(name).describe() for name in list_suites()]
+    header = {"name": "suite", "tasks": "tasks", "max_steps": "max_steps", "embodiment": "embodiment"}
+    keys = list(header)
+    widths = {k: max(len(str(r[k])) for r in [header, *rows]) for k in keys}
+    return "\n".join("  ".join(str(r[k]).ljust(widths[k]) for k in keys).rstrip() for r in [header, *rows])
+
+
 def run(argv: list[str] | None = None) -> dict[str, Any]:
     """Parse args, evaluate, print the per-task table and write the report. Returns the report dict."""
     args = build_parser().parse_args(argv)
-    from dit_policy.eval.suites import evaluate, format_table, resolve_tasks
+    from dit_policy.eval.suite import EvalOptions
+    from dit_policy.eval.suites import format_table, get_suite
 
+    if args.list_suites:
+        print(format_suites())
+        return {}
+    try:
+        suite = get_suite(args.suite)
+    except ValueError as e:
+        raise _error(str(e)) from None
     if args.policy == "checkpoint":
         if not args.checkpoint:
             raise _error("--checkpoint DIR is required (or use --policy expert)")
         if not os.path.isdir(args.checkpoint):
             raise _error(f"checkpoint directory '{args.checkpoint}' does not exist")
     try:
-        tasks = resolve_tasks(args.suite, args.tasks.split(",") if args.tasks else None)
+        tasks = suite.resolve_tasks(args.tasks.split(",") if args.tasks else None)
     except ValueError as e:
         raise _error(str(e)) from None
     if not 1 <= args.episodes_per_task <= 10_000:
@@ -125,42 +143,14 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         raise _error(
             f"--videos must be in [0, --episodes-per-task={args.episodes_per_task}], got {args.videos}"
         )
-    if args.videos and args.suite == "ogbench-scene":
-        raise _error("--videos is not supported on ogbench-scene yet")
     if args.videos and not args.out:
         raise _error("--videos needs --out (videos are written to OUT/videos/)")
-    if args.video_camera is not None:
-        from dit_policy.envs.metaworld_env import CAMERAS
-
-        if args.video_camera not in CAMERAS:
-            raise _error(f"unknown --video-camera '{args.video_camera}', expected one of {list(CAMERAS)}")
+    if args.video_camera is not None and args.video_camera not in suite.cameras():
+        raise _error(f"unknown --video-camera '{args.video_camera}', expected one of {list(suite.cameras())}")
     if args.out and os.path.exists(args.out) and not os.path.isdir(args.out):
         raise _error(f"--out '{args.out}' exists and is not a directory")
-
-    policy = _load_policy(args)
-    if args.inference_steps is not None:
-        if hasattr(policy, "num_inference_steps"):
-            policy.num_inference_steps = args.inference_steps
-        else:
-            print(
-                f"dit-eval: warning: {type(policy).__name__} has no num_inference_steps; "
-                f"--inference-steps {args.inference_steps} ignored",
-                file=sys.stderr,
-            )
-    from dit_policy.envs.metaworld_env import EMBODIMENT as MW_EMBODIMENT
-    from dit_policy.eval.ogbench_suite import EMBODIMENT_NAME as OGBENCH_ROBOT
-    from dit_policy.eval.runner import use_embodiment
-
-    robot = OGBENCH_ROBOT if args.suite == "ogbench-scene" else MW_EMBODIMENT["name"]
-    try:
-        with use_embodiment(policy, robot):
-            pass
-    except ValueError as e:
-        raise _error(str(e)) from None
     name = "expert" if args.policy == "expert" else str(Path(args.checkpoint).resolve())
-    report = evaluate(
-        policy,
-        suite=args.suite,
+    options = EvalOptions(
         episodes_per_task=args.episodes_per_task,
         seed=args.seed,
         out_dir=args.out,
@@ -175,6 +165,29 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         videos=args.videos,
         video_camera=args.video_camera,
     )
+    try:
+        suite.check_options(options)
+    except ValueError as e:
+        raise _error(str(e)) from None
+
+    policy = _load_policy(args, suite)
+    if args.inference_steps is not None:
+        if hasattr(policy, "num_inference_steps"):
+            policy.num_inference_steps = args.inference_steps
+        else:
+            print(
+                f"dit-eval: warning: {type(policy).__name__} has no num_inference_steps; "
+                f"--inference-steps {args.inference_steps} ignored",
+                file=sys.stderr,
+            )
+    from dit_policy.eval.runner import use_embodiment
+
+    try:
+        with use_embodiment(policy, suite.embodiment["name"]):
+            pass
+    except ValueError as e:
+        raise _error(str(e)) from None
+    report = suite.evaluate(policy, options)
     print(format_table(report))
     print(
         f"wall time: {report['wall_s']['total']:.1f} s"

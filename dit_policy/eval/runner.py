@@ -8,12 +8,10 @@ predict_action_chunk takes `generator=` (Policy: the DDIM start noise) gets one 
 seeded from the episode (`noise_seed`), so an episode's rollout is the same whichever episodes share its
 batch, in whatever order, waves or task subset the evaluation runs.
 
-Backends: the workers' envs come from a backend named when the pool is made ("metaworld", the default,
-or "ogbench", see `dit_policy.eval.ogbench_suite`). A backend provides make_env(task), reset(env, seed) ->
-state, step(env, action) -> (state, success), success being the episode's current goal, and
-make_renderer(env, cameras, size). Chains: an Episode with `chain` instructions continues after each
-success with the next instruction (its own `max_steps` budget each), ending at the first failure; the
-backend advances its goal on the same successes.
+Backends: the workers' envs come from the backend object the pool is made with (`dit_policy.envs.backend`:
+make_env, reset, step, make_renderer; a suite's `make_backend()`), pickled into each worker. Chains: an
+Episode with `chain` instructions continues after each success with the next instruction (its own
+`max_steps` budget each), ending at the first failure; the backend advances its goal on the same successes.
 
 Trajectories: with `keep_states=True` every episode keeps its states (`EpisodeResult.states`, [steps + 1, S],
 the reset state first), for suites that label how an episode went (the wall suite's routes).
@@ -42,6 +40,7 @@ from __future__ import annotations
 import contextlib
 import inspect
 import multiprocessing as mp
+import pickle
 import signal
 import traceback
 import zlib
@@ -53,9 +52,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from dit_policy.envs.metaworld_env import MAX_EPISODE_STEPS
-
-BACKENDS = ("metaworld", "ogbench")
+from dit_policy.envs.backend import EnvBackend
 
 View = tuple[str, int]  # (camera, size)
 Frames = dict[View, np.ndarray]  # (camera, size) -> uint8 [size, size, 3]
@@ -177,20 +174,7 @@ class _Views:
         return out
 
 
-def load_backend(name: str) -> Any:
-    """The module-like backend `name` (see the module doc): metaworld_env itself, or the OGBench one."""
-    if name == "metaworld":
-        from dit_policy.envs import metaworld_env
-
-        return metaworld_env
-    if name == "ogbench":
-        from dit_policy.eval import ogbench_suite
-
-        return ogbench_suite.BACKEND
-    raise ValueError(f"unknown env backend '{name}', expected one of {list(BACKENDS)}")
-
-
-def _worker_main(conn: Connection, backend: str = "metaworld") -> None:
+def _worker_main(conn: Connection, backend: EnvBackend) -> None:
     """Env worker loop: serve reset/step requests until "close", EOF, or an error (reported, then exit)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C and shuts us down
     free: dict[str, list[Any]] = {}  # env kind -> idle envs
@@ -202,7 +186,7 @@ def _worker_main(conn: Connection, backend: str = "metaworld") -> None:
         return out if any(f is not None for f in out) else None
 
     try:
-        be = load_backend(backend)
+        be = backend
         make_env, reset, step = be.make_env, be.reset, be.step
         # envs are reused across tasks of one kind (a backend with `env_kind`: OGBench's subtasks all share one
         # scene, re-aimed by `retarget`); without it every task is its own kind (MetaWorld's envs differ)
@@ -260,18 +244,26 @@ class EnvPool:
         workers: number of worker processes (>= 1).
         start_method: "spawn" or "forkserver" (never fork: the main process may hold torch threads).
         timeout_s: how long to wait for one reply before declaring a worker hung.
-        backend: the envs the workers build, "metaworld" or "ogbench".
+        backend: the backend object the workers build their envs with (`dit_policy.envs.backend`, e.g. a
+            suite's `make_backend()`); pickled into each worker.
     """
 
     def __init__(
         self,
         workers: int = 2,
+        *,
+        backend: EnvBackend,
         start_method: str = "spawn",
         timeout_s: float = 600.0,
-        backend: str = "metaworld",
     ) -> None:
-        if backend not in BACKENDS:
-            raise ValueError(f"unknown env backend '{backend}', expected one of {list(BACKENDS)}")
+        if isinstance(backend, str) or not isinstance(backend, EnvBackend):
+            raise TypeError(f"backend must be an env backend object (make_env, reset, step, make_renderer), "
+                            f"got {backend!r}; take it from a suite: get_suite(name).make_backend()")
+        try:
+            pickle.dumps(backend)
+        except Exception as e:  # noqa: BLE001 - any pickling failure means the workers cannot receive it
+            raise TypeError(f"backend {type(backend).__name__} must be picklable (it is sent to the env "
+                            f"worker processes): {type(e).__name__}: {e}") from None
         self.backend = backend
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
@@ -540,12 +532,12 @@ def run_episodes(
     pool: EnvPool | None = None,
     workers: int = 2,
     max_concurrent: int | None = None,
-    max_steps: int = MAX_EPISODE_STEPS,
+    max_steps: int,
     progress: bool = False,
     desc: str = "episodes",
     record: Sequence[bool] | None = None,
     video_view: View | None = None,
-    backend: str = "metaworld",
+    backend: EnvBackend | None = None,
     keep_states: bool = False,
 ) -> list[EpisodeResult]:
     """Evaluate `policy` on `episodes` with receding-horizon control. Results are in `episodes` order.
@@ -556,12 +548,13 @@ def run_episodes(
         pool: env workers to use (kept open by the caller); if None a pool of `workers` is made and closed.
         workers: worker processes when `pool` is None.
         max_concurrent: the most episodes in flight at once (one wave), None for all.
-        max_steps: env steps after which an unsuccessful episode ends.
+        max_steps: env steps after which an unsuccessful episode ends (per goal of a chain); a suite's
+            `max_steps`.
         progress: show a tqdm bar of finished episodes.
         desc: label of the progress bar.
         record: per episode, whether to keep its video (`EpisodeResult.frames`, uint8 [steps + 1, h, w, 3]).
         video_view: (camera, size) of the recorded videos; needed when `record` marks any episode.
-        backend: env backend of the pool made when `pool` is None ("metaworld" or "ogbench").
+        backend: env backend of the pool made when `pool` is None (a suite's `make_backend()`).
         keep_states: keep every episode's states (`EpisodeResult.states`, float32 [steps + 1, S]).
     """
     _check_horizons(policy)
@@ -574,6 +567,8 @@ def run_episodes(
     if record is not None and any(record) and video_view is None:
         raise ValueError("video_view (camera, size) is needed to record episodes")
     if pool is None:
+        if backend is None:
+            raise ValueError("run_episodes needs a pool or a backend (a suite's make_backend())")
         with EnvPool(workers, backend=backend) as own_pool:
             return run_episodes(
                 policy,

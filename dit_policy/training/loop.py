@@ -106,13 +106,14 @@ def check_eval(cfg: Config) -> None:
     """Refuse an unknown `eval.suite` or `eval.tasks` before training, not after the last step."""
     if not cfg.eval.after_train:
         return
-    from dit_policy.eval.suites import available_suites, resolve_tasks
+    from dit_policy.eval.suites import get_suite
 
-    if cfg.eval.suite not in available_suites():
-        raise ConfigError(f"config key 'eval.suite': unknown suite '{cfg.eval.suite}', expected one of "
-                          f"{available_suites()}")
     try:
-        resolve_tasks(cfg.eval.suite, cfg.eval.tasks)
+        suite = get_suite(cfg.eval.suite)
+    except ValueError as err:
+        raise ConfigError(f"config key 'eval.suite': {err}") from None
+    try:
+        suite.resolve_tasks(cfg.eval.tasks)
     except ValueError as err:
         raise ConfigError(f"config key 'eval.tasks': {err}") from None
 

@@ -1,0 +1,167 @@
+"""The evaluation-suite interface: what one registered suite provides (see `dit_policy.eval.suites` for the
+registry and docs/ARCHITECTURE.md, "How to add a suite").
+
+A suite is one object, `SUITE`, defined in its own module under `dit_policy/eval/suites/`, and named by
+one `register_suite(name, module)` line in the registry. It owns everything suite-specific: its tasks and
+their train / held-out instructions, the reset seeds (or init-state indices) of its evaluation episodes
+and of its demos (disjoint), its step limit, its env backend (built in `dit_policy/envs/`), its embodiment
+spec, its scripted expert, and its evaluation with any report extras. Nothing outside the suite's module
+and its registry line names it.
+
+Suite modules must be cheap to import (`dit-eval --list-suites` imports all of them): import simulators
+inside the methods that need them.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from dit_policy.envs.backend import EnvBackend
+    from dit_policy.eval.runner import ChunkPolicy
+
+__all__ = ["EvalOptions", "Suite"]
+
+
+@dataclass(frozen=True)
+class EvalOptions:
+    """The options of one evaluation, the same for every suite (a suite ignores the ones that do not apply
+    to it, or refuses them in `Suite.check_options`).
+
+    Args:
+        episodes_per_task: episodes per task in each evaluation, in [1, 10000].
+        seed: evaluation seed in [0, 99); picks the reset seeds / init states.
+        out_dir: if given, write report.json, report.md and success.png there.
+        workers: env worker processes.
+        heldout: also evaluate with held-out paraphrases.
+        swap: also run the instruction-swap check (suites that have one).
+        chains: also run the suite's instruction chains (suites that have them).
+        tasks: a subset of the suite's tasks (None: all).
+        progress: show tqdm progress bars.
+        checkpoint: checkpoint path or name recorded in the report.
+        max_concurrent: the most episodes in flight at once (None: the suite's default).
+        max_steps: env step limit per episode (per subtask for chains); None: the suite's `max_steps`.
+        videos: record the first `videos` main episodes of each task as mp4 in out_dir/videos/ (needs out_dir).
+        video_camera: camera of the videos (None: the policy's first camera, else the suite's default).
+        video_size: video frame size in pixels (None: the policy's image size, else the suite's default).
+        video_fps: frame rate of the videos.
+    """
+
+    episodes_per_task: int = 10
+    seed: int = 0
+    out_dir: str | os.PathLike[str] | None = None
+    workers: int = 2
+    heldout: bool = True
+    swap: bool = True
+    chains: bool = True
+    tasks: Sequence[str] | None = None
+    progress: bool = True
+    checkpoint: str | None = None
+    max_concurrent: int | None = None
+    max_steps: int | None = None
+    videos: int = 0
+    video_camera: str | None = None
+    video_size: int | None = None
+    video_fps: int = 30
+
+
+class Suite:
+    """One language-conditioned evaluation suite. Subclasses set the class attributes (or instance ones in
+    `__init__`) and implement the methods that raise NotImplementedError.
+
+    Attributes:
+        name: the registry name, e.g. "metaworld-mt10".
+        embodiment: the embodiment spec of the suite's robot (name, state/action dims and names, cameras, fps,
+            action space), the one its demos are written with; `embodiment["name"]` selects the robot of a
+            multi-robot policy.
+        max_steps: the default env step limit of one episode (of one goal, for chains).
+        generator: the `dit-data generate` source that writes this suite's demos (a name in
+            `data_tools.generate.GENERATORS`), or None when the suite has no demo generator.
+        generate_defaults: the generator options this suite fixes (e.g. its task list), as argparse dests.
+        default_max_concurrent: episodes in flight when the caller sets none (None: all of one evaluation).
+    """
+
+    name: str = ""
+    embodiment: Mapping[str, Any] = {}
+    max_steps: int = 0
+    generator: str | None = None
+    generate_defaults: Mapping[str, Any] = {}
+    default_max_concurrent: int | None = None
+
+    # --- what the suite is -------------------------------------------------------------------------
+
+    def tasks(self) -> tuple[str, ...]:
+        """All tasks of the suite, in report order."""
+        raise NotImplementedError
+
+    def instructions(self, task: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        """(train paraphrases, held-out paraphrases) of `task`; held-out ones never appear in demos."""
+        raise NotImplementedError
+
+    def eval_seeds(self, task: str, episodes: int, seed: int = 0) -> list[int]:
+        """Reset seeds (or init-state indices) of the first `episodes` main evaluation episodes of `task`
+        under evaluation seed `seed`: what `Episode.seed` gets."""
+        raise NotImplementedError
+
+    def demo_seeds(self, task: str, episodes: int, seed: int = 0) -> list[int]:
+        """Reset seeds the suite's demo generator uses for the first `episodes` demo attempts of `task`
+        under dataset seed `seed`; disjoint from every `eval_seeds`."""
+        raise NotImplementedError
+
+    def make_backend(self) -> EnvBackend:
+        """A new (picklable) env backend object for the runner's env workers (`dit_policy.envs.backend`)."""
+        raise NotImplementedError
+
+    def expert(self) -> ChunkPolicy:
+        """The suite's scripted expert behind the policy interface (`dit-eval --policy expert`): its ceiling."""
+        raise NotImplementedError
+
+    # --- how it is evaluated -----------------------------------------------------------------------
+
+    def check_options(self, options: EvalOptions) -> None:
+        """ValueError naming an option this suite cannot honour (called before anything runs)."""
+        if options.videos < 0:
+            raise ValueError(f"videos must be >= 0, got {options.videos}")
+        if options.videos and options.out_dir is None:
+            raise ValueError("videos > 0 needs out_dir (the videos are written to out_dir/videos/)")
+
+    def cameras(self) -> tuple[str, ...]:
+        """The cameras the suite's envs can render (for `--video-camera` and a policy's cameras)."""
+        return ()
+
+    def evaluate(self, policy: ChunkPolicy, options: EvalOptions) -> dict[str, Any]:
+        """Run the evaluation and return (and write to `options.out_dir`) the report: at least the fields of
+        `dit_policy.eval.metrics.base_report`, plus "wall_s", "videos", "episodes" and the suite's extras."""
+        raise NotImplementedError
+
+    # --- shared behaviour --------------------------------------------------------------------------
+
+    def resolve_tasks(self, tasks: Sequence[str] | None = None) -> tuple[str, ...]:
+        """The suite's tasks, or the given subset of them (in the given order). ValueError names a bad value."""
+        all_tasks = self.tasks()
+        if tasks is None:
+            return all_tasks
+        tasks = tuple(tasks)
+        unknown = [t for t in tasks if t not in all_tasks]
+        if unknown:
+            raise ValueError(
+                f"unknown task(s) {unknown} for suite '{self.name}', expected some of {list(all_tasks)}"
+            )
+        if not tasks or len(set(tasks)) != len(tasks):
+            raise ValueError(f"tasks must be a non-empty list without repeats, got {list(tasks)}")
+        return tasks
+
+    def describe(self) -> dict[str, Any]:
+        """One line of `dit-eval --list-suites`: name, number of tasks, step limit and embodiment name."""
+        return {
+            "name": self.name,
+            "tasks": len(self.tasks()),
+            "max_steps": self.max_steps,
+            "embodiment": self.embodiment.get("name", ""),
+        }
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r})"
