@@ -4,6 +4,8 @@
     dit-data generate metaworld ... [--cameras corner2,gripperPOV --image-size 128 --codec h264]
     dit-data generate ogbench --env scene --episodes 500 --out data/scene [--workers 4]
         [--cameras front --image-size 128 --codec h264]
+    dit-data generate SUITE ...      a registered suite's generator with the suite's options fixed, e.g.
+                                     dit-data generate metaworld-mt10 --episodes-per-task 50 --out data/mt10
     dit-data convert lerobot path/to/lerobot_dataset --out data/mine [--key state=observation.state]
         [--embodiment NAME --instruction TEXT --codec h264|jpeg|png --limit N]   (also hdf5, zarr, calvin)
     dit-data inspect data/mt10
@@ -19,23 +21,10 @@ import time
 from collections.abc import Sequence
 
 from data_tools.convert import FORMATS
+from data_tools.generate import GENERATORS, generator, generator_of
+from data_tools.generate import non_negative as _non_negative
+from data_tools.generate import positive as _positive
 from dit_policy.data.codecs import CODEC_IDS, DEFAULT_CODEC
-from dit_policy.envs.metaworld_env import CAMERAS
-from dit_policy.envs.ogbench_env import CAMERAS as OG_CAMERAS
-
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _non_negative(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
 
 
 def _positive_float(text: str) -> float:
@@ -45,55 +34,22 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def _camera_list(text: str) -> list[str]:
-    names = [c.strip() for c in text.split(",") if c.strip()]
-    if not names:
-        raise argparse.ArgumentTypeError("expected comma-separated camera names, e.g. corner2,gripperPOV")
-    return names
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser of `dit-data` with its subcommands."""
     parser = argparse.ArgumentParser(prog="dit-data", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="{generate,convert,inspect,validate}")
 
     gen = sub.add_parser("generate", help="generate demonstrations from a simulator's scripted experts")
-    sources = gen.add_subparsers(dest="source", required=True, metavar="{metaworld,ogbench}")
-    mw = sources.add_parser("metaworld", help="MetaWorld v3 scripted experts (Sawyer; state, optional cameras)")
-    mw.add_argument("--suite", default="mt10", help="task suite (default: mt10)")
-    mw.add_argument("--tasks", nargs="+", default=None, help="only these tasks of the suite")
-    mw.add_argument("--episodes-per-task", type=_positive, required=True, help="successful episodes per task")
-    mw.add_argument("--out", required=True, help="output dataset directory")
-    mw.add_argument("--workers", type=_positive, default=None, help="worker processes (default: CPUs, <= 8)")
-    mw.add_argument("--seed", type=_non_negative, default=0, help="dataset seed in [0, 99) (default: 0)")
-    mw.add_argument("--episodes-per-shard", type=_positive, default=100, help="episodes per tar shard")
-    mw.add_argument("--extra-steps", type=_non_negative, default=5, help="steps recorded after success")
-    mw.add_argument("--cameras", type=_camera_list, default=None,
-                    help=f"render these cameras each step, comma-separated (e.g. corner2,gripperPOV; "
-                         f"all: {','.join(CAMERAS)})")
-    mw.add_argument("--image-size", type=_positive, default=128, help="camera image height=width (default: 128)")
-    mw.add_argument("--codec", choices=sorted(CODEC_IDS), default=DEFAULT_CODEC,
-                    help=f"camera frame codec (default: {DEFAULT_CODEC}; jpeg needs no PyAV, png is lossless)")
-    mw.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
-    mw.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from dit_policy.eval.suites import get_suite, list_suites
 
-    ogb = sources.add_parser("ogbench", help="OGBench scene-v0 play data: chains of oracle subtasks (UR5e)")
-    ogb.add_argument("--env", default="scene", choices=["scene"], help="OGBench env (default: scene)")
-    ogb.add_argument("--episodes", type=_positive, required=True, help="episodes (subtask chains) to write")
-    ogb.add_argument("--out", required=True, help="output dataset directory")
-    ogb.add_argument("--workers", type=_positive, default=None, help="worker processes (default: CPUs, <= 8)")
-    ogb.add_argument("--seed", type=_non_negative, default=0, help="dataset seed in [0, 99) (default: 0)")
-    ogb.add_argument("--subtasks-per-episode", type=_positive, default=4, help="subtasks chained per episode")
-    ogb.add_argument("--episodes-per-shard", type=_positive, default=100, help="episodes per tar shard")
-    ogb.add_argument("--oracle", choices=["plan", "markov"], default="plan",
-                     help="OGBench oracles: plan (smooth 'play' data, default) or markov (closed-loop)")
-    ogb.add_argument("--cameras", type=_camera_list, default=None,
-                     help=f"render these cameras each step, comma-separated (all: {','.join(OG_CAMERAS)})")
-    ogb.add_argument("--image-size", type=_positive, default=128, help="camera image height=width (default: 128)")
-    ogb.add_argument("--codec", choices=sorted(CODEC_IDS), default=DEFAULT_CODEC,
-                     help=f"camera frame codec (default: {DEFAULT_CODEC}; jpeg needs no PyAV, png is lossless)")
-    ogb.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
-    ogb.add_argument("--no-progress", action="store_true", help="no progress bar")
+    suites = [n for n in list_suites() if get_suite(n).generator is not None]
+    sources = gen.add_subparsers(dest="source", required=True, metavar="{" + ",".join([*GENERATORS, *suites]) + "}")
+    for name in GENERATORS:
+        module = generator(name)
+        module.add_arguments(sources.add_parser(name, help=module.HELP), {})
+    for name in suites:
+        module, fixed = generator_of(name)
+        module.add_arguments(sources.add_parser(name, help=f"suite {name}: {module.HELP}"), fixed)
 
     conv = sub.add_parser("convert", help="convert a LeRobot, HDF5, zarr or CALVIN dataset to shards")
     conv.add_argument("format", choices=FORMATS, help="source format")
@@ -120,60 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _generate_ogbench(args: argparse.Namespace) -> int:
-    from data_tools.ogbench_gen import GenerationError, generate_ogbench
-
-    start = time.perf_counter()
-    try:
-        manifest = generate_ogbench(
-            args.out, env=args.env, episodes=args.episodes, workers=args.workers, seed=args.seed,
-            subtasks_per_episode=args.subtasks_per_episode, episodes_per_shard=args.episodes_per_shard,
-            overwrite=args.overwrite, progress=not args.no_progress, oracle=args.oracle, cameras=args.cameras,
-            image_size=args.image_size, codec=args.codec,
-        )
-    except GenerationError as e:
-        raise SystemExit(f"dit-data: error: {e}") from None
-    prov = manifest["provenance"]
-    print(
-        f"wrote {manifest['num_episodes']} episodes ({manifest['num_frames']} frames; "
-        f"{sum(prov['subtask_failures'].values())} failed subtasks: {prov['episodes_truncated']} episodes "
-        f"truncated, {prov['episodes_dropped']} dropped) in {len(manifest['shards'])} shards to {args.out} "
-        f"in {time.perf_counter() - start:.1f} s ({prov['env_steps_per_second_per_worker']} steps/s/worker)"
-    )
-    return 0
-
-
 def _generate(args: argparse.Namespace) -> int:
-    if args.source == "ogbench":
-        return _generate_ogbench(args)
-    from data_tools.metaworld_gen import GenerationError, generate_metaworld
-
-    start = time.perf_counter()
-    try:
-        manifest = generate_metaworld(
-            args.out,
-            suite=args.suite,
-            episodes_per_task=args.episodes_per_task,
-            workers=args.workers,
-            seed=args.seed,
-            episodes_per_shard=args.episodes_per_shard,
-            extra_steps=args.extra_steps,
-            overwrite=args.overwrite,
-            progress=not args.no_progress,
-            tasks=args.tasks,
-            cameras=args.cameras,
-            image_size=args.image_size,
-            codec=args.codec,
-        )
-    except GenerationError as e:
-        raise SystemExit(f"dit-data: error: {e}") from None
-    failed = sum(manifest["provenance"]["failed_episodes"].values())
-    print(
-        f"wrote {manifest['num_episodes']} episodes ({manifest['num_frames']} frames, {failed} failed "
-        f"rollouts dropped) in {len(manifest['shards'])} shards to {args.out} "
-        f"in {time.perf_counter() - start:.1f} s"
-    )
-    return 0
+    module, _ = generator_of(args.source)
+    return module.run(args)
 
 
 def _convert(args: argparse.Namespace) -> int:

@@ -6,7 +6,11 @@ steps after its first success (or the task's `max_episode_steps`); failed episod
 and the first `episodes_per_task` successful indices are kept. Because a rollout depends only on its reset
 seed, the output is the same for any number of workers.
 
-Multimodal tasks (the wall tasks of suite wall3, `dit_policy.envs.metaworld_wall`): the expert picks the
+The tasks and their instructions come from a registered MetaWorld suite (`dit_policy.eval.suites`, a
+`MetaWorldSuite`), named by its registry name or by its `generate_name` (`dit-data generate metaworld
+--suite mt10`, or `dit-data generate metaworld-mt10`); the dataset is "metaworld_<generate_name>".
+
+Multimodal tasks (the wall tasks, `dit_policy.envs.metaworld_wall`): the expert picks the
 episode's route from its reset seed (`begin(reset_seed)`), the route is stored as `meta["mode"]`, and an
 episode whose trajectory `classify_route` labels otherwise is dropped as failed (counted in the manifest's
 `provenance.mode_mismatch`, which also gives the kept routes per task and their normalized entropy).
@@ -35,6 +39,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -289,9 +294,24 @@ def _episodes(
             )
 
 
+def metaworld_suite(name: str | None = None) -> Any:
+    """The registered MetaWorld suite (a `MetaWorldSuite`) named `name`: its registry name or its
+    `generate_name`; None: the registry's default suite. ValueError names the known ones."""
+    from dit_policy.eval.suites import DEFAULT_SUITE, get_suite, list_suites
+
+    suites = [get_suite(n) for n in list_suites()]
+    ours = [s for s in suites if s.generator == NAME]
+    name = DEFAULT_SUITE if name is None else name
+    for s in ours:
+        if name in (s.name, s.generate_name):
+            return s
+    raise ValueError(f"unknown MetaWorld suite '{name}', expected one of {[s.generate_name for s in ours]} "
+                     f"(or {[s.name for s in ours]})")
+
+
 def generate_metaworld(
     out_dir: str | Path,
-    suite: str = "mt10",
+    suite: str | None = None,
     episodes_per_task: int = 50,
     workers: int | None = None,
     seed: int = 0,
@@ -304,14 +324,17 @@ def generate_metaworld(
     image_size: int = 128,
     codec: str = codecs.DEFAULT_CODEC,
 ) -> dict:
-    """Generate scripted-expert demos for `suite` (or the `tasks` subset of it) into `out_dir`.
+    """Generate scripted-expert demos for `suite` (`metaworld_suite(suite)`; default: the default suite) or
+    the `tasks` subset of it into `out_dir`.
 
     `cameras` (names from `metaworld_env.CAMERAS`, e.g. ["corner2", "gripperPOV"]) adds each step's
     `image_size` x `image_size` RGB frames, one `codec` file per camera per episode (see the module doc).
     Returns the manifest that was written to `out_dir/manifest.json`. `workers=None` uses up to 8 CPUs.
     Raises ValueError for bad arguments and FileExistsError if `out_dir` is non-empty and not `overwrite`.
     """
-    suite_tasks = mw.suite_tasks(suite)
+    spec = metaworld_suite(suite)
+    suite = spec.generate_name
+    suite_tasks = spec.tasks()
     tasks = list(suite_tasks if tasks is None else tasks)
     unknown = [t for t in tasks if t not in suite_tasks]
     if unknown or not tasks or len(set(tasks)) != len(tasks):
@@ -363,7 +386,7 @@ def generate_metaworld(
     if any(r.mode is not None for rs in kept.values() for r in rs):
         provenance.update(mode_provenance(kept, failed))
     instructions = {
-        t: {"train": list(mw.INSTRUCTIONS[t][0]), "heldout": list(mw.INSTRUCTIONS[t][1])} for t in tasks
+        t: {"train": list(spec.instructions(t)[0]), "heldout": list(spec.instructions(t)[1])} for t in tasks
     }
     return write_dataset(
         out_dir,
@@ -376,3 +399,74 @@ def generate_metaworld(
         episodes_per_shard=episodes_per_shard,
         overwrite=overwrite,
     )
+
+
+# --- dit-data generate (data_tools.generate) ------------------------------------------------------------
+
+NAME = "metaworld"
+HELP = "MetaWorld v3 scripted experts (Sawyer; state, optional cameras)"
+
+
+def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
+    """The options of `dit-data generate metaworld` (or of a MetaWorld suite: `fixed` gives its suite)."""
+    from data_tools.generate import add_option, camera_list, non_negative, positive
+
+    add_option(p, fixed, "--suite", default=None,
+               help="MetaWorld suite: a registered suite or its short name (default: the default suite)")
+    add_option(p, fixed, "--tasks", nargs="+", default=None, help="only these tasks of the suite")
+    add_option(p, fixed, "--episodes-per-task", type=positive, required=True, help="successful episodes per task")
+    add_option(p, fixed, "--out", required=True, help="output dataset directory")
+    add_option(p, fixed, "--workers", type=positive, default=None, help="worker processes (default: CPUs, <= 8)")
+    add_option(p, fixed, "--seed", type=non_negative, default=0, help="dataset seed in [0, 99) (default: 0)")
+    add_option(p, fixed, "--episodes-per-shard", type=positive, default=100, help="episodes per tar shard")
+    add_option(p, fixed, "--extra-steps", type=non_negative, default=5, help="steps recorded after success")
+    add_option(p, fixed, "--cameras", type=camera_list, default=None,
+               help=f"render these cameras each step, comma-separated (e.g. corner2,gripperPOV; "
+                    f"all: {','.join(mw.CAMERAS)})")
+    add_option(p, fixed, "--image-size", type=positive, default=128, help="camera image height=width (default: 128)")
+    add_option(p, fixed, "--codec", choices=sorted(codecs.CODEC_IDS), default=codecs.DEFAULT_CODEC,
+               help=f"camera frame codec (default: {codecs.DEFAULT_CODEC}; jpeg needs no PyAV, png is lossless)")
+    add_option(p, fixed, "--overwrite", action="store_true", help="replace a non-empty --out directory")
+    add_option(p, fixed, "--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(**fixed)
+
+
+def run(args: Any) -> int:
+    """`dit-data generate metaworld ...`: generate, then print one summary line."""
+    import time
+
+    start = time.perf_counter()
+    try:
+        manifest = generate_metaworld(
+            args.out,
+            suite=args.suite,
+            episodes_per_task=args.episodes_per_task,
+            workers=args.workers,
+            seed=args.seed,
+            episodes_per_shard=args.episodes_per_shard,
+            extra_steps=args.extra_steps,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
+            tasks=args.tasks,
+            cameras=args.cameras,
+            image_size=args.image_size,
+            codec=args.codec,
+        )
+    except GenerationError as e:
+        raise SystemExit(f"dit-data: error: {e}") from None
+    failed = sum(manifest["provenance"]["failed_episodes"].values())
+    print(
+        f"wrote {manifest['num_episodes']} episodes ({manifest['num_frames']} frames, {failed} failed "
+        f"rollouts dropped) in {len(manifest['shards'])} shards to {args.out} "
+        f"in {time.perf_counter() - start:.1f} s"
+    )
+    return 0
+
+
+def from_config(root: str | Path, gen: Any) -> dict:
+    """The training job's `data.generate` (a GenerateConfig): MetaWorld demos of `gen.suite` into `root`."""
+    print(f"No dataset at {root}: generating MetaWorld {gen.suite} demos "
+          f"({gen.episodes_per_task} episodes per task, {gen.workers} workers) ...", flush=True)
+    return generate_metaworld(root, suite=gen.suite, episodes_per_task=gen.episodes_per_task,
+                              workers=gen.workers, seed=gen.seed, tasks=gen.tasks, cameras=gen.cameras or None,
+                              image_size=gen.image_size, codec=gen.codec)

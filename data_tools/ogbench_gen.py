@@ -39,6 +39,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -395,3 +396,63 @@ def generate_ogbench(
         episodes_per_shard=episodes_per_shard,
         overwrite=overwrite,
     )
+
+
+# --- dit-data generate (data_tools.generate) ------------------------------------------------------------
+
+NAME = "ogbench"
+HELP = "OGBench scene-v0 play data: chains of oracle subtasks (UR5e)"
+
+
+def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
+    """The options of `dit-data generate ogbench` (or of an OGBench suite: `fixed` gives its env)."""
+    from data_tools.generate import add_option, camera_list, non_negative, positive
+
+    add_option(p, fixed, "--env", default="scene", choices=list(og.ENV_NAMES), help="OGBench env (default: scene)")
+    add_option(p, fixed, "--episodes", type=positive, required=True, help="episodes (subtask chains) to write")
+    add_option(p, fixed, "--out", required=True, help="output dataset directory")
+    add_option(p, fixed, "--workers", type=positive, default=None, help="worker processes (default: CPUs, <= 8)")
+    add_option(p, fixed, "--seed", type=non_negative, default=0, help="dataset seed in [0, 99) (default: 0)")
+    add_option(p, fixed, "--subtasks-per-episode", type=positive, default=4, help="subtasks chained per episode")
+    add_option(p, fixed, "--episodes-per-shard", type=positive, default=100, help="episodes per tar shard")
+    add_option(p, fixed, "--oracle", choices=["plan", "markov"], default="plan",
+               help="OGBench oracles: plan (smooth 'play' data, default) or markov (closed-loop)")
+    add_option(p, fixed, "--cameras", type=camera_list, default=None,
+               help=f"render these cameras each step, comma-separated (all: {','.join(og.CAMERAS)})")
+    add_option(p, fixed, "--image-size", type=positive, default=128, help="camera image height=width (default: 128)")
+    add_option(p, fixed, "--codec", choices=sorted(codecs.CODEC_IDS), default=codecs.DEFAULT_CODEC,
+               help=f"camera frame codec (default: {codecs.DEFAULT_CODEC}; jpeg needs no PyAV, png is lossless)")
+    add_option(p, fixed, "--overwrite", action="store_true", help="replace a non-empty --out directory")
+    add_option(p, fixed, "--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(**fixed)
+
+
+def run(args: Any) -> int:
+    """`dit-data generate ogbench ...`: generate, then print one summary line."""
+    start = time.perf_counter()
+    try:
+        manifest = generate_ogbench(
+            args.out, env=args.env, episodes=args.episodes, workers=args.workers, seed=args.seed,
+            subtasks_per_episode=args.subtasks_per_episode, episodes_per_shard=args.episodes_per_shard,
+            overwrite=args.overwrite, progress=not args.no_progress, oracle=args.oracle, cameras=args.cameras,
+            image_size=args.image_size, codec=args.codec,
+        )
+    except GenerationError as e:
+        raise SystemExit(f"dit-data: error: {e}") from None
+    prov = manifest["provenance"]
+    print(
+        f"wrote {manifest['num_episodes']} episodes ({manifest['num_frames']} frames; "
+        f"{sum(prov['subtask_failures'].values())} failed subtasks: {prov['episodes_truncated']} episodes "
+        f"truncated, {prov['episodes_dropped']} dropped) in {len(manifest['shards'])} shards to {args.out} "
+        f"in {time.perf_counter() - start:.1f} s ({prov['env_steps_per_second_per_worker']} steps/s/worker)"
+    )
+    return 0
+
+
+def from_config(root: str | Path, gen: Any) -> dict:
+    """The training job's `data.generate` (a GenerateConfig): OGBench scene play data into `root`."""
+    print(f"No dataset at {root}: generating OGBench scene play data ({gen.episodes} episodes of "
+          f"{gen.subtasks_per_episode} subtasks, {gen.workers} workers) ...", flush=True)
+    return generate_ogbench(root, env="scene", episodes=gen.episodes, workers=gen.workers, seed=gen.seed,
+                            subtasks_per_episode=gen.subtasks_per_episode, cameras=gen.cameras or None,
+                            image_size=gen.image_size, codec=gen.codec)

@@ -1,7 +1,7 @@
 """MetaWorld v3 (Sawyer) helpers shared by demo generation and evaluation.
 
-One place defines: the suites' task lists (MT10; wall3, the multimodal wall tasks of
-`dit_policy.envs.metaworld_wall`), the language instructions (train paraphrases and held-out
+One place defines: the MT10 task list (the wall tasks are in `dit_policy.envs.metaworld_wall`; the suites
+built on them are in `dit_policy.eval.suites`), the language instructions (train paraphrases and held-out
 paraphrases), how an environment is built with its goal observable, how a reset is seeded, each task's
 episode step limit, and the scripted expert of each task. Train and eval reset seeds come from disjoint
 integer ranges, so an evaluation never replays a goal seen in the demonstrations.
@@ -34,10 +34,6 @@ MT10_TASKS: tuple[str, ...] = (
     "window-open-v3",
     "window-close-v3",
 )
-
-# wall3: three tasks whose experts pass a wall by one of two routes, picked at random per episode (multimodal)
-SUITES: dict[str, tuple[str, ...]] = {"mt10": MT10_TASKS, "wall3": WALL_TASKS}
-MULTIMODAL_SUITES: frozenset[str] = frozenset({"wall3"})
 
 # task -> (train paraphrases, held-out paraphrases). Held-out ones never appear in demonstrations.
 INSTRUCTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
@@ -137,12 +133,6 @@ _SEED_OFFSET = {"train": 0, "eval": 1_000_000_000}
 # and train stays disjoint from eval (all seeds < 2**32, which env.seed accepts).
 _SEED_TASKS: tuple[str, ...] = (*sorted(MT10_TASKS), *WALL_TASKS)
 _SEED_GROUP = 2_000_000_000
-
-
-def suite_tasks(suite: str) -> tuple[str, ...]:
-    if suite not in SUITES:
-        raise ValueError(f"unknown MetaWorld suite '{suite}', expected one of {sorted(SUITES)}")
-    return SUITES[suite]
 
 
 def max_episode_steps(task: str) -> int:

@@ -63,22 +63,9 @@ def ensure_datasets(cfg: Config, accelerator: Accelerator) -> tuple[list[str], l
     in_use = not cfg.data.sources or any(Path(s.path) == root for s in cfg.data.sources)
     if in_use and accelerator.is_main_process and not (root / "manifest.json").is_file() and gen.enabled:
         t0 = time.time()
-        if gen.source == "ogbench":
-            from data_tools.ogbench_gen import generate_ogbench
+        from data_tools.generate import generator
 
-            print(f"No dataset at {root}: generating OGBench scene play data ({gen.episodes} episodes of "
-                  f"{gen.subtasks_per_episode} subtasks, {gen.workers} workers) ...", flush=True)
-            generate_ogbench(root, env="scene", episodes=gen.episodes, workers=gen.workers, seed=gen.seed,
-                             subtasks_per_episode=gen.subtasks_per_episode, cameras=gen.cameras or None,
-                             image_size=gen.image_size, codec=gen.codec)
-        else:
-            from data_tools.metaworld_gen import generate_metaworld
-
-            print(f"No dataset at {root}: generating MetaWorld {gen.suite} demos "
-                  f"({gen.episodes_per_task} episodes per task, {gen.workers} workers) ...", flush=True)
-            generate_metaworld(root, suite=gen.suite, episodes_per_task=gen.episodes_per_task,
-                               workers=gen.workers, seed=gen.seed, tasks=gen.tasks, cameras=gen.cameras or None,
-                               image_size=gen.image_size, codec=gen.codec)
+        generator(gen.source).from_config(root, gen)
         print(f"Generated {root} in {time.time() - t0:.1f} s", flush=True)
     accelerator.wait_for_everyone()
     if cfg.data.sources:

@@ -81,7 +81,7 @@ class MetaWorldSuite(Suite):
         self.name = name
         self._tasks = tuple(tasks)
         self.generate_name = generate_name
-        self.generate_defaults = {"suite": generate_name}
+        self.generate_defaults = {"suite": name}  # dit-data generate NAME: `generate_metaworld(suite=NAME)`
         self.max_steps = self.step_limit(self._tasks)
 
     def tasks(self) -> tuple[str, ...]:

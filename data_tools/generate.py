@@ -1,0 +1,85 @@
+"""`dit-data generate`: demo generators (scripted experts in a simulator), by source or by suite name.
+
+    dit-data generate metaworld --suite mt10 --episodes-per-task 50 --out data/mt10   # by source
+    dit-data generate metaworld-mt10 --episodes-per-task 50 --out data/mt10           # by suite name
+
+Sources (one module each, imported only when asked for):
+
+    metaworld   MetaWorld v3 scripted experts (Sawyer)           data_tools.metaworld_gen
+    ogbench     OGBench scene-v0 chains of oracle subtasks       data_tools.ogbench_gen
+
+Every module defines `NAME`, `HELP`, `add_arguments(parser, fixed)` (its CLI options, leaving out the dests
+in `fixed`, which become the parser's defaults), `run(args) -> exit code` and
+`from_config(root, gen: GenerateConfig) -> manifest` (the training job's `data.generate`). A suite names its
+source in `Suite.generator` and fixes some of its options in `Suite.generate_defaults` (e.g. its task list),
+so `dit-data generate SUITE` is that source with the suite's options fixed. `dit-data`'s parser imports every
+generator module, so they import their simulators lazily.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from collections.abc import Mapping
+from types import ModuleType
+from typing import Any
+
+GENERATORS: dict[str, str] = {
+    "metaworld": "data_tools.metaworld_gen",
+    "ogbench": "data_tools.ogbench_gen",
+}
+
+__all__ = ["GENERATORS", "add_option", "camera_list", "generator", "generator_of", "non_negative", "positive"]
+
+
+def generator(source: str) -> ModuleType:
+    """The generator module of `source`, imported on first use; ValueError for an unknown one."""
+    if source not in GENERATORS:
+        raise ValueError(f"unknown demo generator '{source}', expected one of {list(GENERATORS)}")
+    return importlib.import_module(GENERATORS[source])
+
+
+def generator_of(name: str) -> tuple[ModuleType, dict[str, Any]]:
+    """(generator module, fixed options) of `name`: a source, or a registered suite with a generator."""
+    if name in GENERATORS:
+        return generator(name), {}
+    from dit_policy.eval.suites import get_suite, list_suites
+
+    if name not in list_suites():
+        raise ValueError(f"unknown generator or suite '{name}', expected a source {list(GENERATORS)} or a "
+                         f"suite {list_suites()}")
+    suite = get_suite(name)
+    if suite.generator is None:
+        raise ValueError(f"suite '{name}' has no demo generator")
+    return generator(suite.generator), dict(suite.generate_defaults)
+
+
+# --- argparse helpers the generator modules share ---------------------------------------------------------
+
+
+def positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def non_negative(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def camera_list(text: str) -> list[str]:
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("expected comma-separated camera names, e.g. corner2,gripperPOV")
+    return names
+
+
+def add_option(parser: argparse.ArgumentParser, fixed: Mapping[str, Any], flag: str, **kwargs: Any) -> None:
+    """`parser.add_argument(flag, **kwargs)` unless its dest is one of the `fixed` options."""
+    dest = kwargs.get("dest") or flag.lstrip("-").replace("-", "_")
+    if dest not in fixed:
+        parser.add_argument(flag, **kwargs)
