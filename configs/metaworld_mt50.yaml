@@ -4,7 +4,7 @@
 # the EMA weights on unseen goals with train and held-out paraphrases and the instruction swap.
 # Sized for a 2-core CPU: the trunk and batch of configs/default.yaml (MT10, 2000 steps in ~9 min) run 6x as
 # many steps, ~55 min of training; 5000 demos (~80 steps each) are 5x MT10's data, so the epochs stay alike.
-# The evaluation runs 100 episodes at a time (each has its own ~23 MB env).
+# Its evaluation runs 100 episodes at a time (the suite's default: each has its own ~23 MB env).
 name: mt50
 logger: wandb
 data:
@@ -37,4 +37,3 @@ eval:
   episodes_per_task: 10
   seed: 0
   workers: 2
-  max_concurrent: 100

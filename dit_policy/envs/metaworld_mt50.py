@@ -1,8 +1,9 @@
 """MetaWorld v3 MT50: its 50 task names (as metaworld 3.1.1 lists them in `metaworld.env_dict.MT50_V3`) and
 the language instructions of the 37 tasks that neither MT10 nor wall3 already has.
 
-`metaworld_env` merges these into its `SUITES` ("mt50") and `INSTRUCTIONS`; MT10's ten tasks and the three
-wall tasks keep the instructions (and reset seeds) they already had, so MT10 and wall3 data stay valid.
+`metaworld_env` merges these into its `INSTRUCTIONS` and gives the 37 their own reset-seed block; MT10's ten
+tasks and the three wall tasks keep the instructions and seeds they already had, so MT10 and wall3 data stay
+valid. The suite itself is `dit_policy.eval.suites.mt50` ("metaworld-mt50", demos under the name "mt50").
 Every task is built the cheap way, one goal-observable env per task (`metaworld_env.make_env`), never
 through `metaworld.MT50()` (about 47 s to build all 50 task sets).
 

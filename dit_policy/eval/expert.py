@@ -5,6 +5,9 @@ held-out paraphrases), and calls that task's scripted expert on the latest state
 the instruction, not the scene: under the instruction-swap check it runs task B's expert in task A's
 scene.
 
+With `single_route_walls=True` (suite metaworld-mt50) it runs MetaWorld's own experts on the wall tasks too
+(one fixed route each); by default it refuses them.
+
 `MultimodalExpertPolicy` adds the wall tasks' experts (`metaworld_wall`), which take one of two routes per
 episode: the route is drawn from the episode's own generator (the runner passes one per episode, seeded from
 the episode), once, on the episode's first step, and kept for the generator's lifetime.
