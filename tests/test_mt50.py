@@ -12,20 +12,21 @@ import numpy as np
 import pytest
 import torch
 
+from data_tools.metaworld_gen import metaworld_suite
 from data_tools.shards import read_dataset
 from dit_policy.envs import metaworld_env as mw
 from dit_policy.envs.metaworld_mt50 import MT50_INSTRUCTIONS, MT50_TASKS
 from dit_policy.envs.metaworld_wall import WALL_TASKS
 from dit_policy.eval import runner
 from dit_policy.eval.expert import ExpertPolicy, instruction_to_task
-from dit_policy.eval.suites import resolve_tasks
+from dit_policy.eval.suites import get_suite, list_suites, resolve_tasks
 
 
 def test_mt50_tasks_are_metaworlds_own_list() -> None:
     import metaworld.env_dict as env_dict  # the task list only: no benchmark object is built
 
     assert MT50_TASKS == tuple(env_dict.MT50_V3) and len(set(MT50_TASKS)) == 50
-    assert mw.suite_tasks("mt50") == MT50_TASKS == resolve_tasks("metaworld-mt50")
+    assert resolve_tasks("metaworld-mt50") == MT50_TASKS == metaworld_suite("mt50").tasks()
     assert set(mw.MT10_TASKS) | set(WALL_TASKS) | set(MT50_INSTRUCTIONS) == set(MT50_TASKS)
     assert not set(MT50_INSTRUCTIONS) & (set(mw.MT10_TASKS) | set(WALL_TASKS))  # MT10/wall3 keep theirs
 
@@ -92,12 +93,23 @@ def test_one_single_task_env_runs_its_expert_to_success() -> None:
     assert ok and np.isfinite(obs).all()
 
 
+def test_the_registered_suite() -> None:
+    suite = get_suite("metaworld-mt50")
+    assert "metaworld-mt50" in list_suites() and suite.tasks() == MT50_TASKS and suite.generate_name == "mt50"
+    assert suite.max_steps == mw.WALL_MAX_EPISODE_STEPS  # its tasks' longest limit, the wall tasks'
+    assert suite.default_max_concurrent == 100 and not suite.route_experts
+    assert all(suite.instructions(t) == mw.INSTRUCTIONS[t] for t in MT50_TASKS)
+    assert isinstance(suite.expert(), ExpertPolicy)
+
+
 def test_single_route_expert_policy_runs_metaworlds_wall_expert() -> None:
     task = "push-wall-v3"
     env = mw.make_env(task)
     state = mw.reset(env, mw.episode_seed("eval", 0, task, 0))
     text = mw.INSTRUCTIONS[task][1][0]  # a held-out paraphrase names the task too
-    action = ExpertPolicy(single_route_walls=True).predict_action_chunk(
+    with pytest.raises(ValueError, match="MultimodalExpertPolicy"):  # the default refuses the wall tasks
+        ExpertPolicy().predict_action_chunk({"state": torch.from_numpy(state)[None, None]}, [text])
+    action = get_suite("metaworld-mt50").expert().predict_action_chunk(
         {"state": torch.from_numpy(state)[None, None]}, [text])  # (1, 1, 4)
     expected = mw.make_expert(task, routes=False).get_action(state.astype(np.float64))
     np.testing.assert_allclose(action[0, 0].numpy(), expected, rtol=1e-6, atol=1e-6)

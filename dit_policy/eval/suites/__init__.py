@@ -98,6 +98,7 @@ def evaluate(policy: ChunkPolicy, suite: str | None = None, **options: Any) -> d
 # --- the registry: one line per suite -------------------------------------------------------------------
 register_suite("metaworld-mt10", "dit_policy.eval.suites.mt10")
 register_suite("metaworld-wall3", "dit_policy.eval.suites.wall3")
+register_suite("metaworld-mt50", "dit_policy.eval.suites.mt50")
 register_suite("ogbench-scene", "dit_policy.eval.suites.ogbench_scene")
 
 DEFAULT_SUITE = list_suites()[0]
