@@ -465,7 +465,7 @@ def run(args: Any) -> int:
 
 def from_config(root: str | Path, gen: Any) -> dict:
     """The training job's `data.generate` (a GenerateConfig): MetaWorld demos of `gen.suite` into `root`."""
-    print(f"No dataset at {root}: generating MetaWorld {gen.suite} demos "
+    print(f"No dataset at {root}: generating MetaWorld {metaworld_suite(gen.suite).generate_name} demos "
           f"({gen.episodes_per_task} episodes per task, {gen.workers} workers) ...", flush=True)
     return generate_metaworld(root, suite=gen.suite, episodes_per_task=gen.episodes_per_task,
                               workers=gen.workers, seed=gen.seed, tasks=gen.tasks, cameras=gen.cameras or None,

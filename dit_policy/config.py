@@ -13,6 +13,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from dit_policy.diffusion import OBJECTIVES, T_DENSITIES
+from dit_policy.eval.suites import DEFAULT_SUITE
 from dit_policy.models.vision import VisionConfig
 
 NORM_MODES = ("mean_std", "min_max", "quantile", "identity")
@@ -36,7 +37,8 @@ class GenerateConfig:
     Args:
         enabled: generate demos into `data.root` if it holds no manifest.json.
         source: metaworld (scripted experts per task) | ogbench (scene-v0 chains of oracle subtasks).
-        suite: MetaWorld suite name (e.g. mt10).
+        suite: the suite whose demos to generate (metaworld: a registered suite or its short name, e.g. mt10;
+            null = the default suite); `dit_policy.eval.suites`.
         episodes_per_task: successful expert episodes per task.
         workers: parallel generator processes.
         seed: generation seed (reset seeds are disjoint from evaluation's).
@@ -51,7 +53,7 @@ class GenerateConfig:
 
     enabled: bool = False
     source: str = "metaworld"
-    suite: str = "mt10"
+    suite: str | None = None
     episodes_per_task: int = 50
     workers: int = 2
     seed: int = 0
@@ -396,18 +398,18 @@ class EvalConfig:
 
     Args:
         after_train: evaluate the final EMA checkpoint when training ends.
-        suite: evaluation suite (metaworld-mt10).
+        suite: evaluation suite, a name registered in `dit_policy.eval.suites` (`dit-eval --list-suites`).
         episodes_per_task: rollouts per task.
         seed: evaluation seed (its reset seeds never overlap training demos).
         workers: env worker processes.
         heldout: also evaluate with held-out instruction paraphrases.
         swap: also run the instruction-swap check.
         tasks: a subset of the suite's tasks (null = all), like dit-eval's --tasks; checked before training.
-        max_steps: env step limit per episode (per subtask on ogbench-scene); null = the suite's.
+        max_steps: env step limit per episode (per subtask of a chain); null = the suite's.
     """
 
     after_train: bool = False
-    suite: str = "metaworld-mt10"
+    suite: str = DEFAULT_SUITE
     episodes_per_task: int = 10
     seed: int = 0
     workers: int = 2

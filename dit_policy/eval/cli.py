@@ -180,7 +180,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
                 f"--inference-steps {args.inference_steps} ignored",
                 file=sys.stderr,
             )
-    from dit_policy.eval.runner import use_embodiment
+    from dit_policy.eval.embodiment import use_embodiment
 
     try:
         with use_embodiment(policy, suite.embodiment["name"]):

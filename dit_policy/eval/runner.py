@@ -37,14 +37,13 @@ context per size) are built on first use and closed when the env is next assigne
 
 from __future__ import annotations
 
-import contextlib
 import inspect
 import multiprocessing as mp
 import pickle
 import signal
 import traceback
 import zlib
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
 from multiprocessing.process import BaseProcess
@@ -53,36 +52,11 @@ from typing import Any, Protocol
 import numpy as np
 
 from dit_policy.envs.backend import EnvBackend
+from dit_policy.eval.embodiment import use_embodiment  # noqa: F401 - re-exported: runner.use_embodiment
 
 View = tuple[str, int]  # (camera, size)
 Frames = dict[View, np.ndarray]  # (camera, size) -> uint8 [size, size, 3]
 
-
-
-@contextlib.contextmanager
-def use_embodiment(policy: Any, name: str) -> Iterator[None]:
-    """Select embodiment `name` on a multi-robot policy for the block, and restore the previous one after.
-
-    A policy that names its robots (`embodiment_names`, or a single `embodiment["name"]`) must serve `name`,
-    else ValueError; a policy that names none (a test double) is taken to serve it.
-    """
-    names = getattr(policy, "embodiment_names", None)
-    if names is None:
-        emb = getattr(policy, "embodiment", None)
-        names = [emb["name"]] if isinstance(emb, dict) and "name" in emb else []
-    if list(names) and name not in list(names):
-        raise ValueError(
-            f"{type(policy).__name__} does not serve the embodiment '{name}' (it serves {list(names)})"
-        )
-    select = getattr(policy, "select_embodiment", None)
-    previous = getattr(policy, "active", None)
-    if select is not None:
-        select(name)
-    try:
-        yield
-    finally:
-        if select is not None and previous is not None and previous != name:
-            select(previous)
 
 class ChunkPolicy(Protocol):
     """What the runner needs from a policy (see `dit_policy.models.policy.Policy`)."""

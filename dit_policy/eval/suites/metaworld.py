@@ -19,6 +19,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from dit_policy.envs import metaworld_env as mw
+from dit_policy.eval.embodiment import use_embodiment
 from dit_policy.eval.metrics import base_report, check_counts, mean, rates
 from dit_policy.eval.report import write_report
 from dit_policy.eval.runner import (
@@ -28,7 +29,6 @@ from dit_policy.eval.runner import (
     EpisodeResult,
     policy_views,
     run_episodes,
-    use_embodiment,
 )
 from dit_policy.eval.suite import EvalOptions, Suite
 from dit_policy.eval.video import video_name, write_video

@@ -28,9 +28,10 @@ import numpy as np
 from dit_policy.envs import ogbench_env as og
 from dit_policy.envs import ogbench_oracle as oracle_mod
 from dit_policy.envs.ogbench_backend import HOLD_STEPS, SceneBackend, chain_env_task
+from dit_policy.eval.embodiment import use_embodiment
 from dit_policy.eval.metrics import base_report, check_counts, mean
 from dit_policy.eval.report import write_report
-from dit_policy.eval.runner import EnvPool, Episode, run_episodes, use_embodiment
+from dit_policy.eval.runner import EnvPool, Episode, run_episodes
 from dit_policy.eval.suite import EvalOptions, Suite
 
 NAME = "ogbench-scene"
