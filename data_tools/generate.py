@@ -11,7 +11,7 @@ Sources (one module each, imported only when asked for):
 Every module defines `NAME`, `HELP`, `add_arguments(parser, fixed)` (its CLI options, leaving out the dests
 in `fixed`, which become the parser's defaults), `run(args) -> exit code` and
 `from_config(root, gen: GenerateConfig) -> manifest` (the training job's `data.generate`). A suite names its
-source in `Suite.generator` and fixes some of its options in `Suite.generate_defaults` (e.g. its task list),
+source (or its own generator module's dotted path) in `Suite.generator` and fixes some of its options in `Suite.generate_defaults` (e.g. its task list),
 so `dit-data generate SUITE` is that source with the suite's options fixed. `dit-data`'s parser imports every
 generator module, so they import their simulators lazily.
 """
@@ -33,10 +33,16 @@ __all__ = ["GENERATORS", "add_option", "camera_list", "generator", "generator_of
 
 
 def generator(source: str) -> ModuleType:
-    """The generator module of `source`, imported on first use; ValueError for an unknown one."""
-    if source not in GENERATORS:
-        raise ValueError(f"unknown demo generator '{source}', expected one of {list(GENERATORS)}")
-    return importlib.import_module(GENERATORS[source])
+    """The generator module of `source` (a name in GENERATORS, or a dotted module path, e.g. a suite's own
+    generator that no source name points at), imported on first use; ValueError for an unknown one."""
+    if source in GENERATORS:
+        return importlib.import_module(GENERATORS[source])
+    if "." in source:
+        try:
+            return importlib.import_module(source)
+        except ImportError as e:
+            raise ValueError(f"demo generator module '{source}' cannot be loaded ({type(e).__name__}: {e})") from None
+    raise ValueError(f"unknown demo generator '{source}', expected one of {list(GENERATORS)}")
 
 
 def generator_of(name: str) -> tuple[ModuleType, dict[str, Any]]:

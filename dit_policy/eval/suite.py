@@ -79,7 +79,7 @@ class Suite:
             multi-robot policy.
         max_steps: the default env step limit of one episode (of one goal, for chains).
         generator: the `dit-data generate` source that writes this suite's demos (a name in
-            `data_tools.generate.GENERATORS`), or None when the suite has no demo generator.
+            `data_tools.generate.GENERATORS`, or a generator module's dotted path), or None for none.
         generate_defaults: the generator options this suite fixes (e.g. its task list), as argparse dests.
         default_max_concurrent: episodes in flight when the caller sets none (None: all of one evaluation).
     """
