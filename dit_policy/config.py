@@ -404,6 +404,8 @@ class EvalConfig:
         swap: also run the instruction-swap check.
         tasks: a subset of the suite's tasks (null = all), like dit-eval's --tasks; checked before training.
         max_steps: env step limit per episode (per subtask on ogbench-scene); null = the suite's.
+        calvin_chains: also run this many CALVIN-protocol chains (dit-eval's --calvin-chains; suites with
+            instruction chains only, ogbench-scene); 0 = none.
     """
 
     after_train: bool = False
@@ -415,9 +417,11 @@ class EvalConfig:
     swap: bool = True
     tasks: list[str] | None = None
     max_steps: int | None = None
+    calvin_chains: int = 0
 
     def __post_init__(self) -> None:
         _check(self.episodes_per_task >= 1, "eval.episodes_per_task", "must be >= 1")
+        _check(0 <= self.calvin_chains <= 1_000_000, "eval.calvin_chains", "must be in [0, 1000000]")
         _check(0 <= self.seed < 99, "eval.seed", "must be in [0, 99)")
         _check(self.workers >= 1, "eval.workers", "must be >= 1")
         _check(self.max_steps is None or self.max_steps >= 1, "eval.max_steps", "must be >= 1")

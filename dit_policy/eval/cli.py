@@ -5,6 +5,7 @@
     dit-eval --policy expert --suite metaworld-mt10 --out /tmp/eval_expert    # the suite's upper bound
     dit-eval --policy expert --tasks reach-v3 --videos 2 --out /tmp/eval_videos  # + mp4s in OUT/videos/
     dit-eval --policy expert --suite ogbench-scene --tasks open_drawer,lock_window --episodes-per-task 5
+    dit-eval --policy expert --suite ogbench-scene --calvin-chains 50 --out /tmp/eval_calvin  # + CALVIN chains
     dit-eval --policy expert --suite metaworld-wall3 --out /tmp/eval_wall   # + the routes around the wall
 
 Bad input (missing checkpoint, unknown suite or task, out-of-range counts) exits with one line
@@ -45,6 +46,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-heldout", action="store_true", help="skip the held-out paraphrase evaluation")
     p.add_argument("--no-swap", action="store_true", help="skip the instruction-swap check")
     p.add_argument("--no-chains", action="store_true", help="ogbench-scene: skip the eval-task chains")
+    p.add_argument(
+        "--calvin-chains",
+        type=int,
+        nargs="?",
+        const=50,
+        default=0,
+        metavar="N",
+        help="ogbench-scene: also run N CALVIN-protocol chains of 5 subtasks (default N when given: 50; CALVIN "
+        "uses 1000), 240 steps per subtask; with --out they resume from OUT/calvin_chains.jsonl",
+    )
     p.add_argument("--tasks", help="comma-separated subset of the suite's tasks, e.g. reach-v3,push-v3")
     p.add_argument(
         "--inference-steps",
@@ -125,6 +136,10 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         raise _error(
             f"--videos must be in [0, --episodes-per-task={args.episodes_per_task}], got {args.videos}"
         )
+    if not 0 <= args.calvin_chains <= 1_000_000:
+        raise _error(f"--calvin-chains must be in [0, 1000000], got {args.calvin_chains}")
+    if args.calvin_chains and args.suite != "ogbench-scene":
+        raise _error(f"--calvin-chains needs --suite ogbench-scene, got '{args.suite}'")
     if args.videos and args.suite == "ogbench-scene":
         raise _error("--videos is not supported on ogbench-scene yet")
     if args.videos and not args.out:
@@ -168,6 +183,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         heldout=not args.no_heldout,
         swap=not args.no_swap,
         chains=not args.no_chains,
+        calvin_chains=args.calvin_chains,
         tasks=tasks,
         progress=not args.no_progress,
         checkpoint=name,

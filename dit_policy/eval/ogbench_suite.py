@@ -33,6 +33,7 @@ import numpy as np
 
 from dit_policy.envs import ogbench_env as og
 from dit_policy.envs import ogbench_oracle as oracle_mod
+from dit_policy.eval import chains as calvin_protocol
 from dit_policy.eval.runner import use_embodiment
 
 SUITE = "ogbench-scene"
@@ -56,6 +57,9 @@ def chain_env_task(task_id: int) -> str:
 
 def _goals(env_task: str) -> tuple[list[str], int | None]:
     """(subtask chain, OGBench task id or None) of a backend env task."""
+    calvin = calvin_protocol.parse_env_task(env_task)
+    if calvin is not None:
+        return calvin, None
     if env_task in og.SUBTASKS:
         return [env_task], None
     if env_task.startswith("task") and env_task[4:].isdigit() and int(env_task[4:]) in og.EVAL_TASKS:
@@ -79,6 +83,8 @@ class _SceneSlot:
     def aim(self, env_task: str) -> None:
         """Give the slot the goals of `env_task` (a subtask or a chain); the next reset starts it."""
         self.goals, self.task_id = _goals(env_task)
+        # a CALVIN-protocol chain starts from the reset's own scene
+        self.from_reset = env_task.startswith(calvin_protocol.ENV_TASK_PREFIX)
         self.stage = 0
         self.held = 0  # consecutive steps the current goal's check has held
 
@@ -102,12 +108,12 @@ class _Backend:
 
     @staticmethod
     def reset(slot: _SceneSlot, seed: int) -> np.ndarray:
-        og.reset(slot.env, seed)
+        state, _ = og.reset(slot.env, seed)
         slot.stage = slot.held = 0
-        if slot.task_id is None:
-            state, _ = og.set_scene(slot.env, **PREREQUISITES[slot.goals[0]])
-        else:
+        if slot.task_id is not None:
             state, _ = og.set_eval_task_scene(slot.env, slot.task_id)
+        elif not slot.from_reset:
+            state, _ = og.set_scene(slot.env, **PREREQUISITES[slot.goals[0]])
         return state
 
     @staticmethod
@@ -118,12 +124,11 @@ class _Backend:
         if slot.stage >= len(slot.goals):
             return state, False
         ok = og.subtask_success(slot.env, slot.goals[slot.stage])
-        if slot.task_id is not None:
-            if slot.stage == len(slot.goals) - 1:
-                ok = ok and og.eval_task_goal_reached(slot.env, slot.task_id)
-            else:
-                slot.held = slot.held + 1 if ok else 0
-                ok = slot.held >= HOLD_STEPS
+        if slot.stage < len(slot.goals) - 1:
+            slot.held = slot.held + 1 if ok else 0
+            ok = slot.held >= HOLD_STEPS
+        elif slot.task_id is not None:
+            ok = ok and og.eval_task_goal_reached(slot.env, slot.task_id)
         if ok:
             slot.stage += 1
             slot.held = 0
@@ -293,8 +298,14 @@ def evaluate_ogbench(
     checkpoint: str | None = None,
     max_concurrent: int | None = None,
     max_steps: int | None = None,
+    calvin_chains: int = 0,
+    calvin_max_steps: int | None = None,
 ) -> dict[str, Any]:
     """Run the ogbench-scene suite (see the module doc); return (and optionally write) the report.
+
+    With `calvin_chains` > 0 it also runs that many CALVIN-protocol chains (`dit_policy.eval.chains`, its
+    per-subtask step limit `calvin_max_steps`, default CALVIN's 12 s = 240 steps) into report["calvin"]
+    (else None); their per-chain results go to out_dir/calvin_chains.jsonl, from which a rerun resumes.
 
     Returns the MetaWorld report format (`suites.evaluate`) with "suite": "ogbench-scene", the subtasks
     as "tasks", "instruction_swap": None, and "chains": {"episodes_per_task", "avg_len", "success",
@@ -315,13 +326,24 @@ def evaluate_ogbench(
         unknown = [c for c in getattr(policy, "cameras", None) or [] if c not in og.CAMERAS]
     if unknown:
         raise ValueError(f"the policy's UR5e camera(s) {unknown} are not OGBench scene cameras {list(og.CAMERAS)}")
+    if calvin_chains < 0:
+        raise ValueError(f"calvin_chains must be >= 0, got {calvin_chains}")
     kinds = ["main"] + (["heldout"] if heldout else []) + (["chains"] if chains and task_ids else [])
+    kinds += ["calvin"] if calvin_chains else []
+    calvin = None
     t_start = time.perf_counter()
     wall: dict[str, float] = {}
     runs: dict[str, list] = {}
     with use_embodiment(policy, EMBODIMENT_NAME), EnvPool(workers, backend="ogbench") as pool:
         for kind in kinds:
             t0 = time.perf_counter()
+            if kind == "calvin":
+                calvin = calvin_protocol.run_chains(
+                    policy, pool, calvin_chains, seed, out_dir, calvin_max_steps,
+                    max_concurrent or DEFAULT_MAX_CONCURRENT, progress, checkpoint,
+                )
+                wall[kind] = time.perf_counter() - t0
+                continue
             if kind == "chains":
                 episodes = build_chain_episodes(task_ids, episodes_per_task, seed)
             else:
@@ -359,6 +381,7 @@ def evaluate_ogbench(
             "success": _mean([r.success for r in runs["chains"]]),
             "per_task": per_task,
         }
+    report["calvin"] = calvin
     report["wall_s"] = wall
     report["videos"] = {}
     report["episodes"] = [

@@ -49,7 +49,10 @@ def format_table(report: dict[str, Any]) -> str:
 
     sep = "-" * len(line(header))
     out = [_title(report), line(header), sep, *map(line, rows[:-1]), sep, line(rows[-1])]
-    return "\n".join(out + _chain_lines(report, markdown=False) + _route_lines(report, markdown=False))
+    from dit_policy.eval.chains import format_calvin
+
+    lines = _chain_lines(report, markdown=False) + format_calvin(report.get("calvin"), markdown=False)
+    return "\n".join(out + lines + _route_lines(report, markdown=False))
 
 
 def _chain_lines(report: dict[str, Any], markdown: bool) -> list[str]:
@@ -117,6 +120,9 @@ def format_markdown(report: dict[str, Any]) -> str:
     _, s, h, w = _mean_row(report)
     lines.append(f"| **mean** | **{_fmt(s)}** | **{_fmt(h)}** | **{_fmt(w)}** |")
     lines += _chain_lines(report, markdown=True)
+    from dit_policy.eval.chains import format_calvin
+
+    lines += format_calvin(report.get("calvin"), markdown=True)
     lines += _route_lines(report, markdown=True)
     if report.get("wall_s"):
         lines += ["", "wall time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in report["wall_s"].items())]

@@ -547,6 +547,7 @@ def run_episodes(
     video_view: View | None = None,
     backend: str = "metaworld",
     keep_states: bool = False,
+    on_result: Callable[[int, EpisodeResult], None] | None = None,
 ) -> list[EpisodeResult]:
     """Evaluate `policy` on `episodes` with receding-horizon control. Results are in `episodes` order.
 
@@ -563,6 +564,8 @@ def run_episodes(
         video_view: (camera, size) of the recorded videos; needed when `record` marks any episode.
         backend: env backend of the pool made when `pool` is None ("metaworld" or "ogbench").
         keep_states: keep every episode's states (`EpisodeResult.states`, float32 [steps + 1, S]).
+        on_result: called as on_result(j, result) the moment episode `episodes[j]` ends (e.g. to save
+            it, so an interrupted evaluation can resume).
     """
     _check_horizons(policy)
     if max_steps < 1:
@@ -586,6 +589,7 @@ def run_episodes(
                 record=record,
                 video_view=video_view,
                 keep_states=keep_states,
+                on_result=on_result,
             )
     from tqdm.auto import tqdm
 
@@ -609,6 +613,8 @@ def run_episodes(
                 results[start + i] = EpisodeResult(
                     ep.task, ep.env_task, ep.instruction, ep.seed, ok, n_steps, frames, completed, states
                 )
+                if on_result is not None:
+                    on_result(start + i, results[start + i])
                 bar.update(1)
 
             wave_record = record[start : start + size] if record is not None else None

@@ -179,6 +179,7 @@ def evaluate(
     video_size: int | None = None,
     video_fps: int = 30,
     chains: bool = True,
+    calvin_chains: int = 0,
 ) -> dict[str, Any]:
     """Run the suite's main, held-out and instruction-swap evaluations; return (and optionally write) a report.
 
@@ -204,6 +205,8 @@ def evaluate(
         video_size: video frame size in pixels (default: the policy's image size, else 224).
         video_fps: frame rate of the videos (the env runs at 80 steps/s).
         chains: ogbench-scene only: also run the chains of OGBench's five eval tasks.
+        calvin_chains: ogbench-scene only: also run this many CALVIN-protocol chains (`dit_policy.eval.chains`;
+            report["calvin"]); 0 runs none.
 
     Returns:
         {"suite", "tasks", "mean_success", "ci95", "per_task", "episodes_per_task", "num_episodes",
@@ -231,7 +234,10 @@ def evaluate(
             checkpoint=checkpoint,
             max_concurrent=max_concurrent,
             max_steps=max_steps,
+            calvin_chains=calvin_chains,
         )
+    if calvin_chains:
+        raise ValueError(f"CALVIN-protocol chains run on '{OGBENCH_SUITE}' only, not on '{suite}'")
     task_list = resolve_tasks(suite, tasks)
     _check_counts(episodes_per_task, seed)
     max_steps = max(max_episode_steps(t) for t in task_list) if max_steps is None else max_steps
