@@ -97,10 +97,11 @@ def test_seeded_draw_is_reproducible_and_prefix_stable() -> None:
 
 
 def test_start_states_come_from_the_real_reset_and_the_backend_resets_the_same_scene() -> None:
-    from dit_policy.eval.ogbench_suite import BACKEND
+    from dit_policy.envs.ogbench_backend import SceneBackend, parse_reset_chain
 
     env = og.make_env()
-    slot = BACKEND.make_env(ch.env_task(["lock_drawer"]))
+    backend = SceneBackend()
+    slot = backend.make_env(ch.env_task(["lock_drawer"]))
     try:
         for i in range(3):
             seed = ch.chain_seed(0, i)
@@ -109,17 +110,17 @@ def test_start_states_come_from_the_real_reset_and_the_backend_resets_the_same_s
             assert start == ch.symbolic_state(scene)
             assert list(ch.feasible(start)) == og.feasible_subtasks(scene)  # the representative agrees
             ref = og.reset(env, seed)[0]
-            BACKEND.retarget(slot, ch.env_task(["move_cube_left", "lock_drawer"]))
-            state = BACKEND.reset(slot, seed)  # a reused env, no prerequisites: the reset's own scene
+            backend.retarget(slot, ch.env_task(["move_cube_left", "lock_drawer"]))
+            state = backend.reset(slot, seed)  # a reused env, no prerequisites: the reset's own scene
             np.testing.assert_allclose(state, ref, atol=1e-6)
             assert ch.symbolic_state(og.scene_state(slot.env)) == start
-            BACKEND.step(slot, np.zeros(5, np.float32))  # dirty the env before its next reset
+            backend.step(slot, np.zeros(5, np.float32))  # dirty the env before its next reset
     finally:
         env.close()
         slot.env.close()
     with pytest.raises(ValueError, match="unknown subtask"):
-        ch.parse_env_task("calvin:open_drawer,fly")
-    assert ch.parse_env_task("task1") is None
+        parse_reset_chain("calvin:open_drawer,fly")
+    assert parse_reset_chain("task1") is None
 
 
 def _rec(subtasks: list[str], completed: int) -> dict[str, Any]:

@@ -14,7 +14,8 @@ Here, on the ogbench-scene suite:
                   of a representative scene of the state (`representative`); its effect is `EFFECTS`.
   start           chain i resets the scene with eval seed `episode_seed("eval", seed, 6_000_000 + i)` (the
                   data-collection reset randomizes locks, drawer, window and cube) and starts from that
-                  reset's symbolic state; the workers run the same reset (env task "calvin:<subtasks>").
+                  reset's symbolic state; the workers run the same reset (the backend's env task
+                  "calvin:<subtasks>", `ogbench_backend.reset_chain_env_task`).
   draw            uniform over every valid 5-subtask sequence from the start state, the distribution of
                   CALVIN's rejection sampling (`np.random.choice(tasks, 5, replace=False)` until valid), drawn
                   exactly from the enumerated sequences with `np.random.default_rng([seed, i])`: chain i does
@@ -22,7 +23,7 @@ Here, on the ogbench-scene suite:
   step limit      CALVIN gives each subtask 360 steps at 30 Hz (12 s); the scene runs at 20 Hz (control
                   timestep 0.05 s), so 12 s = 240 steps (`calvin_step_limit`).
   success         a subtask's success check; every goal but the chain's last must hold for
-                  `ogbench_suite.HOLD_STEPS` steps in a row (a drawer pushed within tolerance is still
+                  `ogbench_backend.HOLD_STEPS` steps in a row (a drawer pushed within tolerance is still
                   moving), inside the subtask's budget, before the next instruction is given.
   instructions    train paraphrase i (round-robin) of every subtask of chain i.
   avg_len CI      normal approximation: mean +- 1.96 * sd / sqrt(n) (sample sd), clipped to [0, 5].
@@ -46,11 +47,11 @@ from typing import Any
 import numpy as np
 
 from dit_policy.envs import ogbench_env as og
+from dit_policy.envs.ogbench_backend import HOLD_STEPS, reset_chain_env_task
 
 CHAIN_LENGTH = 5
 DEFAULT_CHAINS = 50  # CALVIN evaluates 1000; 50 fits this CPU
 CALVIN_STEPS, CALVIN_FPS = 360, 30  # CALVIN's per-subtask budget (EP_LEN) and control rate
-ENV_TASK_PREFIX = "calvin:"
 RESULTS_FILE = "calvin_chains.jsonl"
 _SEED_OFFSET = 6_000_000  # chain reset seeds: disjoint from the suite's subtask and OGBench-task episodes
 CI_METHOD = "normal approximation: mean +- 1.96 sd/sqrt(n), clipped to [0, chain length]"
@@ -215,20 +216,7 @@ class ChainSpec:
 
 def env_task(subtasks: Sequence[str]) -> str:
     """The OGBench backend's env task of a chain: the reset's own scene, then these goals in turn."""
-    return ENV_TASK_PREFIX + ",".join(subtasks)
-
-
-def parse_env_task(name: str) -> list[str] | None:
-    """The subtasks of a chain env task (`env_task`), None if `name` is not one; ValueError if malformed."""
-    if not name.startswith(ENV_TASK_PREFIX):
-        return None
-    subtasks = name.removeprefix(ENV_TASK_PREFIX).split(",")
-    bad = [t for t in subtasks if t not in og.SUBTASKS]
-    if bad:
-        raise ValueError(
-            f"chain env task '{name}' has unknown subtask(s) {bad}, expected some of {list(og.SUBTASKS)}"
-        )
-    return subtasks
+    return reset_chain_env_task(subtasks)
 
 
 def chain_seed(seed: int, index: int) -> int:
@@ -386,8 +374,8 @@ def run_chains(
     specs: Sequence[ChainSpec] | None = None,
 ) -> dict[str, Any]:
     """Run CALVIN-protocol chains on an OGBench `EnvPool` (chains spread over its workers); return the
-    report section: `score` figures plus "protocol", "seed", "max_steps", "fps", "results_file", "resumed"
-    (chains read back from the file) and "chains" (every record).
+    report section: `score` figures plus "protocol", "seed", "chain_length", "max_steps", "hold_steps",
+    "fps", "results_file", "resumed" (chains read back from the file) and "chains" (every record).
 
     With `out_dir`, each finished chain is appended to out_dir/RESULTS_FILE at once and a rerun skips the
     chains already there. `specs` replaces the default plan (`plan_chains(n_chains, seed)`).
@@ -427,6 +415,7 @@ def run_chains(
         "seed": seed,
         "chain_length": length,
         "max_steps": max_steps,
+        "hold_steps": HOLD_STEPS,
         "fps": og.EMBODIMENT["fps"],
         **score(records, length),
         "results_file": str(path) if path is not None else None,
