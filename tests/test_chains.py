@@ -146,7 +146,8 @@ def test_scoring_by_hand() -> None:
     assert per["close_window"] == {"attempts": 0, "successes": 0, "rate": None}
     assert per["unlock_drawer"]["rate"] == pytest.approx(2 / 3)
     # the CI stays inside [0, 5]; one chain gives no interval
-    assert ch.score([_rec(a, 5)] * 3)["avg_len_ci95"] == [5.0, 5.0]
+    assert ch.score([_rec(a, 5)] * 3)["avg_len_ci95"] == pytest.approx([5.0, 5.0])
+    assert ch.score([_rec(a, 0), _rec(a, 5)])["avg_len_ci95"] == [0.0, 5.0]  # 2.5 +- 4.9, clipped
     assert ch.score([_rec(a, 4)])["avg_len_ci95"] == [0.0, 5.0]
     with pytest.raises(ValueError, match="completed"):
         ch.score([_rec(a, 6)])
@@ -203,8 +204,11 @@ def test_resume_from_a_partly_written_file_with_a_torn_last_line(tmp_path: Path,
     assert ch.run_chains(None, None, out_dir=tmp_path, specs=specs, checkpoint="ckpt")["resumed"] == 5
     assert third.asked == []
     # another evaluation's file (a different step limit or policy) is refused, not mixed in
+    before = path.read_bytes() + b'{"chain": 9'  # a torn tail, left alone when the file is refused
+    path.write_bytes(before)
     with pytest.raises(ValueError, match="belongs to another evaluation"):
         ch.run_chains(None, None, out_dir=tmp_path, specs=specs, checkpoint="ckpt", max_steps=100)
+    assert path.read_bytes() == before and third.asked == []
     with pytest.raises(ValueError, match="belongs to another evaluation"):
         ch.run_chains(None, None, out_dir=tmp_path, specs=specs, checkpoint="other")
 
@@ -229,5 +233,5 @@ def test_oracle_chains_through_dit_eval_and_resume(tmp_path: Path, capsys: pytes
     again = cli.run(argv)["calvin"]
     assert again["resumed"] == 2 and again["chains"] == calvin["chains"]
     assert len((tmp_path / ch.RESULTS_FILE).read_text().splitlines()) == 2
-    with pytest.raises(SystemExit, match="calvin-chains needs --suite ogbench-scene"):
+    with pytest.raises(SystemExit, match="has no CALVIN-protocol chains"):
         cli.run(["--policy", "expert", "--suite", "metaworld-mt10", "--calvin-chains", "2"])

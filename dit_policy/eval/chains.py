@@ -322,9 +322,6 @@ def read_results(path: str | os.PathLike[str], specs: Sequence[ChainSpec], max_s
         return {}
     data = path.read_bytes()
     good = data.rfind(b"\n") + 1  # everything after the last newline is a torn write
-    if good < len(data):
-        with open(path, "r+b") as f:
-            f.truncate(good)
     by_index = {s.index: s for s in specs}
     out: dict[int, dict[str, Any]] = {}
     for lineno, line in enumerate(data[:good].decode().splitlines(), 1):
@@ -348,6 +345,9 @@ def read_results(path: str | os.PathLike[str], specs: Sequence[ChainSpec], max_s
                 "delete it or write to another directory"
             )
         out[index] = rec
+    if good < len(data):  # cut the torn write only once the file is known to be this evaluation's
+        with open(path, "r+b") as f:
+            f.truncate(good)
     return out
 
 
