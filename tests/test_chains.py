@@ -96,6 +96,17 @@ def test_seeded_draw_is_reproducible_and_prefix_stable() -> None:
     assert ch.plan_chains(10, seed=0, start_state=_by_seed) == a[:10]  # 10 chains = the first 10 of 40
 
 
+def test_chain_seeds_are_disjoint_from_the_suites_other_episodes_and_its_demos() -> None:
+    from dit_policy.eval.suites import get_suite
+
+    suite = get_suite("ogbench-scene")
+    calvin = {ch.chain_seed(0, i) for i in range(1000)}
+    others = {s for t in suite.tasks() for s in suite.eval_seeds(t, 100) + suite.demo_seeds(t, 100)}
+    others |= {s for k in og.EVAL_TASKS for s in suite.chain_seeds(k, 100)}
+    assert len(calvin) == 1000 and not calvin & others
+    assert ch.chain_seed(0, 999_999) < ch.chain_seed(1, 0)  # two evaluation seeds never share a reset seed
+
+
 def test_start_states_come_from_the_real_reset_and_the_backend_resets_the_same_scene() -> None:
     from dit_policy.envs.ogbench_backend import SceneBackend, parse_reset_chain
 
