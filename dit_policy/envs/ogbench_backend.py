@@ -1,8 +1,10 @@
 """The evaluation runner's env backend for OGBench `scene-v0` (`dit_policy.envs.backend`): single subtasks
 and chains of subtasks in one persistent scene.
 
-Env tasks: a subtask name (one goal, its prerequisites `ogbench_env.PREREQUISITES` set after the reset) or
-"task<k>" (the chain of OGBench eval task k, from its initial scene `set_eval_task_scene`). A goal before a
+Env tasks: a subtask name (one goal, its prerequisites `ogbench_env.PREREQUISITES` set after the reset),
+"task<k>" (the chain of OGBench eval task k, from its initial scene `set_eval_task_scene`), or
+"calvin:<subtask>,<subtask>,..." (a CALVIN-protocol chain, `dit_policy.eval.chains`: those goals in turn
+from the reset's own random scene, `reset_chain_env_task`). A goal before a
 chain's last counts once its check has held for `HOLD_STEPS` steps in a row (a drawer pushed to within
 tolerance is still moving; switching instructions at the first step inside the tolerance let the next
 subtask's motion drag it open again). The chain's last goal also needs OGBench's own goal rule
@@ -12,6 +14,7 @@ subtask's motion drag it open again). The chain's last goal also needs OGBench's
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -26,8 +29,32 @@ def chain_env_task(task_id: int) -> str:
     return f"task{int(task_id)}"
 
 
+RESET_CHAIN_PREFIX = "calvin:"
+
+
+def reset_chain_env_task(subtasks: Sequence[str]) -> str:
+    """Env task of a chain of `subtasks` from the reset's own scene (no prerequisites set): "calvin:a,b,..."."""
+    return RESET_CHAIN_PREFIX + ",".join(subtasks)
+
+
+def parse_reset_chain(env_task: str) -> list[str] | None:
+    """The subtasks of a `reset_chain_env_task`, None for another env task; ValueError if malformed."""
+    if not env_task.startswith(RESET_CHAIN_PREFIX):
+        return None
+    subtasks = env_task.removeprefix(RESET_CHAIN_PREFIX).split(",")
+    bad = [t for t in subtasks if t not in og.SUBTASKS]
+    if bad:
+        raise ValueError(
+            f"chain env task '{env_task}' has unknown subtask(s) {bad}, expected some of {list(og.SUBTASKS)}"
+        )
+    return subtasks
+
+
 def goals(env_task: str) -> tuple[list[str], int | None]:
     """(subtask chain, OGBench task id or None) of a backend env task."""
+    chain = parse_reset_chain(env_task)
+    if chain is not None:
+        return chain, None
     if env_task in og.SUBTASKS:
         return [env_task], None
     if env_task.startswith("task") and env_task[4:].isdigit() and int(env_task[4:]) in og.EVAL_TASKS:
@@ -51,6 +78,7 @@ class SceneSlot:
     def aim(self, env_task: str) -> None:
         """Give the slot the goals of `env_task` (a subtask or a chain); the next reset starts it."""
         self.goals, self.task_id = goals(env_task)
+        self.from_reset = env_task.startswith(RESET_CHAIN_PREFIX)  # the reset's own scene, no prerequisites
         self.stage = 0
         self.held = 0  # consecutive steps the current goal's check has held
 
@@ -70,12 +98,12 @@ class SceneBackend:
         slot.aim(task)
 
     def reset(self, slot: SceneSlot, seed: int) -> np.ndarray:
-        og.reset(slot.env, seed)
+        state, _ = og.reset(slot.env, seed)
         slot.stage = slot.held = 0
-        if slot.task_id is None:
-            state, _ = og.set_scene(slot.env, **og.PREREQUISITES[slot.goals[0]])
-        else:
+        if slot.task_id is not None:
             state, _ = og.set_eval_task_scene(slot.env, slot.task_id)
+        elif not slot.from_reset:
+            state, _ = og.set_scene(slot.env, **og.PREREQUISITES[slot.goals[0]])
         return state
 
     def step(self, slot: SceneSlot, action: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -85,12 +113,11 @@ class SceneBackend:
         if slot.stage >= len(slot.goals):
             return state, False
         ok = og.subtask_success(slot.env, slot.goals[slot.stage])
-        if slot.task_id is not None:
-            if slot.stage == len(slot.goals) - 1:
-                ok = ok and og.eval_task_goal_reached(slot.env, slot.task_id)
-            else:
-                slot.held = slot.held + 1 if ok else 0
-                ok = slot.held >= HOLD_STEPS
+        if slot.stage < len(slot.goals) - 1:
+            slot.held = slot.held + 1 if ok else 0
+            ok = slot.held >= HOLD_STEPS
+        elif slot.task_id is not None:
+            ok = ok and og.eval_task_goal_reached(slot.env, slot.task_id)
         if ok:
             slot.stage += 1
             slot.held = 0

@@ -39,6 +39,8 @@ class EvalOptions:
         heldout: also evaluate with held-out paraphrases.
         swap: also run the instruction-swap check (suites that have one).
         chains: also run the suite's instruction chains (suites that have them).
+        calvin_chains: also run this many CALVIN-protocol chains (`dit_policy.eval.chains`; suites with
+            `has_calvin_chains`); 0 runs none.
         tasks: a subset of the suite's tasks (None: all).
         progress: show tqdm progress bars.
         checkpoint: checkpoint path or name recorded in the report.
@@ -57,6 +59,7 @@ class EvalOptions:
     heldout: bool = True
     swap: bool = True
     chains: bool = True
+    calvin_chains: int = 0
     tasks: Sequence[str] | None = None
     progress: bool = True
     checkpoint: str | None = None
@@ -82,6 +85,7 @@ class Suite:
             `data_tools.generate.GENERATORS`, or a generator module's dotted path), or None for none.
         generate_defaults: the generator options this suite fixes (e.g. its task list), as argparse dests.
         default_max_concurrent: episodes in flight when the caller sets none (None: all of one evaluation).
+        has_calvin_chains: whether the suite runs CALVIN-protocol chains (`EvalOptions.calvin_chains`).
     """
 
     name: str = ""
@@ -90,6 +94,7 @@ class Suite:
     generator: str | None = None
     generate_defaults: Mapping[str, Any] = {}
     default_max_concurrent: int | None = None
+    has_calvin_chains: bool = False
 
     # --- what the suite is -------------------------------------------------------------------------
 
@@ -127,6 +132,10 @@ class Suite:
             raise ValueError(f"videos must be >= 0, got {options.videos}")
         if options.videos and options.out_dir is None:
             raise ValueError("videos > 0 needs out_dir (the videos are written to out_dir/videos/)")
+        if not 0 <= options.calvin_chains <= 1_000_000:
+            raise ValueError(f"calvin_chains must be in [0, 1000000], got {options.calvin_chains}")
+        if options.calvin_chains and not self.has_calvin_chains:
+            raise ValueError(f"suite '{self.name}' has no CALVIN-protocol chains (calvin_chains must be 0)")
 
     def cameras(self) -> tuple[str, ...]:
         """The cameras the suite's envs can render (for `--video-camera` and a policy's cameras)."""

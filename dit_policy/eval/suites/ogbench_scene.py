@@ -10,6 +10,9 @@ Two evaluations share one pool of OGBench env workers (`dit_policy.envs.ogbench_
             subtask gets `max_steps` steps, the chain stops at the first failure (CALVIN-style; the backend's
             `HOLD_STEPS` rule for goals before the last, OGBench's own goal rule for the last). Reported per
             task: subtasks completed in a row, their mean ("avg_len"), and task success.
+  calvin    with `calvin_chains` > 0: CALVIN-protocol chains (`dit_policy.eval.chains`: 5 subtasks drawn
+            from each reset's symbolic state, 240 steps each) -> report["calvin"] (avg_len with CI, success
+            at 1..5, per subtask); per-chain results in out_dir/calvin_chains.jsonl, a rerun resumes.
 
 Image policies: the policy's cameras for the UR5e (`policy.cameras` with the UR5e selected; some of
 `ogbench_env.CAMERAS`) are rendered by the workers after every reset and step (`ogbench_env.make_renderer`).
@@ -192,6 +195,7 @@ class OGBenchSceneSuite(Suite):
     generator = "ogbench"
     generate_defaults = {"env": "scene"}
     default_max_concurrent = DEFAULT_MAX_CONCURRENT
+    has_calvin_chains = True
 
     def tasks(self) -> tuple[str, ...]:
         return og.SUBTASKS
@@ -230,7 +234,8 @@ class OGBenchSceneSuite(Suite):
         Returns the MetaWorld report format (`suites.metaworld`) with "suite": "ogbench-scene", the subtasks
         as "tasks", "instruction_swap": None, "embodiment", and "chains": {"episodes_per_task", "avg_len",
         "success", "per_task": {"task<k>": {"subtasks", "completed": [per episode], "avg_len", "success"}}}
-        | None (`chain_tasks`: the OGBench eval task ids, default all five).
+        | None (`chain_tasks`: the OGBench eval task ids, default all five), and "calvin": the CALVIN-protocol
+        section (`dit_policy.eval.chains.run_chains`) | None.
         """
         o = options
         subtasks = self.resolve_tasks(o.tasks)
@@ -248,12 +253,21 @@ class OGBenchSceneSuite(Suite):
                 f"the policy's UR5e camera(s) {unknown} are not OGBench scene cameras {list(og.CAMERAS)}"
             )
         kinds = ["main"] + (["heldout"] if o.heldout else []) + (["chains"] if o.chains and task_ids else [])
+        kinds += ["calvin"] if o.calvin_chains else []
+        calvin = None
         t_start = time.perf_counter()
         wall: dict[str, float] = {}
         runs: dict[str, list] = {}
         with use_embodiment(policy, EMBODIMENT_NAME), EnvPool(o.workers, backend=self.make_backend()) as pool:
             for kind in kinds:
                 t0 = time.perf_counter()
+                if kind == "calvin":
+                    from dit_policy.eval.chains import run_chains
+
+                    calvin = run_chains(policy, pool, o.calvin_chains, seed, o.out_dir, None,
+                                        o.max_concurrent or self.default_max_concurrent, o.progress, o.checkpoint)
+                    wall[kind] = time.perf_counter() - t0
+                    continue
                 if kind == "chains":
                     episodes = build_chain_episodes(task_ids, episodes_per_task, seed)
                 else:
@@ -291,6 +305,7 @@ class OGBenchSceneSuite(Suite):
                 "success": mean([r.success for r in runs["chains"]]),
                 "per_task": per_task,
             }
+        report["calvin"] = calvin
         report["wall_s"] = wall
         report["videos"] = {}
         report["episodes"] = [
