@@ -287,6 +287,10 @@ class PolicyConfig:
         mlp_hidden: hidden width of the mlp_bc head.
         mlp_layers: hidden layers of the mlp_bc head.
         vision: camera encoders (timm); no cameras = state-only.
+        fast_inference: predict_action_chunk projects the context to cross-attention keys/values once per
+            chunk and runs trunk and sampler without per-step module overhead (dit_policy.models.fast); the
+            same ops as the plain path, so the same actions to float rounding. false = the plain path.
+        compile_inference: torch.compile the fast path's trunk step (recompiles per batch size).
     """
 
     type: str = "dit"
@@ -306,6 +310,8 @@ class PolicyConfig:
     mlp_hidden: int = 512
     mlp_layers: int = 3
     vision: VisionConfig = field(default_factory=VisionConfig)
+    fast_inference: bool = True
+    compile_inference: bool = False
 
     def __post_init__(self) -> None:
         _check(self.type in ("dit", "mlp_bc"), "policy.type", "must be 'dit' or 'mlp_bc'")

@@ -76,10 +76,16 @@ class Attention(nn.Module):
         self.kv = nn.Linear(dim, 2 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, ctx: torch.Tensor | None = None, mask: torch.Tensor | None = None):
-        ctx = x if ctx is None else ctx
-        q = rearrange(self.q(x), "b n (h d) -> b h n d", h=self.heads)  # (B, h, N, d)
+    def project_kv(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Context (B, M, D) -> keys, values (B, h, M, d) each."""
         k, v = rearrange(self.kv(ctx), "b m (two h d) -> two b h m d", two=2, h=self.heads)  # (B, h, M, d)
+        return k, v
+
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor | None = None, mask: torch.Tensor | None = None,
+                kv: tuple[torch.Tensor, torch.Tensor] | None = None):
+        """`kv`: keys and values already projected from the context (`project_kv`), e.g. once per chunk."""
+        q = rearrange(self.q(x), "b n (h d) -> b h n d", h=self.heads)  # (B, h, N, d)
+        k, v = kv if kv is not None else self.project_kv(x if ctx is None else ctx)  # (B, h, M, d)
         attn_mask = None if mask is None else mask[:, None, None, :]  # (B, 1, 1, M), True = attend
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
                                              dropout_p=self.dropout if self.training else 0.0)
@@ -110,18 +116,28 @@ class DiTBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, c: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor | None,
                 x_mask: torch.Tensor | None = None, route_in: torch.Tensor | None = None,
-                moe_stats: MoEStats | None = None, moe_cache: RoutingCache | None = None):
+                moe_stats: MoEStats | None = None, moe_cache: RoutingCache | None = None,
+                ctx_kv: tuple[torch.Tensor, torch.Tensor] | None = None):
         # x (B, H, D) action tokens; c (B, D) condition; ctx (B, M, D) context tokens; ctx_mask (B, M);
+        # ctx_kv: this block's cross-attention keys/values of ctx (`context_kv`), computed once per chunk;
         # x_mask (B, H) True = an action token other action tokens may attend to (None = all);
         # route_in (B, D) what a noise router reads; moe_stats / moe_cache: see MoEFFN.forward
         mods = self.adaLN(c)[:, None].chunk(9, dim=-1)  # 9 x (B, 1, D)
         sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mods
         x = x + g1 * self.attn(modulate(self.norm1(x), sh1, sc1), mask=x_mask)
-        x = x + g2 * self.cross(modulate(self.norm2(x), sh2, sc2), self.ctx_norm(ctx), ctx_mask)
+        if ctx_kv is None:
+            x = x + g2 * self.cross(modulate(self.norm2(x), sh2, sc2), self.ctx_norm(ctx), ctx_mask)
+        else:
+            x = x + g2 * self.cross(modulate(self.norm2(x), sh2, sc2), None, ctx_mask, kv=ctx_kv)
         h = modulate(self.norm3(x), sh3, sc3)
         if isinstance(self.mlp, MoEFFN):
             return x + g3 * self.mlp(h, route_in, moe_stats, moe_cache)
         return x + g3 * self.mlp(h)
+
+    def context_kv(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Context tokens (B, M, D) -> this block's cross-attention keys, values (B, h, M, d): they depend
+        on neither the noisy actions nor the time, so inference computes them once per chunk."""
+        return self.cross.project_kv(self.ctx_norm(ctx))
 
 
 class DiT(nn.Module):
@@ -196,13 +212,15 @@ class DiT(nn.Module):
 
     def forward(self, tokens: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, ctx: torch.Tensor,
                 ctx_mask: torch.Tensor | None = None, action_pad: torch.Tensor | None = None,
-                moe_stats: MoEStats | None = None, moe_cache: RoutingCache | None = None) -> torch.Tensor:
+                moe_stats: MoEStats | None = None, moe_cache: RoutingCache | None = None,
+                ctx_kv: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> torch.Tensor:
         """tokens (B, H, D) embedded noisy actions, t (B,) timesteps, cond (B, D), ctx (B, M, D) -> (B, H, D).
 
         `ctx_mask` (B, M): True = a context token to attend to. `action_pad` (B, H): True = a padded action
         step, which no action token attends to (None: no padding, as at inference).
         `moe_stats` collects each MoE layer's losses and usage; `moe_cache` (a RoutingCache) makes
         noise-routed MoE layers route once per t and run their chosen experts densely (inference).
+        `ctx_kv` (from `context_kv`): every block's cross-attention keys/values, precomputed once per chunk.
         """
         x = tokens + self.pos[:, : tokens.shape[1]]  # (B, H, D)
         temb = self.t_embed(self.t_proj(t).to(cond.dtype))  # (B, D)
@@ -212,7 +230,11 @@ class DiT(nn.Module):
         x_mask = None
         if action_pad is not None:  # keys to attend to; an all-padded sample keeps them all (no empty row)
             x_mask = ~action_pad | action_pad.all(dim=1, keepdim=True)  # (B, H)
-        for block in self.blocks:
-            x = block(x, c, ctx, ctx_mask, x_mask, route_in, moe_stats, step)
+        for i, block in enumerate(self.blocks):
+            x = block(x, c, ctx, ctx_mask, x_mask, route_in, moe_stats, step, None if ctx_kv is None else ctx_kv[i])
         shift, scale = self.final_adaLN(c)[:, None].chunk(2, dim=-1)  # 2 x (B, 1, D)
         return modulate(self.final_norm(x), shift, scale)  # (B, H, D)
+
+    def context_kv(self, ctx: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Every block's cross-attention keys/values of the context (B, M, D): [(B, h, M, d) x 2] per block."""
+        return [block.context_kv(ctx) for block in self.blocks]

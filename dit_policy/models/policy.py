@@ -3,6 +3,8 @@
 API
     policy(batch) -> (loss, metrics)                         training, on normalized batches from the stream
     policy.predict_action_chunk(obs, instruction) -> [B,H,A] inference, robot units in and out
+    policy.reset() / policy.select_action(obs, instruction) -> [B,A]  robot loops (LeRobot's convention):
+                                                             history, action queue and frame features inside
     policy.save_pretrained(dir) / Policy.from_pretrained(dir) safetensors + config.yaml + normalization.json
 """
 
@@ -15,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 import yaml
 from omegaconf import OmegaConf
 from safetensors import SafetensorError
@@ -26,7 +29,9 @@ from dit_policy.data.normalize import Normalizer
 from dit_policy.diffusion import build_objective
 from dit_policy.models.dit import DiT, dit_dims
 from dit_policy.models.encoders import StateEncoder, TextEncoder
+from dit_policy.models.fast import sample_chunk, trunk_step
 from dit_policy.models.moe import MoEStats, RoutingCache, moe_stats_metrics
+from dit_policy.models.rollout import FrameFeatureCache, RolloutState
 from dit_policy.models.vision import VisionEncoder, camera_presence, embodiment_camera_sets
 
 
@@ -123,6 +128,10 @@ class Policy(nn.Module):
                 width = cfg.mlp_hidden
             self.head = nn.Sequential(*layers)  # shared; each adapter's head_out reads its own actions
         self.initialize_weights()
+        self._norm_cache: dict = {}  # (field norm id, device) -> its tensors (built once, not per call)
+        self._compiled_step = None  # torch.compile of the fast trunk step (policy.compile_inference)
+        self._rollout: RolloutState | None = None  # select_action's history / queue / features
+        self._rollout_generator: torch.Generator | list[torch.Generator] | None = None
 
     # ---- the active embodiment (what predict_action_chunk serves when none is named) -----------------
     def select_embodiment(self, name: str) -> None:
@@ -206,9 +215,12 @@ class Policy(nn.Module):
 
     def encode(self, state: torch.Tensor, instruction: list[str], emb_ids: torch.Tensor | None = None,
                drop_lang: torch.Tensor | None = None, images: dict[str, torch.Tensor] | None = None,
-               image_mask: dict[str, torch.Tensor] | None = None):
+               image_mask: dict[str, torch.Tensor] | None = None, features: dict[str, torch.Tensor] | None = None):
         """Normalized state (B, To, S*) + instructions [B] -> cond (B, D), ctx (B, L+To[+N], D), ctx_mask,
         pooled (B, 2D).
+
+        `features` {camera: (B, To, P, C)}: the vision backbone's per-frame tokens (cached by `dit-data embed`
+        or reused across rollout calls), in place of `images`: the backbone is skipped, the rest is the same.
 
         Each sample's state goes through its own embodiment's encoder, on its own dims only; each sample sees
         only the cameras its embodiment has (and `image_mask`, the stream's padding mask, marks present).
@@ -231,12 +243,14 @@ class Policy(nn.Module):
             present = camera_presence(self.vision.cameras, self.cam_serves, ids.to(device), image_mask)
             images = images or {}
             if present is None:  # every sample has every camera
-                missing = [c for c in self.vision.cameras if c not in images]
+                have = features if features is not None else images
+                missing = [c for c in self.vision.cameras if c not in have]
                 if missing:
-                    raise ValueError(f"this policy needs camera images {missing} in obs['images']")
-                vis_tok, vis_pool = self.vision(images)  # (B, n_cam * To * P, D), (B, D)
+                    what = "features" if features is not None else "images"
+                    raise ValueError(f"this policy needs camera {what} {missing} in obs['{what}']")
+                vis_tok, vis_pool = self.vision(images, features)  # (B, n_cam * To * P, D), (B, D)
             else:
-                vis_tok, vis_pool, vis_mask = self.vision.masked(images, present)  # ..., (B, N) bool
+                vis_tok, vis_pool, vis_mask = self.vision.masked(images, present, features)  # ..., (B, N) bool
             obs_tok, obs_pool = torch.cat([obs_tok, vis_tok], dim=1), obs_pool + vis_pool
         lang, lang_mask = self.text.encode(instruction)  # (B, L, Dt), (B, L)
         m = lang_mask[..., None].float()
@@ -295,7 +309,8 @@ class Policy(nn.Module):
             drop = torch.rand(b, device=state.device) < self.cfg.lang_dropout
         cond, ctx, ctx_mask, pooled, groups = self.encode(state, batch["instruction"],
                                                           batch.get("embodiment_id"), drop,
-                                                          batch["obs"].get("images"), batch["obs"].get("image_mask"))
+                                                          batch["obs"].get("images"), batch["obs"].get("image_mask"),
+                                                          batch["obs"].get("features"))
         t = None
         target = action
         if self.cfg.type == "dit":
@@ -323,22 +338,57 @@ class Policy(nn.Module):
         return loss, metrics
 
     # ---- inference -------------------------------------------------------------------------------------
+    def _norm_tensors(self, field, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """(offset, scale) of a FieldNorm as tensors on `device`, made once (not on every call)."""
+        key = (id(field), str(device))
+        if key not in self._norm_cache:
+            self._norm_cache[key] = (field, torch.as_tensor(field.offset, device=device),
+                                     torch.as_tensor(field.scale, device=device))
+        return self._norm_cache[key][1:]
+
+    def _normalize_state(self, normalizer: Normalizer, x: torch.Tensor) -> torch.Tensor:
+        offset, scale = self._norm_tensors(normalizer.state, x.device)
+        y = (x - offset) / scale  # FieldNorm.normalize, same ops
+        return y.clamp(-normalizer.state.clip, normalizer.state.clip) if normalizer.state.clip else y
+
+    def _unnormalize_action(self, normalizer: Normalizer, y: torch.Tensor) -> torch.Tensor:
+        offset, scale = self._norm_tensors(normalizer.action, y.device)
+        return y * scale + offset  # FieldNorm.unnormalize, same ops
+
+    def _trunk_fn(self):
+        """The fast trunk step (dit_policy.models.fast.trunk_step), compiled with policy.compile_inference."""
+        if not self.cfg.compile_inference:
+            return trunk_step
+        if self._compiled_step is None:
+            self._compiled_step = torch.compile(trunk_step, dynamic=False)
+        return self._compiled_step
+
     @torch.no_grad()
     def predict_action_chunk(self, obs: dict, instruction: list[str], embodiment: str | None = None,
-                             generator: torch.Generator | list[torch.Generator] | None = None) -> torch.Tensor:
+                             generator: torch.Generator | list[torch.Generator] | None = None, *,
+                             fast: bool | None = None, frame_keys: list[list] | None = None,
+                             feature_cache: FrameFeatureCache | None = None) -> torch.Tensor:
         """obs["state"] (B, To, S) in robot units + instructions [B] -> actions (B, H, A) in robot units.
 
         `generator` draws the sampler's start noise: one for the batch, or one per sample (what the eval runner
         passes, so an episode's actions do not depend on which other episodes share its batch).
 
         `embodiment` names the robot (default: the active one, see `select_embodiment`); obs["images"] needs
-        only that robot's cameras ({cam: (B, To, 3, h, w)}), others are ignored.
+        only that robot's cameras ({cam: (B, To, 3, h, w)}), others are ignored. obs["features"]
+        {cam: (B, To, P, C)} (backbone tokens) may replace obs["images"]. With `feature_cache` (a
+        FrameFeatureCache) and `frame_keys` [B][To] (stable per-frame keys, e.g. (episode, step)), only frames
+        the cache has not seen go through the backbone.
+
+        `fast` (default policy.fast_inference): the context's cross-attention keys/values once per chunk and the
+        trunk and sampler without per-step module / scheduler overhead (dit_policy.models.fast); False runs
+        the plain modules through the objective's sampler (the reference the fast path is tested against).
         """
         name = embodiment or self.active
         if name not in self.embodiments:
             raise ValueError(f"unknown embodiment '{name}', this policy serves {self.embodiment_names}")
+        fast = self.cfg.fast_inference if fast is None else fast
         adapter, normalizer = self.adapters[name], self.normalizers[name]
-        device = next(self.parameters()).device
+        device = self.lang_pool[0].weight.device
         raw = obs["state"]
         state = torch.as_tensor(raw if torch.is_tensor(raw) else np.asarray(raw), dtype=torch.float32,
                                 device=device)
@@ -348,38 +398,111 @@ class Policy(nn.Module):
         if len(instruction) != state.shape[0]:
             raise ValueError(f"{len(instruction)} instructions for a batch of {state.shape[0]}")
         was_training = self.training
-        self.eval()
-        state = normalizer.state.normalize(state)
+        if was_training:  # a full eval()/train() walk over every module costs ~2 ms: only when needed
+            self.eval()
+        state = self._normalize_state(normalizer, state) if fast else normalizer.state.normalize(state)
         b, h, a = state.shape[0], self.action_horizon, adapter.action_dim
         guided = self.cfg.type == "dit" and self.cfg.guidance_scale != 1.0
         ids = torch.full((b,), self.embodiment_names.index(name), dtype=torch.long, device=device)
         images = {cam: torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x, device=device)
                   for cam, x in (obs.get("images") or {}).items()}  # {cam: (B, To, 3, h, w)}
+        features = obs.get("features")
+        if features is None and feature_cache is not None and frame_keys is not None and images \
+                and self.vision is not None:
+            features = feature_cache.features(self.vision, images, frame_keys)  # {cam: (B, To, P, C)}
+        if features is not None:
+            features = {cam: torch.as_tensor(x, device=device) for cam, x in features.items()}
         if guided:  # conditional and unconditional halves, encoded once for the whole chunk
             drop = torch.cat([torch.zeros(b, dtype=torch.bool), torch.ones(b, dtype=torch.bool)]).to(device)
             images2 = {cam: torch.cat([x, x]) for cam, x in images.items()}
+            feats2 = None if features is None else {cam: torch.cat([x, x]) for cam, x in features.items()}
             cond, ctx, ctx_mask, pooled, groups = self.encode(state.repeat(2, 1, 1), list(instruction) * 2,
-                                                              ids.repeat(2), drop, images2)
+                                                              ids.repeat(2), drop, images2, None, feats2)
         else:
-            cond, ctx, ctx_mask, pooled, groups = self.encode(state, list(instruction), ids, None, images)
+            cond, ctx, ctx_mask, pooled, groups = self.encode(state, list(instruction), ids, None, images, None,
+                                                              features)
         if self.cfg.type == "dit":
             w = self.cfg.guidance_scale
             # noise-routed MoE: route once per denoising step of this chunk (the cache dies with the chunk)
             cache = RoutingCache() if self.trunk.noise_routed and self.cfg.dit.moe.cache else None
+            if fast:
+                kv = self.trunk.context_kv(ctx)  # per block (B', h, M, d) x 2: once per chunk, not per step
+                step_fn = self._trunk_fn()
+
+                def predict(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+                    tokens = F.linear(x_t, adapter.action_in.weight, adapter.action_in.bias)  # (B', H, D)
+                    feat = step_fn(self.trunk, tokens, t, cond, kv, ctx_mask, cache)  # (B', H, D)
+                    return F.linear(feat, adapter.action_out.weight, adapter.action_out.bias)  # (B', H, A)
+            else:
+                def predict(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+                    return self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups, moe_cache=cache)[0]
 
             def model_fn(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
                 if not guided:
-                    return self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups, moe_cache=cache)[0]
-                out_c, out_u = self._predict(x_t.repeat(2, 1, 1), t.repeat(2), cond, ctx, ctx_mask, pooled,
-                                             groups, moe_cache=cache)[0].chunk(2)
+                    return predict(x_t, t)
+                out_c, out_u = predict(x_t.repeat(2, 1, 1), t.repeat(2)).chunk(2)
                 # guidance is linear in the model output, so it is the same for epsilon and for velocity
                 return out_u + w * (out_c - out_u)
 
-            action = self.diffusion.sample(model_fn, (b, h, a), device, generator, self.cfg.num_inference_steps)
+            steps = self.cfg.num_inference_steps
+            if fast:
+                action = sample_chunk(self.diffusion, model_fn, (b, h, a), device, generator, steps)
+            else:
+                action = self.diffusion.sample(model_fn, (b, h, a), device, generator, steps)
         else:
             action = self._predict(None, None, cond, ctx, ctx_mask, pooled, groups)[0]
-        self.train(was_training)
-        return normalizer.action.unnormalize(action.float())  # (B, H, A), robot units
+        if was_training:
+            self.train()
+        action = action.float()
+        return self._unnormalize_action(normalizer, action) if fast else normalizer.action.unnormalize(action)
+
+    # ---- robot loops (LeRobot's select_action convention) ---------------------------------------------
+    def reset(self, generator: torch.Generator | list[torch.Generator] | None = None) -> None:
+        """Start a new rollout for `select_action`: empty observation history, action queue and frame
+        features. `generator` (optional) draws every chunk's start noise of this rollout."""
+        self._rollout = RolloutState(self.obs_horizon, self.action_exec)
+        self._rollout_generator = generator
+
+    @torch.no_grad()
+    def select_action(self, obs: dict, instruction: list[str] | str, embodiment: str | None = None
+                      ) -> torch.Tensor:
+        """One control step: the current observation in, one action (B, A) in robot units out.
+
+        obs["state"] (B, S) and obs["images"] {cam: (B, 3, h, w)} (uint8 or float in [0, 1]) are the newest
+        observation only; the policy keeps the last To (the first one repeated until there are To), plans a
+        chunk when its action queue is empty and executes its first Ta actions, one per call, before planning
+        again. Each frame goes through the vision backbone at most once, and only if a chunk will read it.
+        Call `reset()` at the start of every episode.
+        """
+        if self._rollout is None:
+            self.reset()
+        roll = self._rollout
+        name = embodiment or self.active
+        device = self.lang_pool[0].weight.device
+        raw = obs["state"]
+        state = torch.as_tensor(raw if torch.is_tensor(raw) else np.asarray(raw), dtype=torch.float32,
+                                device=device)
+        if state.ndim != 2:
+            raise ValueError(f"select_action: obs['state'] must be (B, S), got {tuple(state.shape)}")
+        instruction = [instruction] * state.shape[0] if isinstance(instruction, str) else list(instruction)
+        cams = set(self.embodiment_cameras[name]) if self.vision is not None else set()
+        images = {cam: torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x, device=device)
+                  for cam, x in (obs.get("images") or {}).items() if cam in cams}
+        bad = [cam for cam, x in images.items() if x.ndim != 4]
+        if bad:
+            raise ValueError(f"select_action: obs['images'][{bad[0]!r}] must be (B, 3, h, w)")
+        roll.push(state, images)
+        if roll.next_chunk_reads_newest:
+            if self.training:
+                self.eval()
+                roll.encode_newest(self.vision)
+                self.train()
+            else:
+                roll.encode_newest(self.vision)
+        if roll.needs_chunk:
+            chunk = self.predict_action_chunk(roll.observation(), instruction, name, self._rollout_generator)
+            roll.enqueue(chunk)  # (B, H, A) -> the first Ta actions
+        return roll.pop()  # (B, A)
 
     # ---- persistence -----------------------------------------------------------------------------------
     def save_pretrained(self, path: str | Path, state_dict: dict | None = None) -> None:

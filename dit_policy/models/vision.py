@@ -347,16 +347,65 @@ class VisionEncoder(nn.Module):
             raise ValueError(f"camera '{cam}': images must be (B, To, 3, H, W), got {tuple(images.shape)}")
         if images.shape[1] != self.obs_horizon:
             raise ValueError(f"camera '{cam}': {images.shape[1]} frames, obs_horizon is {self.obs_horizon}")
-        x = rearrange(images, "b t c h w -> (b t) c h w")  # (B*To, 3, H, W)
+        return self._frames(rearrange(images, "b t c h w -> (b t) c h w"))  # (B*To, 3, S, S)
+
+    def _frames(self, x: torch.Tensor) -> torch.Tensor:
+        """Frames (M, 3, H, W) uint8 or float in [0, 1] -> normalized (M, 3, S, S)."""
         x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
         s = self.cfg.image_size
         if x.shape[-2:] != (s, s):
-            x = F.interpolate(x, size=(s, s), mode="bilinear", antialias=True, align_corners=False)  # (B*To, 3, S, S)
+            x = F.interpolate(x, size=(s, s), mode="bilinear", antialias=True, align_corners=False)  # (M, 3, S, S)
         return (x - self.mean) / self.std
 
-    def forward(self, images: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    # ---- the two halves: per-frame backbone features (frozen or not) and the trainable rest --------------
+    @property
+    def feature_dim(self) -> int:
+        """C, the width of the backbone's per-frame tokens (the input of `proj`)."""
+        return self.proj.in_features
+
+    def frame_features(self, frames: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Single frames {camera: (M_c, 3, H, W)} -> backbone tokens {camera: (M_c, P, C)}: everything of the
+        encoder that looks at one frame alone, before any projection. One backbone call for all cameras when
+        the backbone is shared. These are what a rollout reuses across calls and what `dit-data embed`
+        stores; `head` turns them into the policy's tokens and pooled vector."""
+        cams = [c for c in self.cameras if c in frames]
+        pixels = [self._frames(frames[c]) for c in cams]
+        if not cams:
+            return {}
+        if self.cfg.shared:
+            feats = self._tokens(self.backbones["shared"], torch.cat(pixels)).split([len(x) for x in pixels])
+        else:
+            feats = [self._tokens(self.backbones[c], x) for c, x in zip(cams, pixels)]
+        return dict(zip(cams, feats))
+
+    def head(self, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Backbone tokens (B, n, To, P, C) -> tokens (B, n_cam * To * P, D), pooled (B, D)."""
+        tokens = self.proj(feats.to(self.proj.weight.dtype))  # (B, n, To, P, D)
+        tokens = (tokens + self.cam_emb[:, None, None] + self.time_emb[:, None]
+                  + self.pos_emb)  # (B, n, To, P, D) + (n, 1, 1, D) + (To, 1, D) + (P, D)
+        per_cam = tokens.mean(dim=(2, 3))  # (B, n, D)
+        pooled = self.pool(rearrange(per_cam, "b n d -> b (n d)"))  # (B, D)
+        return rearrange(tokens, "b n t p d -> b (n t p) d"), pooled  # (B, N, D), (B, D)
+
+    def stack_features(self, features: dict[str, torch.Tensor]) -> torch.Tensor:
+        """{camera: (B, To, P, C)} (e.g. cached) -> (B, n, To, P, C), checking shapes."""
+        missing = [c for c in self.cameras if c not in features]
+        if missing:
+            raise ValueError(f"features lack camera(s) {missing}; got {sorted(features)}")
+        want = (self.obs_horizon, self.num_patches, self.feature_dim)
+        for c in self.cameras:
+            if features[c].ndim != 4 or tuple(features[c].shape[1:]) != want:
+                raise ValueError(f"camera '{c}': features must be (B, {', '.join(map(str, want))}), "
+                                 f"got {tuple(features[c].shape)}")
+        return torch.stack([features[c] for c in self.cameras], dim=1)  # (B, n, To, P, C)
+
+    def forward(self, images: dict[str, torch.Tensor] | None = None,
+                features: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """images {camera: (B, To, 3, H, W)} -> tokens (B, n_cam * To * P, D), pooled (B, D).
-        Cameras not in cfg.cameras are ignored."""
+        Cameras not in cfg.cameras are ignored. `features` {camera: (B, To, P, C)} (the backbone's tokens,
+        e.g. cached or reused from an earlier call) replace the images and the backbone call."""
+        if features is not None:
+            return self.head(self.stack_features(features))
         missing = [c for c in self.cameras if c not in images]
         if missing:
             raise ValueError(f"images lack camera(s) {missing}; got {sorted(images)}")
@@ -367,41 +416,42 @@ class VisionEncoder(nn.Module):
         else:
             feats = torch.cat([self._tokens(self.backbones[c], x) for c, x in zip(self.cameras, pixels)])
         feats = rearrange(feats, "(n b t) p c -> b n t p c", n=len(self.cameras), b=batch)  # (B, n, To, P, C)
-        tokens = self.proj(feats)  # (B, n, To, P, D)
-        tokens = (tokens + self.cam_emb[:, None, None] + self.time_emb[:, None]
-                  + self.pos_emb)  # (B, n, To, P, D) + (n, 1, 1, D) + (To, 1, D) + (P, D)
-        per_cam = tokens.mean(dim=(2, 3))  # (B, n, D)
-        pooled = self.pool(rearrange(per_cam, "b n d -> b (n d)"))  # (B, D)
-        return rearrange(tokens, "b n t p d -> b (n t p) d"), pooled  # (B, N, D), (B, D)
+        return self.head(feats)
 
-    def masked(self, images: dict[str, torch.Tensor], present: dict[str, torch.Tensor]
-               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def masked(self, images: dict[str, torch.Tensor] | None, present: dict[str, torch.Tensor],
+               features: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """`forward` for batches where some samples lack some cameras (see the class doc).
 
         present {camera: (B,) bool}; images {camera: (B, To, 3, H, W)} for every camera some sample has (rows
-        of absent samples are ignored). Returns tokens (B, N, D), pooled (B, D), token mask (B, N) bool.
+        of absent samples are ignored), or `features` {camera: (B, To, P, C)} instead (backbone tokens).
+        Returns tokens (B, N, D), pooled (B, D), token mask (B, N) bool.
         """
         n, to, p = len(self.cameras), self.obs_horizon, self.num_patches
         mask = torch.stack([present[c] for c in self.cameras], dim=1)  # (B, n) bool
         b = mask.shape[0]
         rows = [present[c].nonzero(as_tuple=True)[0] for c in self.cameras]  # n x (n_c,) present samples
-        missing = [c for c, r in zip(self.cameras, rows) if len(r) and c not in images]
+        given = features if features is not None else (images or {})
+        missing = [c for c, r in zip(self.cameras, rows) if len(r) and c not in given]
         if missing:
-            raise ValueError(f"this policy needs camera images {missing} in obs['images'] (some samples have them)")
-        pixels = [self._pixels(c, images[c][r]) if len(r) else None for c, r in zip(self.cameras, rows)]
-        used = [x for x in pixels if x is not None]
-        if not used:  # no sample has a camera: no backbone call
-            feats = []
-        elif self.cfg.shared:  # one backbone call for the present images of every camera
-            feats = list(self._tokens(self.backbones["shared"], torch.cat(used)).split([len(x) for x in used]))
+            what = "features" if features is not None else "images"
+            raise ValueError(f"this policy needs camera {what} {missing} in obs['{what}'] (some samples have them)")
+        if features is not None:
+            feats = [features[c][r] for c, r in zip(self.cameras, rows) if len(r)]  # (n_c, To, P, C) each
         else:
-            feats = [self._tokens(self.backbones[c], x) for c, x in zip(self.cameras, pixels) if x is not None]
-        c_dim = feats[0].shape[-1] if feats else self.proj.in_features
-        full = mask.new_zeros((b, n, to, p, c_dim), dtype=self.proj.weight.dtype)  # (B, n, To, P, C)
+            pixels = [self._pixels(c, images[c][r]) if len(r) else None for c, r in zip(self.cameras, rows)]
+            used = [x for x in pixels if x is not None]
+            if not used:  # no sample has a camera: no backbone call
+                flat = []
+            elif self.cfg.shared:  # one backbone call for the present images of every camera
+                flat = list(self._tokens(self.backbones["shared"], torch.cat(used)).split([len(x) for x in used]))
+            else:
+                flat = [self._tokens(self.backbones[c], x) for c, x in zip(self.cameras, pixels) if x is not None]
+            feats = [rearrange(f, "(m t) p c -> m t p c", t=to) for f in flat]  # (n_c, To, P, C) each
+        full = mask.new_zeros((b, n, to, p, self.feature_dim), dtype=self.proj.weight.dtype)  # (B, n, To, P, C)
         it = iter(feats)
         for k, r in enumerate(rows):
             if len(r):
-                full[r, k] = rearrange(next(it), "(m t) p c -> m t p c", t=to).to(full.dtype)  # (n_c, To, P, C)
+                full[r, k] = next(it).to(full.dtype)  # (n_c, To, P, C)
         tokens = self.proj(full) + self.cam_emb[:, None, None] + self.time_emb[:, None] + self.pos_emb
         per_cam = tokens.mean(dim=(2, 3)) * mask[..., None]  # (B, n, D), absent cameras zeroed
         pooled = self.pool(rearrange(per_cam, "b n d -> b (n d)")) * mask.any(1, keepdim=True)  # (B, D)
