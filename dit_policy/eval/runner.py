@@ -459,6 +459,12 @@ def _run_wave(
     # a policy that samples (Policy's DDIM start noise) gets one generator per episode, seeded by the episode:
     # its draws then depend on neither the batch it shares nor the order, waves or subset of the evaluation
     gens = [torch.Generator().manual_seed(noise_seed(ep)) for ep in wave] if takes_generator(policy) else None
+    # per-episode frame features: a frame seen by the previous chunk call is not encoded again (Policy)
+    fcache = None
+    if pviews and takes_argument(policy, "feature_cache"):
+        from dit_policy.models.rollout import FrameFeatureCache
+
+        fcache = FrameFeatureCache()
     stage = np.zeros(n, dtype=np.int64)  # goals reached so far (index of the current instruction)
     stage_start = np.zeros(n, dtype=np.int64)  # steps[i] when the current goal was given
     active = np.arange(n)
@@ -476,10 +482,14 @@ def _run_wave(
                 obs["images"] = obs_images  # {cam: uint8 (B, To, 3, h, w)}
             with torch.inference_mode():
                 prompts = [texts[i][stage[i]] for i in active]
+                extra: dict[str, Any] = {}
+                if fcache is not None:  # key of history frame j: (slot, env step of the frame), padded like it
+                    extra = {"feature_cache": fcache, "frame_keys": [
+                        [(int(i), max(0, int(steps[i]) - to + 1 + j)) for j in range(to)] for i in active]}
                 if gens is None:
-                    out = policy.predict_action_chunk(obs, prompts)
+                    out = policy.predict_action_chunk(obs, prompts, **extra)
                 else:
-                    out = policy.predict_action_chunk(obs, prompts, generator=[gens[i] for i in active])
+                    out = policy.predict_action_chunk(obs, prompts, generator=[gens[i] for i in active], **extra)
             chunk_slots, chunk = active, _chunk_to_numpy(out, active.size, ta)  # (B, Ta, A)
         rows = np.searchsorted(chunk_slots, active)  # active is an ordered subset of chunk_slots
         if rendering:
@@ -527,8 +537,13 @@ def noise_seed(ep: Episode) -> int:
 
 def takes_generator(policy: ChunkPolicy) -> bool:
     """Whether the policy's predict_action_chunk accepts `generator=` (Policy does; the expert does not)."""
+    return takes_argument(policy, "generator")
+
+
+def takes_argument(policy: ChunkPolicy, name: str) -> bool:
+    """Whether the policy's predict_action_chunk accepts the keyword `name`."""
     try:
-        return "generator" in inspect.signature(policy.predict_action_chunk).parameters
+        return name in inspect.signature(policy.predict_action_chunk).parameters
     except (TypeError, ValueError):
         return False
 
