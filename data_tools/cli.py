@@ -55,7 +55,7 @@ def _camera_list(text: str) -> list[str]:
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser of `dit-data` with its subcommands."""
     parser = argparse.ArgumentParser(prog="dit-data", description=__doc__.split("\n\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{generate,convert,inspect,validate}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{generate,convert,inspect,validate,embed}")
 
     gen = sub.add_parser("generate", help="generate demonstrations from a simulator's scripted experts")
     sources = gen.add_subparsers(dest="source", required=True, metavar="{metaworld,ogbench}")
@@ -117,6 +117,13 @@ def build_parser() -> argparse.ArgumentParser:
     ins.add_argument("dataset", help="dataset directory (holding manifest.json)")
     val = sub.add_parser("validate", help="read every sample and report corrupt samples or shards")
     val.add_argument("dataset", help="dataset directory (holding manifest.json)")
+    emb = sub.add_parser("embed", help="cache a frozen vision encoder's per-frame features (data.features)")
+    emb.add_argument("dataset", help="dataset directory (holding manifest.json)")
+    emb.add_argument("--config", required=True, help="training config whose policy.vision encodes the frames")
+    emb.add_argument("--out", default=None, help="cache directory (default: DATASET/features)")
+    emb.add_argument("--batch-frames", type=_positive, default=64, help="frames per backbone call")
+    emb.add_argument("--no-progress", action="store_true", help="no progress bar")
+    emb.add_argument("overrides", nargs="*", help="config overrides key=value, as for train.py")
     return parser
 
 
@@ -218,10 +225,21 @@ def _validate(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
+def _embed(args: argparse.Namespace) -> int:
+    from data_tools.embed import embed
+
+    meta = embed(args.dataset, args.config, args.out, args.overrides, args.batch_frames, not args.no_progress)
+    ident = meta["identity"]
+    print(f"embedded {meta['num_frames']} frames x {len(ident['cameras'])} camera(s) with {ident['model']}: "
+          f"{ident['tokens']}x{ident['dim']} float16 tokens, {meta['bytes_per_frame']} bytes per frame")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `dit-data` console script."""
     args = build_parser().parse_args(argv)
-    handlers = {"generate": _generate, "convert": _convert, "inspect": _inspect, "validate": _validate}
+    handlers = {"generate": _generate, "convert": _convert, "inspect": _inspect, "validate": _validate,
+                "embed": _embed}
     try:
         code = handlers[args.command](args)
     except (ValueError, FileNotFoundError, FileExistsError) as e:

@@ -145,6 +145,8 @@ class DataConfig:
         sources: a mixture of datasets (possibly of different robots); when set, `root` is not read.
         balance: weights | size (multiply each source's weight by its frame count).
         augment: per-camera training augmentation; the "default" entry covers cameras without their own.
+        features: a feature cache dir made by `dit-data embed` (cached frozen-encoder tokens; needs
+            policy.vision.freeze=all; bypassed, with a log line, while any augmentation is on). null = off.
     """
 
     root: str = "data/mt10"
@@ -156,6 +158,7 @@ class DataConfig:
     state_norm: str = "mean_std"
     action_norm: str = "min_max"
     generate: GenerateConfig = field(default_factory=GenerateConfig)
+    features: str | None = None
 
     def __post_init__(self) -> None:
         _check(self.state_norm in NORM_MODES, "data.state_norm", f"must be one of {NORM_MODES}")

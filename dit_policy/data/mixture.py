@@ -150,14 +150,18 @@ def served_cameras(manifests: list[dict], cameras: list[str]) -> dict[str, list[
 def build_stream(roots: list[str], manifests: list[dict], weights: list[float], balance: str,
                  normalizers: dict[str, Normalizer], embodiments: list[str], obs_horizon: int,
                  action_horizon: int, batch_size: int, shuffle_buffer: int, seed: int, resample: bool = True,
-                 cameras: list[str] | None = None, augment: dict | None = None):
+                 cameras: list[str] | None = None, augment: dict | None = None, features=None):
     """The training stream: one EpisodeWindowStream, or a MixtureStream over several sources.
+
+    `features` (a FeatureStore, one source only) replaces the cameras' frames by cached backbone tokens.
 
     `cameras` (the policy's, the union over sources) are decoded in the workers, each source its own subset;
     `augment` (per-camera AugmentConfig, None = off) is training-only.
     """
     cameras = list(cameras or [])
     check_cameras(roots, manifests, cameras)
+    if features is not None and len(roots) != 1:
+        raise ValueError("cached features (data.features) support one dataset, not a mixture")
     streams = []
     for k, (root, m) in enumerate(zip(roots, manifests)):
         emb = m["embodiment"]
@@ -166,7 +170,7 @@ def build_stream(roots: list[str], manifests: list[dict], weights: list[float], 
         streams.append(EpisodeWindowStream(
             shard_urls(root, m), normalizers[emb["name"]], emb["state_dim"], emb["action_dim"], obs_horizon,
             action_horizon, batch_size, shuffle_buffer, seed=seed + 7 * k, resample=resample,
-            embodiments=embodiments, cameras=cams, augment=augmenter))
+            embodiments=embodiments, cameras=cams, augment=augmenter, features=features))
     if len(streams) == 1:
         return streams[0]
     probs = mixture_weights(weights, [int(m["num_frames"]) for m in manifests], balance)

@@ -73,6 +73,8 @@ class EpisodeWindowStream(IterableDataset):
         embodiments: embodiment names in id order, for `embodiment_id`.
         cameras: manifest camera entries to decode ({"name", "file", ...}); empty = state only.
         augment: training augmentation per camera (None = none, e.g. evaluation).
+        features: a FeatureStore (dit_policy.data.features) of the cameras' cached backbone tokens: batches
+            carry obs["features"] {cam: float16 (B, To, P, C)} instead of decoded frames.
     """
 
     def __init__(
@@ -90,6 +92,7 @@ class EpisodeWindowStream(IterableDataset):
         embodiments: list[str] | None = None,
         cameras: list[dict] | None = None,
         augment: Augmenter | None = None,
+        features=None,
     ):
         if not urls:
             raise ValueError("the stream got an empty shard list")
@@ -102,6 +105,7 @@ class EpisodeWindowStream(IterableDataset):
         self.embodiments = embodiments or [normalizer.embodiment]
         self.cameras, self.augment = list(cameras or []), augment
         self.camera_names = [c["name"] for c in self.cameras]
+        self.features = features
         self.corrupt = 0
 
     def _on_error(self, exn: Exception) -> bool:
@@ -143,11 +147,13 @@ class EpisodeWindowStream(IterableDataset):
                     continue
                 try:
                     ep = decode_episode(sample, self.state_dim, self.action_dim)
-                    if self.cameras:
+                    if self.cameras and self.features is None:
                         ep["images"] = decode_cameras(sample, self.cameras, len(ep["state"]))
                 except Exception as exn:  # noqa: BLE001 - any decode failure means a corrupt sample
                     self._on_error(exn)
                     continue
+                if self.features is not None:  # a cache that lacks an episode is an error, never skipped
+                    ep["features"] = self.features.load(sample["__url__"], ep["key"], self.camera_names)
                 good += 1
                 ep["state"] = self.normalizer.state.normalize(ep["state"])
                 ep["action"] = self.normalizer.action.normalize(ep["action"])
@@ -228,7 +234,10 @@ def collate_windows(items: list[dict], embodiments: list[str], state_dim: int, a
     }
     if cameras is None:
         cameras = list(dict.fromkeys(c for it in items for c in it.get("images", {})))
-    if cameras:
+    if "features" in items[0]:  # cached backbone tokens instead of frames: {cam: float16 (B, To, P, C)}
+        batch["obs"]["features"] = {c: torch.from_numpy(np.stack([it["features"][c] for it in items]))
+                                    for c in items[0]["features"]}
+    elif cameras:
         seed = (rng or random).randrange(2**31)  # the batch's augmentation draws
         # {cam: (B, To, 3, h, w) uint8}, {cam: (B,) bool}
         batch["obs"]["images"], batch["obs"]["image_mask"] = stack_images(items, cameras, augment, seed)

@@ -39,6 +39,7 @@ def cut_windows(episode: dict, obs_horizon: int, action_horizon: int):
         states = state[obs_idx]  # (N, To, S)
         actions = action[act_idx]  # (N, H, A)
         cams = episode.get("images", {})  # {cam: (T, h, w, 3)}
+        feats = episode.get("features", {})  # {cam: (T, P, C)}, cached backbone tokens
         for i in range(end - start):
             window = {
                 "state": states[i],
@@ -52,4 +53,6 @@ def cut_windows(episode: dict, obs_horizon: int, action_horizon: int):
             if cams:  # each window owns its frames: a view would keep the whole decoded episode alive in the
                 # shuffle buffer until its last window left (measured: ~4 GB per worker at buffer 5000, 128 px)
                 window["images"] = {cam: frames[obs_idx[i]] for cam, frames in cams.items()}  # (To, h, w, 3)
+            if feats:
+                window["features"] = {cam: f[obs_idx[i]] for cam, f in feats.items()}  # (To, P, C)
             yield window

@@ -279,10 +279,13 @@ def train(cfg: Config) -> dict:
     if start_step == 0:  # per-rank noise streams; a resumed run continues the restored RNG state instead
         set_seed(cfg.train.seed, device_specific=True)
 
+    from dit_policy.data.features import open_features
+
+    features = open_features(cfg, raw, roots, manifests)  # cached frozen-encoder tokens (data.features)
     stream = build_stream(roots, manifests, weights, cfg.data.balance, normalizers, policy_names,
                           cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size,
                           cfg.data.shuffle_buffer, seed=cfg.train.seed, cameras=cfg.policy.vision.cameras,
-                          augment=cfg.data.augment)
+                          augment=cfg.data.augment, features=features)
     batches = iter(make_loader(stream, cfg.data.num_workers, seed=cfg.train.seed))
     for _ in range(start_step * cfg.train.grad_accum):  # exact data position on resume
         next(batches)
