@@ -237,7 +237,12 @@ def _embed(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `dit-data` console script."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if args.command == "embed" and all("=" in x and not x.startswith("-") for x in extra):
+        args.overrides += extra  # key=value overrides after the options
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     handlers = {"generate": _generate, "convert": _convert, "inspect": _inspect, "validate": _validate,
                 "embed": _embed}
     try:

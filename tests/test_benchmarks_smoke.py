@@ -59,17 +59,54 @@ def test_convert_lerobot_benchmark():
         assert out[key] > 0, key
 
 
-@pytest.mark.slow  # ~5-15 s: the frozen text encoder and the stream's 40 timed batches
+SPEED_TINY = ("--train-steps", "1", "--latency-calls", "1", "--warmup", "0", "--stream-batches", "2",
+              "--matmul-size", "64", "--matmul-repeats", "1", "train.threads=1")
+
+
+@pytest.mark.slow  # ~5-15 s: the frozen text encoder and the stream's timed batches
 def test_speed_benchmark(debug_data):
-    out = _bench("speed.py", "--config", "configs/debug.yaml", "--data", str(debug_data), "--train-steps", "1",
-                 "--latency-calls", "1", "train.threads=1")
+    out = _bench("speed.py", "--config", "configs/debug.yaml", "--data", str(debug_data), *SPEED_TINY)
     assert (out["benchmark"], out["policy"], out["dit_size"], out["batch_size"]) == ("speed", "dit", "tiny", 16)
     for key in ("train_step_s_median", "train_steps_per_s", "train_samples_per_s", "predict_latency_ms_b1_median",
-                "predict_latency_ms_b1_p90", "data_stream_samples_per_s", "data_over_train_ratio"):
+                "predict_latency_ms_b1_p90", "data_stream_samples_per_s", "data_over_train_ratio",
+                "matmul_peak_gflops", "train_gflop_per_step", "train_mfu", "predict_gflop_per_chunk",
+                "predict_mfu", "predict_latency_plain_ms_b1_median"):
         assert out[key] > 0, key
+    assert out["cached_features"] is False and "rollout_latency_ms_b1_median" not in out  # state only
     params = out["params"]
     parts = ("trunk", "mlp_head", "adapters", "language_projection", "vision")
     assert params["total_trainable"] == sum(params[k] for k in parts) and params["text_encoder_frozen"] > 0
+
+
+@pytest.mark.slow  # ~10-20 s: an image policy (timm test_vit) trained on cached features, rollout latency
+def test_speed_cached_features_and_rollout(tmp_path):
+    import numpy as np
+
+    from data_tools.shards import Episode, write_dataset
+    from dit_policy.data.codecs import encode_frames, file_name
+
+    rng = np.random.default_rng(0)
+    cam = {"name": "corner2", "height": 32, "width": 32, "codec": "png", "file": file_name("corner2", "png")}
+    emb = {"name": "toy", "state_dim": 3, "action_dim": 2, "state_names": list("abc"), "action_names": ["x", "y"],
+           "fps": 10, "action_space": "joint", "cameras": [cam]}
+    meta = {"dataset": "toy", "embodiment": "toy", "task": "t", "fps": 10, "instruction": "go",
+            "segments": [{"start": 0, "end": 6, "instruction": "go"}]}
+    eps = [Episode(f"ep__{i}", meta, rng.normal(size=(6, 3)).astype(np.float32),
+                   rng.uniform(-1, 1, (6, 2)).astype(np.float32),
+                   {cam["file"]: encode_frames(rng.integers(0, 256, (6, 32, 32, 3), dtype=np.uint8), "png")})
+           for i in range(3)]
+    write_dataset(tmp_path / "toy", eps, embodiment=emb, dataset_name="toy", tasks=["t"],
+                  instructions={"t": {"train": ["go"], "heldout": []}}, provenance={"generator": "test"})
+    out = _bench("speed.py", "--config", "configs/debug.yaml", "--data", str(tmp_path / "toy"), *SPEED_TINY,
+                 "--cached-features", "policy.vision.model=test_vit", "policy.vision.freeze=all",
+                 "policy.vision.cameras=[corner2]", "policy.vision.image_size=32", "train.batch_size=4",
+                 "data.augment.default.enabled=false")
+    assert out["cached_features"] is True and out["vision_model"] == "test_vit"
+    assert out["rollout_frames_encoded_per_call"] == 1.0  # the previous frame's features are reused
+    for key in ("rollout_latency_ms_b1_median", "rollout_mfu", "floor_one_frame_backbone_ms", "floor_gflop",
+                "train_mfu", "feature_bytes_per_frame_fp16"):
+        assert out[key] > 0, key
+    assert out["augmentation_bypasses_cache_in_training"] is False
 
 
 @pytest.mark.slow  # generate -> train -> evaluate: the env workers' start-up dominates (~20-40 s)

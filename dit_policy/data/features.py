@@ -40,7 +40,9 @@ log = logging.getLogger(__name__)
 
 FEATURES_FILE = "features.json"
 FORMAT_VERSION = 1
-IDENTITY_FIELDS = ("model", "weights_sha256", "image_size", "norm", "shared", "tokens", "dim", "dtype")
+# checked in this order: the descriptive fields first, so a changed image size is named as that, not as the
+# weight hash it also changes (a ViT's position embedding); cameras are checked before the hash too
+IDENTITY_FIELDS = ("model", "image_size", "norm", "shared", "tokens", "dim", "dtype")
 
 
 def weights_sha256(module: torch.nn.Module) -> str:
@@ -64,14 +66,19 @@ def encoder_identity(vision) -> dict:
 
 def check_identity(stored: dict, expected: dict, where: str | Path) -> None:
     """Raise ValueError naming the first field where a cache's identity differs from the policy's."""
-    for field in IDENTITY_FIELDS:
+
+    def differs(field: str) -> None:
         if stored.get(field) != expected[field]:
             raise ValueError(f"feature cache {where} does not fit this policy: {field} is {stored.get(field)!r} "
                              f"in the cache, {expected[field]!r} in the policy; re-run dit-data embed")
+
+    for field in IDENTITY_FIELDS:
+        differs(field)
     missing = [c for c in expected["cameras"] if c not in stored.get("cameras", [])]
     if missing:
         raise ValueError(f"feature cache {where} does not fit this policy: cameras {missing} are not in the "
                          f"cache (it has {stored.get('cameras')}); re-run dit-data embed")
+    differs("weights_sha256")
 
 
 class FeatureStore:
