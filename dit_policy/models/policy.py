@@ -445,8 +445,11 @@ class Policy(nn.Module):
                 return out_u + w * (out_c - out_u)
 
             steps = self.cfg.num_inference_steps
-            if fast:
-                action = sample_chunk(self.diffusion, model_fn, (b, h, a), device, generator, steps)
+            if fast:  # inference mode skips autograd's version/view bookkeeping on every op of the loop;
+                # the result is cloned outside it so callers get an ordinary tensor
+                with torch.inference_mode():
+                    action = sample_chunk(self.diffusion, model_fn, (b, h, a), device, generator, steps)
+                action = action.clone()
             else:
                 action = self.diffusion.sample(model_fn, (b, h, a), device, generator, steps)
         else:
