@@ -29,8 +29,12 @@ from dit_policy.models.dit import DiT
 from dit_policy.models.moe import MoEFFN, RoutingCache
 
 
-def _linear(x: torch.Tensor, layer: torch.nn.Linear) -> torch.Tensor:
-    return F.linear(x, layer.weight, layer.bias)
+def linear(x: torch.Tensor, layer: torch.nn.Module) -> torch.Tensor:
+    """nn.Linear.forward without the module call; any other layer (a peft LoRA wrapper of a fine-tune, whose
+    `weight` is only the base weight) is called as a module."""
+    if type(layer) is torch.nn.Linear:
+        return F.linear(x, layer.weight, layer.bias)
+    return layer(x)
 
 
 def _heads(x: torch.Tensor, heads: int) -> torch.Tensor:
@@ -45,7 +49,7 @@ def trunk_step(trunk: DiT, tokens: torch.Tensor, t: torch.Tensor, cond: torch.Te
     values, written with direct torch calls. tokens (B, H, D), t (B,), cond (B, D) -> (B, H, D)."""
     x = tokens + trunk.pos[:, : tokens.shape[1]]  # (B, H, D)
     te = trunk.t_embed
-    temb = _linear(te.act(_linear(trunk.t_proj(t).to(cond.dtype), te.linear_1)), te.linear_2)  # (B, D)
+    temb = linear(te.act(linear(trunk.t_proj(t).to(cond.dtype), te.linear_1)), te.linear_2)  # (B, D)
     c = temb + cond  # (B, D)
     silu_c = F.silu(c)
     route_in = c if trunk.moe is not None and trunk.moe.router_cond else temb
@@ -54,26 +58,26 @@ def trunk_step(trunk: DiT, tokens: torch.Tensor, t: torch.Tensor, cond: torch.Te
     b, n, d = x.shape
     for block, (k_c, v_c) in zip(trunk.blocks, ctx_kv):
         heads = block.attn.heads
-        sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = _linear(silu_c, block.adaLN[-1])[:, None].chunk(9, dim=-1)
+        sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = linear(silu_c, block.adaLN[-1])[:, None].chunk(9, dim=-1)
         # self-attention over the action tokens
         h = F.layer_norm(x, (d,), None, None, block.norm1.eps) * (1 + sc1) + sh1
-        q = _heads(_linear(h, block.attn.q), heads)  # (B, h, H, d)
-        k, v = _linear(h, block.attn.kv).view(b, n, 2, heads, d // heads).permute(2, 0, 3, 1, 4)  # (B, h, H, d)
+        q = _heads(linear(h, block.attn.q), heads)  # (B, h, H, d)
+        k, v = linear(h, block.attn.kv).view(b, n, 2, heads, d // heads).permute(2, 0, 3, 1, 4)  # (B, h, H, d)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=None, dropout_p=0.0)
-        x = x + g1 * _linear(out.transpose(1, 2).reshape(b, n, d), block.attn.proj)
+        x = x + g1 * linear(out.transpose(1, 2).reshape(b, n, d), block.attn.proj)
         # cross-attention to the context (keys/values computed once per chunk)
         h = F.layer_norm(x, (d,), None, None, block.norm2.eps) * (1 + sc2) + sh2
-        q = _heads(_linear(h, block.cross.q), heads)
+        q = _heads(linear(h, block.cross.q), heads)
         out = F.scaled_dot_product_attention(q, k_c, v_c, attn_mask=attn_mask, dropout_p=0.0)
-        x = x + g2 * _linear(out.transpose(1, 2).reshape(b, n, d), block.cross.proj)
+        x = x + g2 * linear(out.transpose(1, 2).reshape(b, n, d), block.cross.proj)
         # FFN
         h = F.layer_norm(x, (d,), None, None, block.norm3.eps) * (1 + sc3) + sh3
         if isinstance(block.mlp, MoEFFN):
             x = x + g3 * block.mlp(h, route_in, None, step)
         else:
             mlp = block.mlp
-            x = x + g3 * _linear(mlp.norm(mlp.act(_linear(h, mlp.fc1))), mlp.fc2)
-    shift, scale = _linear(silu_c, trunk.final_adaLN[-1])[:, None].chunk(2, dim=-1)  # 2 x (B, 1, D)
+            x = x + g3 * linear(mlp.norm(mlp.act(linear(h, mlp.fc1))), mlp.fc2)
+    shift, scale = linear(silu_c, trunk.final_adaLN[-1])[:, None].chunk(2, dim=-1)  # 2 x (B, 1, D)
     return F.layer_norm(x, (d,), None, None, trunk.final_norm.eps) * (1 + scale) + shift  # (B, H, D)
 
 

@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 import yaml
 from omegaconf import OmegaConf
 from safetensors import SafetensorError
@@ -29,7 +28,7 @@ from dit_policy.data.normalize import Normalizer
 from dit_policy.diffusion import build_objective
 from dit_policy.models.dit import DiT, dit_dims
 from dit_policy.models.encoders import StateEncoder, TextEncoder
-from dit_policy.models.fast import sample_chunk, trunk_step
+from dit_policy.models.fast import linear, sample_chunk, trunk_step
 from dit_policy.models.moe import MoEStats, RoutingCache, moe_stats_metrics
 from dit_policy.models.rollout import FrameFeatureCache, RolloutState
 from dit_policy.models.vision import VisionEncoder, camera_presence, embodiment_camera_sets
@@ -430,9 +429,9 @@ class Policy(nn.Module):
                 step_fn = self._trunk_fn()
 
                 def predict(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-                    tokens = F.linear(x_t, adapter.action_in.weight, adapter.action_in.bias)  # (B', H, D)
+                    tokens = linear(x_t, adapter.action_in)  # (B', H, D)
                     feat = step_fn(self.trunk, tokens, t, cond, kv, ctx_mask, cache)  # (B', H, D)
-                    return F.linear(feat, adapter.action_out.weight, adapter.action_out.bias)  # (B', H, A)
+                    return linear(feat, adapter.action_out)  # (B', H, A)
             else:
                 def predict(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
                     return self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups, moe_cache=cache)[0]
