@@ -147,6 +147,8 @@ class DataConfig:
         sources: a mixture of datasets (possibly of different robots); when set, `root` is not read.
         balance: weights | size (multiply each source's weight by its frame count).
         augment: per-camera training augmentation; the "default" entry covers cameras without their own.
+        features: a feature cache dir made by `dit-data embed` (cached frozen-encoder tokens; needs
+            policy.vision.freeze=all; bypassed, with a log line, while any augmentation is on). null = off.
     """
 
     root: str = "data/mt10"
@@ -158,6 +160,7 @@ class DataConfig:
     state_norm: str = "mean_std"
     action_norm: str = "min_max"
     generate: GenerateConfig = field(default_factory=GenerateConfig)
+    features: str | None = None
 
     def __post_init__(self) -> None:
         _check(self.state_norm in NORM_MODES, "data.state_norm", f"must be one of {NORM_MODES}")
@@ -289,6 +292,10 @@ class PolicyConfig:
         mlp_hidden: hidden width of the mlp_bc head.
         mlp_layers: hidden layers of the mlp_bc head.
         vision: camera encoders (timm); no cameras = state-only.
+        fast_inference: predict_action_chunk projects the context to cross-attention keys/values once per
+            chunk and runs trunk and sampler without per-step module overhead (dit_policy.models.fast); the
+            same ops as the plain path, so the same actions to float rounding. false = the plain path.
+        compile_inference: torch.compile the fast path's trunk step (recompiles per batch size).
     """
 
     type: str = "dit"
@@ -308,6 +315,8 @@ class PolicyConfig:
     mlp_hidden: int = 512
     mlp_layers: int = 3
     vision: VisionConfig = field(default_factory=VisionConfig)
+    fast_inference: bool = True
+    compile_inference: bool = False
 
     def __post_init__(self) -> None:
         _check(self.type in ("dit", "mlp_bc"), "policy.type", "must be 'dit' or 'mlp_bc'")
