@@ -114,7 +114,7 @@ def test_two_process_ddp_launch(debug_overrides):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["num_processes"] == 2 and summary["end_step"] == 4
     ckpt = run / "checkpoints" / "step_4"
-    assert (ckpt / "train_state" / "random_states_1.pkl").is_file()  # both ranks saved their RNG
+    assert (ckpt / "train_state" / "rng_rank1.json").is_file()  # both ranks saved their RNG
     Policy.from_pretrained(ckpt)
     _assert_ranks_agree(run, 4, 2)
 

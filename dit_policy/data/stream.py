@@ -223,6 +223,7 @@ def collate_windows(items: list[dict], embodiments: list[str], state_dim: int, a
         "action_dim_mask": torch.arange(action_dim)[None] < torch.tensor(a_real)[:, None],  # (B, A*)
         "instruction": [it["instruction"] for it in items],
         "task": [it["task"] for it in items],
+        "key": [it.get("key", "?") for it in items],  # "<episode key>:<step>" of each window
         "embodiment_id": torch.tensor([embodiments.index(it["embodiment"]) for it in items], dtype=torch.long),
         "corrupt": torch.tensor(corrupt),
     }

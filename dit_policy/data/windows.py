@@ -48,6 +48,7 @@ def cut_windows(episode: dict, obs_horizon: int, action_horizon: int):
                 "instruction": seg["instruction"],
                 "task": seg.get("subtask", meta.get("task", "")),  # per-subtask metrics for play data
                 "embodiment": meta["embodiment"],
+                "key": f"{episode.get('key', '?')}:{start + i}",  # episode key : window step (fault reports)
             }
             if cams:  # each window owns its frames: a view would keep the whole decoded episode alive in the
                 # shuffle buffer until its last window left (measured: ~4 GB per worker at buffer 5000, 128 px)

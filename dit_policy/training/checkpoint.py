@@ -1,24 +1,80 @@
-"""Atomic checkpoints in a run dir.
+"""Atomic, checksummed checkpoints in a run dir; nothing in them is ever unpickled.
 
-    runs/<name>/checkpoints/step_N/   model.safetensors + config.yaml + normalization.json  (EMA weights,
-                                      loadable with Policy.from_pretrained, no pickle)
-                                      train_state/   accelerate save_state: raw weights, optimizer, lr
-                                                     schedule, EMA, RNG of every process (resume only)
-                                      trainer.json   {"step": N}
+    runs/<name>/checkpoints/step_N/
+        model.safetensors, config.yaml, normalization.json   EMA weights: Policy.from_pretrained loads them
+        train_state/                                          resume only
+            model.safetensors        raw (trained) weights, full state dict (FSDP: gathered on the main process)
+            optimizer.safetensors    optimizer state tensors, keyed "state/<param name>/<field>"
+            optimizer.json           param groups and the non-tensor state entries
+            ema.safetensors/.json    EMA shadow params ("shadow/<i>") and the EMA scalars
+            scheduler.json           lr schedule state
+            rng_rank<r>.json         python, numpy, torch CPU (and CUDA) generator states of rank r
+            scaler.json              fp16 grad-scaler state (only with one)
+        trainer.json                 {"step", "world_size", "grad_accum", "batch_size", "data": {...}}
+        manifest.json                sha256 and size of every file above; written LAST
     runs/<name>/checkpoints/last  ->  step_N (symlink, replaced atomically)
 
-A checkpoint is written into a hidden temp dir and renamed into place, so a crash mid-write never leaves a
-half checkpoint under a step_N name, and `last` always points at a complete one.
+Write order: every file goes into a hidden `.tmp-step_N/` and is fsynced, then manifest.json (itself written
+to a temp name, fsynced, renamed), then the dir is renamed to `step_N` and the parent fsynced, then `last`
+moves. A kill at any moment leaves either no `step_N` or a complete one; a torn or bit-flipped file fails its
+checksum, so `latest_checkpoint` never picks it (it falls back to the newest intact one and says so) and
+`load_checkpoint` stops with one line naming the file. Resume reads safetensors and JSON only, and only the
+files the manifest lists: a pickle planted in train_state/ is never opened.
+
+The model and optimizer states go through torch.distributed.checkpoint's get/set_*_state_dict with full state
+dicts, which work for a plain module, DDP and FSDP alike (parameter names as keys, not positions).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
 import os
+import random
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+import torch
 from accelerate import Accelerator
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch.distributed.checkpoint.state_dict import (
+    StateDictOptions,
+    get_model_state_dict,
+    get_optimizer_state_dict,
+    set_model_state_dict,
+    set_optimizer_state_dict,
+)
+
+from dit_policy.training import faults
+
+log = logging.getLogger(__name__)
+MANIFEST = "manifest.json"
+FORMAT = "dit-policy-checkpoint/2"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is incomplete, damaged or unwritable; the message is one line naming the file."""
+
+
+@dataclass
+class TrainState:
+    """What a resume restores besides the data position.
+
+    Args:
+        model: the prepared (possibly DDP/FSDP-wrapped) policy.
+        optimizer: the prepared optimizer.
+        scheduler: the lr scheduler.
+        ema: the EMA of the raw weights, or None.
+    """
+
+    model: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    scheduler: object
+    ema: object | None = None
 
 
 def checkpoints_dir(run_dir: str | Path) -> Path:
@@ -26,61 +82,262 @@ def checkpoints_dir(run_dir: str | Path) -> Path:
 
 
 def list_checkpoints(run_dir: str | Path) -> list[Path]:
-    """Complete checkpoints, oldest first."""
+    """Checkpoints with a manifest (complete writes), oldest first; their contents are not verified here."""
     root = checkpoints_dir(run_dir)
     if not root.is_dir():
         return []
     steps = [p for p in root.iterdir() if p.is_dir() and p.name.startswith("step_") and not p.is_symlink()
-             and (p / "trainer.json").is_file()]
+             and p.name[5:].isdigit() and (p / MANIFEST).is_file()]
     return sorted(steps, key=lambda p: int(p.name.split("_")[1]))
 
 
-def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    last = checkpoints_dir(run_dir) / "last"
-    if last.is_symlink() and (last.resolve() / "trainer.json").is_file():
-        return last.resolve()
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def verify_checkpoint(ckpt: str | Path) -> dict:
+    """The manifest of `ckpt` after checking every listed file's size and sha256; CheckpointError otherwise."""
+    ckpt = Path(ckpt)
+    try:
+        manifest = json.loads((ckpt / MANIFEST).read_text())
+        files = manifest["files"]
+    except FileNotFoundError:
+        raise CheckpointError(f"checkpoint {ckpt} has no {MANIFEST} (an incomplete or pre-manifest write)") from None
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(f"checkpoint file {ckpt / MANIFEST} is unreadable: {err}") from None
+    for rel, entry in files.items():
+        path = ckpt / rel
+        if not path.is_file():
+            raise CheckpointError(f"checkpoint file {path} is missing")
+        if path.stat().st_size != entry["bytes"]:
+            raise CheckpointError(f"checkpoint file {path} is torn: {path.stat().st_size} bytes, the manifest "
+                                  f"says {entry['bytes']}")
+        if _sha256(path) != entry["sha256"]:
+            raise CheckpointError(f"checkpoint file {path} is corrupt: its sha256 differs from the manifest's")
+    return manifest
+
+
+def latest_checkpoint(run_dir: str | Path, verify: bool = True) -> Path | None:
+    """The newest intact checkpoint (`last` when it verifies), else None. A damaged newer one is skipped with a
+    warning naming the file, so a resume falls back to the newest checkpoint that verifies."""
     ckpts = list_checkpoints(run_dir)
-    return ckpts[-1] if ckpts else None
+    if not verify:
+        return ckpts[-1] if ckpts else None
+    for ckpt in reversed(ckpts):
+        try:
+            verify_checkpoint(ckpt)
+        except CheckpointError as err:
+            log.warning("skipping damaged checkpoint: %s", err)
+            print(f"warning: skipping damaged checkpoint: {err}", flush=True)
+            continue
+        return ckpt
+    return None
 
 
-def save_checkpoint(accelerator: Accelerator, run_dir: str | Path, step: int, write_inference, keep: int = 0):
-    """Collective: every process calls it. `write_inference(dir)` writes the EMA policy (main process only)."""
+# ---- writing ----------------------------------------------------------------------------------------------
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_json(path: Path, obj) -> None:
+    path.write_text(json.dumps(obj))
+
+
+def rng_state() -> dict:
+    """This process's generator states as JSON-able lists."""
+    np_state = np.random.get_state()
+    out = {"python": [random.getstate()[0], list(random.getstate()[1]), random.getstate()[2]],
+           "numpy": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
+           "torch": torch.get_rng_state().tolist()}
+    if torch.cuda.is_available():
+        out["cuda"] = [s.tolist() for s in torch.cuda.get_rng_state_all()]
+    return out
+
+
+def set_rng_state(state: dict) -> None:
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    name, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
+    torch.set_rng_state(torch.tensor(state["torch"], dtype=torch.uint8))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([torch.tensor(s, dtype=torch.uint8) for s in state["cuda"]])
+
+
+def _flatten_optimizer(osd: dict) -> tuple[dict[str, torch.Tensor], dict]:
+    tensors, scalars = {}, {}
+    for name, fields in osd["state"].items():
+        for field, value in fields.items():
+            if torch.is_tensor(value):
+                tensors[f"state/{name}/{field}"] = value.detach().cpu().contiguous()
+            else:
+                scalars.setdefault(str(name), {})[field] = value
+    return tensors, {"param_groups": osd["param_groups"], "scalar_state": scalars}
+
+
+def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
+    state: dict = {}
+    for key, value in tensors.items():
+        _, rest = key.split("/", 1)
+        name, field = rest.rsplit("/", 1)
+        state.setdefault(name, {})[field] = value
+    for name, fields in meta["scalar_state"].items():
+        state.setdefault(name, {}).update(fields)
+    groups = [{**g, "betas": tuple(g["betas"])} if "betas" in g else g for g in meta["param_groups"]]
+    return {"state": state, "param_groups": groups}
+
+
+def _base_optimizer(optimizer):
+    return getattr(optimizer, "optimizer", optimizer)  # accelerate's AcceleratedOptimizer wraps the real one
+
+
+def save_checkpoint(accelerator: Accelerator, run_dir: str | Path, step: int, write_inference, state: TrainState,
+                    trainer: dict | None = None, keep: int = 0) -> Path:
+    """Collective: every process calls it. `write_inference(dir)` writes the EMA policy (main process only);
+    `trainer` (JSON) joins {"step", "world_size"} in trainer.json. A failing write (e.g. a full disk) raises
+    CheckpointError naming the file and leaves every earlier checkpoint and `last` as they were."""
     root = checkpoints_dir(run_dir)
-    final = root / f"step_{step}"
-    tmp = root / f".tmp-step_{step}"
-    if accelerator.is_main_process:
-        root.mkdir(parents=True, exist_ok=True)
-        shutil.rmtree(tmp, ignore_errors=True)
-        (tmp / "train_state").mkdir(parents=True)  # before any rank writes its RNG state into it
-    accelerator.wait_for_everyone()
-    accelerator.save_state(str(tmp / "train_state"))
-    accelerator.wait_for_everyone()
-    if accelerator.is_main_process:
+    final, tmp = root / f"step_{step}", root / f".tmp-step_{step}"
+    opts = StateDictOptions(full_state_dict=True, cpu_offload=True)
+    model_sd = get_model_state_dict(state.model, options=opts)  # collective under FSDP
+    optim_sd = get_optimizer_state_dict(state.model, _base_optimizer(state.optimizer), options=opts)
+    ts = tmp / "train_state"
+
+    def prepare() -> None:
+        if accelerator.is_main_process:
+            root.mkdir(parents=True, exist_ok=True)
+            shutil.rmtree(tmp, ignore_errors=True)
+            ts.mkdir(parents=True)  # before any rank writes its RNG state into it
+
+    def write_files() -> None:
+        _write_json(ts / f"rng_rank{accelerator.process_index}.json", rng_state())
+        if not accelerator.is_main_process:
+            return
+        save_file({k: v.contiguous() for k, v in model_sd.items()}, str(ts / "model.safetensors"))
+        faults.point(f"ckpt_{step}_files")  # a kill or failing write half-way through the files
+        tensors, meta = _flatten_optimizer(optim_sd)
+        save_file(tensors, str(ts / "optimizer.safetensors"))
+        _write_json(ts / "optimizer.json", meta)
+        _write_json(ts / "scheduler.json", state.scheduler.state_dict())
+        if state.ema is not None:
+            esd = state.ema.state_dict()
+            save_file({f"shadow/{i}": p.detach().cpu().contiguous() for i, p in enumerate(esd["shadow_params"])},
+                      str(ts / "ema.safetensors"))
+            _write_json(ts / "ema.json", {k: v for k, v in esd.items() if k != "shadow_params"})
+        if accelerator.scaler is not None:
+            _write_json(ts / "scaler.json", accelerator.scaler.state_dict())
         write_inference(tmp)
-        (tmp / "trainer.json").write_text(json.dumps({"step": step}))
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-        link_tmp = root / ".last-tmp"
-        if link_tmp.is_symlink() or link_tmp.exists():
-            link_tmp.unlink()
-        link_tmp.symlink_to(final.name)
-        os.replace(link_tmp, root / "last")
-        if keep > 0:
-            for old in list_checkpoints(run_dir)[:-keep]:
-                shutil.rmtree(old)
+        _write_json(tmp / "trainer.json", {"step": step, "world_size": accelerator.num_processes,
+                                           "format": FORMAT, **(trainer or {})})
+
+    def commit() -> None:
+        if accelerator.is_main_process:
+            _commit(root, tmp, final, step, keep)
+
+    for phase in (prepare, write_files, commit):  # every rank learns after each phase whether all succeeded
+        error = None
+        try:
+            phase()
+        except OSError as err:
+            error = CheckpointError(f"writing checkpoint file {getattr(err, 'filename', None) or tmp} failed: "
+                                    f"{err.strerror or err}; earlier checkpoints are untouched")
+        ok = accelerator.reduce(torch.tensor([0.0 if error else 1.0], device=accelerator.device), reduction="sum")
+        if error is None and float(ok) < accelerator.num_processes:
+            error = CheckpointError(f"another process failed to write checkpoint {tmp}; earlier checkpoints are "
+                                    "untouched")
+        if error is not None:
+            if accelerator.is_main_process and not final.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+            raise error
     accelerator.wait_for_everyone()
     return final
 
 
-def load_checkpoint(accelerator: Accelerator, ckpt: Path) -> int:
-    """Restore the accelerate state of `ckpt`; returns its step."""
-    state = ckpt / "train_state"
-    if not state.is_dir():
-        raise FileNotFoundError(f"checkpoint {ckpt} has no train_state/ to resume from")
+def _commit(root: Path, tmp: Path, final: Path, step: int, keep: int) -> None:
+    """manifest.json last (temp + fsync + rename), then the dir rename, then `last` (main process)."""
+    files = {}
+    for path in sorted(p for p in tmp.rglob("*") if p.is_file()):
+        _fsync(path)
+        files[str(path.relative_to(tmp))] = {"sha256": _sha256(path), "bytes": path.stat().st_size}
+    faults.point(f"ckpt_{step}_manifest")
+    part = tmp / (MANIFEST + ".part")
+    _write_json(part, {"format": FORMAT, "step": step, "files": files})
+    _fsync(part)
+    os.replace(part, tmp / MANIFEST)
+    _fsync(tmp)
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    _fsync(root)
+    faults.point(f"ckpt_{step}_link")
+    link_tmp = root / ".last-tmp"
+    if link_tmp.is_symlink() or link_tmp.exists():
+        link_tmp.unlink()
+    link_tmp.symlink_to(final.name)
+    os.replace(link_tmp, root / "last")
+    _fsync(root)
+    if keep > 0:
+        for old in list_checkpoints(root.parent)[:-keep]:
+            shutil.rmtree(old)
+
+
+# ---- reading ----------------------------------------------------------------------------------------------
+def _read_json(path: Path):
     try:
-        step = int(json.loads((ckpt / "trainer.json").read_text())["step"])
-    except (OSError, ValueError, KeyError) as err:
-        raise ValueError(f"corrupt checkpoint {ckpt}/trainer.json: {err}") from None
-    accelerator.load_state(str(state))
-    return step
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise CheckpointError(f"checkpoint file {path} is unreadable: {err}") from None
+
+
+def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
+    try:
+        return load_file(str(path))
+    except (OSError, SafetensorError) as err:
+        raise CheckpointError(f"checkpoint file {path} is unreadable: {err}") from None
+
+
+def read_trainer(ckpt: str | Path) -> dict:
+    """trainer.json of a verified checkpoint: {"step", "world_size", ...}."""
+    info = _read_json(Path(ckpt) / "trainer.json")
+    if not isinstance(info, dict) or not isinstance(info.get("step"), int):
+        raise CheckpointError(f"checkpoint file {Path(ckpt) / 'trainer.json'} has no integer 'step'")
+    return info
+
+
+def load_checkpoint(accelerator: Accelerator, ckpt: Path, state: TrainState) -> dict:
+    """Verify `ckpt`, restore `state` and this rank's RNG (when the checkpoint has this rank's); returns
+    trainer.json plus "rng_restored". Only manifest-listed safetensors/JSON files are read."""
+    ckpt = Path(ckpt)
+    manifest = verify_checkpoint(ckpt)
+    ts = ckpt / "train_state"
+    listed = set(manifest["files"])
+    for name in ("model.safetensors", "optimizer.safetensors", "optimizer.json", "scheduler.json"):
+        if f"train_state/{name}" not in listed:
+            raise CheckpointError(f"checkpoint {ckpt} has no train_state/{name} to resume from")
+    info = read_trainer(ckpt)
+    opts = StateDictOptions(full_state_dict=True)
+    set_model_state_dict(state.model, _read_tensors(ts / "model.safetensors"), options=opts)
+    osd = _unflatten_optimizer(_read_tensors(ts / "optimizer.safetensors"), _read_json(ts / "optimizer.json"))
+    set_optimizer_state_dict(state.model, _base_optimizer(state.optimizer), osd, options=opts)
+    state.scheduler.load_state_dict(_read_json(ts / "scheduler.json"))
+    if state.ema is not None:
+        if "train_state/ema.safetensors" not in listed:
+            raise CheckpointError(f"checkpoint {ckpt} has no train_state/ema.safetensors but the run has an EMA")
+        shadow = _read_tensors(ts / "ema.safetensors")
+        params = [shadow[f"shadow/{i}"].to(accelerator.device) for i in range(len(shadow))]
+        state.ema.load_state_dict({**_read_json(ts / "ema.json"), "shadow_params": params})
+    if accelerator.scaler is not None and "train_state/scaler.json" in listed:
+        accelerator.scaler.load_state_dict(_read_json(ts / "scaler.json"))
+    rng = f"train_state/rng_rank{accelerator.process_index}.json"
+    info["rng_restored"] = rng in listed and info.get("world_size") == accelerator.num_processes
+    if info["rng_restored"]:
+        set_rng_state(_read_json(ckpt / rng))
+    return info

@@ -26,7 +26,9 @@ from dit_policy.config import Config, ConfigError, to_yaml
 from dit_policy.data.mixture import build_stream, embodiments_and_normalizers, served_cameras
 from dit_policy.data.stream import make_loader
 from dit_policy.models.policy import Policy
+from dit_policy.training import faults
 from dit_policy.training.checkpoint import (
+    TrainState,
     latest_checkpoint,
     list_checkpoints,
     load_checkpoint,
@@ -265,26 +267,30 @@ def train(cfg: Config) -> dict:
     if cfg.train.ema_decay > 0:
         ema = EMAModel(raw.parameters(), decay=cfg.train.ema_decay, use_ema_warmup=True, power=2 / 3)
         ema.to(accelerator.device)
-        accelerator.register_for_checkpointing(ema)
-    accelerator.register_for_checkpointing(scheduler)
+    state = TrainState(policy, optimizer, scheduler, ema)
 
-    start_step = 0
+    start_step, resumed = 0, None
     if cfg.resume:
-        ckpt = resume_ckpt
-        if ckpt is not None:
-            start_step = load_checkpoint(accelerator, ckpt)
-            accelerator.print(f"Resumed from {ckpt} at step {start_step}")
+        if resume_ckpt is not None:
+            resumed = load_checkpoint(accelerator, resume_ckpt, state)
+            start_step = resumed["step"]
+            accelerator.print(f"Resumed from {resume_ckpt} at step {start_step}")
         else:
-            accelerator.print(f"resume=true but {run_dir} has no checkpoint yet: starting from step 0")
-    if start_step == 0:  # per-rank noise streams; a resumed run continues the restored RNG state instead
+            accelerator.print(f"resume=true but {run_dir} has no intact checkpoint yet: starting from step 0")
+    if resumed is None:  # per-rank noise streams; a resumed run continues the restored RNG state instead
         set_seed(cfg.train.seed, device_specific=True)
+    elif not resumed["rng_restored"]:  # another world size: no saved generator belongs to this rank
+        set_seed(cfg.train.seed + start_step, device_specific=True)
+        accelerator.print(f"world size {resumed.get('world_size')} -> {accelerator.num_processes}: the ranks' "
+                          f"noise generators are re-seeded (seed + step {start_step})")
 
     stream = build_stream(roots, manifests, weights, cfg.data.balance, normalizers, policy_names,
                           cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size,
                           cfg.data.shuffle_buffer, seed=cfg.train.seed, cameras=cfg.policy.vision.cameras,
                           augment=cfg.data.augment)
+    position = resume_position(resumed, stream, accelerator.num_processes, cfg.train.grad_accum, accelerator.print)
     batches = iter(make_loader(stream, cfg.data.num_workers, seed=cfg.train.seed))
-    for _ in range(start_step * cfg.train.grad_accum):  # exact data position on resume
+    for _ in range(position):  # the per-part stream replays its batches up to the saved step
         next(batches)
     init_logger(cfg, accelerator, run_dir)
 
@@ -304,17 +310,23 @@ def train(cfg: Config) -> dict:
     t_loop, last_log, metrics, step = time.time(), time.time(), {}, start_step
     moe_acc, moe_window, moe_last = {}, None, start_step  # MoE usage summed since the last log; the last window's figures
     policy.train()
+    rank = accelerator.process_index
     for step in bar:
         for _ in range(cfg.train.grad_accum):
-            batch = to_device(next(batches), accelerator.device)
+            batch = to_device(next_batch(batches, step), accelerator.device)
+            if faults.point(f"batch_{step}", rank) == "nan":
+                batch["obs"]["state"][0, -1, 0] = float("nan")
             try:
                 metrics = update_policy(policy, batch, optimizer, scheduler, accelerator, cfg.train.grad_clip)
             except TrainingError as err:
-                raise TrainingError(f"{err} at step {step}") from None
+                keys = batch.get("key", [])
+                shown = ", ".join(keys[:8]) + (f" (+{len(keys) - 8} more)" if len(keys) > 8 else "")
+                raise TrainingError(f"{err} at step {step}; batch keys: {shown or '?'}") from None
             accumulate_moe(moe_acc, metrics)
         if ema is not None:
             ema.step(raw.parameters())
         done = step + 1
+        faults.point(f"step_{done}", rank)
         if done % cfg.train.log_every == 0 or done == cfg.train.steps:
             now = time.time()
             sps = samples_per_step * cfg.train.log_every / max(now - last_log, 1e-9)
@@ -330,7 +342,8 @@ def train(cfg: Config) -> dict:
             bar.set_postfix(loss=f"{logs['train/loss']:.4f}", lr=f"{logs['train/lr']:.1e}", sps=f"{sps:.0f}")
             accelerator.log(logs, step=done)
         if done % cfg.train.ckpt_every == 0 or done == end_step:
-            save_checkpoint(accelerator, run_dir, done, write_inference, cfg.train.keep_checkpoints)
+            save_checkpoint(accelerator, run_dir, done, write_inference, state, keep=cfg.train.keep_checkpoints,
+                            trainer=trainer_record(cfg, accelerator.num_processes, done))
     bar.close()
     t_train = time.time()
     summary = {"run_dir": str(run_dir), "steps": cfg.train.steps, "start_step": start_step, "end_step": end_step,
@@ -347,6 +360,55 @@ def train(cfg: Config) -> dict:
         (run_dir / "summary.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "report"},
                                                          indent=1))
     return summary
+
+
+def trainer_record(cfg: Config, world_size: int, step: int) -> dict:
+    """trainer.json's data position: global batches consumed so far (every rank's micro-batches)."""
+    return {"grad_accum": cfg.train.grad_accum, "batch_size": cfg.train.batch_size,
+            "data": {"order": getattr(cfg.data, "order", "part"),
+                     "global_batches": step * cfg.train.grad_accum * world_size}}
+
+
+def resume_position(resumed: dict | None, stream, world_size: int, grad_accum: int, say) -> int:
+    """Batches this rank's loader must skip to continue where the checkpoint stopped.
+
+    data.order=global: the stream starts at the saved global batch itself (nothing to skip), at any world
+    size or worker count. data.order=part: the same world size replays its own part to the saved step;
+    another world size cannot be placed exactly, so the stream restarts from its beginning and says so.
+    """
+    if resumed is None:
+        return 0
+    data = resumed.get("data", {})
+    consumed = int(data.get("global_batches", resumed["step"] * grad_accum * resumed.get("world_size", 1)))
+    if getattr(stream, "order", "part") == "global":
+        stream.start_batch = consumed
+        say(f"data: global sample order, continuing at global batch {consumed} (world size "
+            f"{resumed.get('world_size')} -> {world_size}): the same samples in the same order as an "
+            "uninterrupted run")
+        return 0
+    if resumed.get("world_size", world_size) == world_size:
+        return resumed["step"] * grad_accum
+    say(f"warning: data.order=part resumed at world size {world_size} (saved at {resumed.get('world_size')}): "
+        f"the per-rank streams cannot continue exactly, so they restart at their beginning ({consumed} "
+        "global batches were already consumed; some samples repeat). Use data.order=global to resume exactly.")
+    return 0
+
+
+def next_batch(batches, step: int) -> dict:
+    """The loader's next batch; a DataLoader worker that died becomes a one-line TrainingError."""
+    if faults.point(f"batch_{step}") == "kill_worker":
+        import signal
+
+        workers = getattr(batches, "_workers", [])
+        if workers:
+            os.kill(workers[0].pid, signal.SIGKILL)
+    try:
+        return next(batches)
+    except RuntimeError as err:
+        if "DataLoader worker" in str(err):
+            raise TrainingError(f"a DataLoader worker died at step {step} ({str(err).splitlines()[0]}); "
+                                "resume=true continues from the last checkpoint") from None
+        raise
 
 
 def evaluate_run(cfg: Config, run_dir: Path) -> dict:
