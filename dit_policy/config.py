@@ -145,6 +145,10 @@ class DataConfig:
         sources: a mixture of datasets (possibly of different robots); when set, `root` is not read.
         balance: weights | size (multiply each source's weight by its frame count).
         augment: per-camera training augmentation; the "default" entry covers cameras without their own.
+        order: part (each rank and DataLoader worker streams its own shards) | global (one global sample
+            order, a function of the seed and the global sample index only, so a resume at another world
+            size or worker count sees exactly the samples an uninterrupted run would; every part reads every
+            shard's index and decodes the episodes its batches need). Both give one process the same order.
     """
 
     root: str = "data/mt10"
@@ -156,8 +160,10 @@ class DataConfig:
     state_norm: str = "mean_std"
     action_norm: str = "min_max"
     generate: GenerateConfig = field(default_factory=GenerateConfig)
+    order: str = "part"
 
     def __post_init__(self) -> None:
+        _check(self.order in ("part", "global"), "data.order", "must be 'part' or 'global'")
         _check(self.state_norm in NORM_MODES, "data.state_norm", f"must be one of {NORM_MODES}")
         _check(self.action_norm in NORM_MODES, "data.action_norm", f"must be one of {NORM_MODES}")
         _check(self.num_workers >= 0, "data.num_workers", "must be >= 0")

@@ -19,9 +19,10 @@ from collections.abc import Iterator
 
 from torch.utils.data import IterableDataset
 
+from dit_policy.data.global_order import part_batches
 from dit_policy.data.images import Augmenter
 from dit_policy.data.normalize import Normalizer
-from dit_policy.data.stream import EpisodeWindowStream, collate_windows, shard_urls, split_part
+from dit_policy.data.stream import EpisodeWindowStream, collate_windows, global_split, shard_urls, split_part
 
 
 def mixture_weights(weights: list[float], frames: list[int], balance: str) -> list[float]:
@@ -60,12 +61,27 @@ class MixtureStream(IterableDataset):
         self.state_dim = max(s.state_dim for s in sources)
         self.action_dim = max(s.action_dim for s in sources)
         self.resample = all(s.resample for s in sources)
+        self.order = sources[0].order
+        if any(s.order != self.order for s in sources):
+            raise ValueError("every source of a mixture needs the same data.order")
+        self.start_sample = 0  # global samples already consumed (data.order=global resume)
 
     @property
     def corrupt(self) -> int:
         return sum(s.corrupt for s in self.sources)
 
     def __iter__(self) -> Iterator[dict]:
+        if self.order == "global":
+            part, parts = global_split()
+
+            def collate_global(windows: list[dict], i0: int) -> dict:
+                rng = random.Random((self.seed + 3) * 104_729 + i0)  # the draws of the batch from sample i0
+                return collate_windows(windows, self.embodiments, self.state_dim, self.action_dim, self.corrupt,
+                                       self.augment, rng, self.cameras)
+
+            yield from part_batches(self.sources, self.probs, self.seed, self.batch_size, self.start_sample, part,
+                                    parts, collate_global)
+            return
         part, parts = split_part()
         iters = [s.windows(part, parts) for s in self.sources]
         rng = random.Random(self.seed * 1_000_003 + part)
@@ -150,11 +166,12 @@ def served_cameras(manifests: list[dict], cameras: list[str]) -> dict[str, list[
 def build_stream(roots: list[str], manifests: list[dict], weights: list[float], balance: str,
                  normalizers: dict[str, Normalizer], embodiments: list[str], obs_horizon: int,
                  action_horizon: int, batch_size: int, shuffle_buffer: int, seed: int, resample: bool = True,
-                 cameras: list[str] | None = None, augment: dict | None = None):
+                 cameras: list[str] | None = None, augment: dict | None = None, order: str = "part"):
     """The training stream: one EpisodeWindowStream, or a MixtureStream over several sources.
 
     `cameras` (the policy's, the union over sources) are decoded in the workers, each source its own subset;
-    `augment` (per-camera AugmentConfig, None = off) is training-only.
+    `augment` (per-camera AugmentConfig, None = off) is training-only. `order`: "part" or "global" (see
+    dit_policy/data/global_order.py).
     """
     cameras = list(cameras or [])
     check_cameras(roots, manifests, cameras)
@@ -166,7 +183,7 @@ def build_stream(roots: list[str], manifests: list[dict], weights: list[float], 
         streams.append(EpisodeWindowStream(
             shard_urls(root, m), normalizers[emb["name"]], emb["state_dim"], emb["action_dim"], obs_horizon,
             action_horizon, batch_size, shuffle_buffer, seed=seed + 7 * k, resample=resample,
-            embodiments=embodiments, cameras=cams, augment=augmenter))
+            embodiments=embodiments, cameras=cams, augment=augmenter, order=order))
     if len(streams) == 1:
         return streams[0]
     probs = mixture_weights(weights, [int(m["num_frames"]) for m in manifests], balance)

@@ -25,6 +25,7 @@ import torch
 import webdataset as wds
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from dit_policy.data.global_order import build_index, global_part, part_batches
 from dit_policy.data.images import Augmenter, decode_cameras, stack_images
 from dit_policy.data.normalize import Normalizer
 from dit_policy.data.windows import cut_windows
@@ -73,6 +74,8 @@ class EpisodeWindowStream(IterableDataset):
         embodiments: embodiment names in id order, for `embodiment_id`.
         cameras: manifest camera entries to decode ({"name", "file", ...}); empty = state only.
         augment: training augmentation per camera (None = none, e.g. evaluation).
+        order: "part" (each rank/worker part streams its own shards) or "global" (one global sample order for
+            any world size and worker count; see dit_policy/data/global_order.py).
     """
 
     def __init__(
@@ -90,9 +93,12 @@ class EpisodeWindowStream(IterableDataset):
         embodiments: list[str] | None = None,
         cameras: list[dict] | None = None,
         augment: Augmenter | None = None,
+        order: str = "part",
     ):
         if not urls:
             raise ValueError("the stream got an empty shard list")
+        if order not in ("part", "global"):
+            raise ValueError(f"data.order must be 'part' or 'global', got '{order}'")
         self.urls = list(urls)
         self.normalizer = normalizer
         self.state_dim, self.action_dim = state_dim, action_dim
@@ -103,6 +109,14 @@ class EpisodeWindowStream(IterableDataset):
         self.cameras, self.augment = list(cameras or []), augment
         self.camera_names = [c["name"] for c in self.cameras]
         self.corrupt = 0
+        self.order, self.start_sample = order, 0  # start_sample: global samples already consumed (resume)
+        self.index = build_index(self) if order == "global" else None
+
+    def cache_episodes(self) -> int:
+        """Decoded episodes a global-order part keeps: those the shuffle buffer's windows span, and some."""
+        episodes = [e.windows for shard in self.index for e in shard]
+        mean = max(1.0, sum(episodes) / max(1, len(episodes)))
+        return int(2 * self.shuffle_buffer / mean) + 8
 
     def _on_error(self, exn: Exception) -> bool:
         self.corrupt += 1
@@ -172,6 +186,11 @@ class EpisodeWindowStream(IterableDataset):
         return windows
 
     def __iter__(self) -> Iterator[dict]:
+        if self.order == "global":
+            part, parts = global_split()
+            yield from part_batches([self], [1.0], self.seed, self.batch_size, self.start_sample, part, parts,
+                                    self.collate_global)
+            return
         part, parts = split_part()
         rng = random.Random((self.seed + 3) * 104_729 + part)  # augmentation draws
         batch: list[dict] = []
@@ -184,6 +203,18 @@ class EpisodeWindowStream(IterableDataset):
         if batch and not self.resample:
             yield collate_windows(batch, self.embodiments, self.state_dim, self.action_dim, self.corrupt,
                                   self.augment, rng, self.camera_names)
+
+
+    def collate_global(self, windows: list[dict], i0: int) -> dict:
+        rng = random.Random((self.seed + 3) * 104_729 + i0)  # the augmentation draws of the batch from sample i0
+        return collate_windows(windows, self.embodiments, self.state_dim, self.action_dim, self.corrupt,
+                               self.augment, rng, self.camera_names)
+
+
+def global_split() -> tuple[int, int]:
+    """(part, parts) under data.order=global: worker * world + rank, of workers * world."""
+    info = get_worker_info()
+    return global_part(_rank_world(), (info.id, info.num_workers) if info else (0, 1))
 
 
 def split_part() -> tuple[int, int]:

@@ -287,7 +287,7 @@ def train(cfg: Config) -> dict:
     stream = build_stream(roots, manifests, weights, cfg.data.balance, normalizers, policy_names,
                           cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size,
                           cfg.data.shuffle_buffer, seed=cfg.train.seed, cameras=cfg.policy.vision.cameras,
-                          augment=cfg.data.augment)
+                          augment=cfg.data.augment, order=cfg.data.order)
     position = resume_position(resumed, stream, accelerator.num_processes, cfg.train.grad_accum, accelerator.print)
     batches = iter(make_loader(stream, cfg.data.num_workers, seed=cfg.train.seed))
     for _ in range(position):  # the per-part stream replays its batches up to the saved step
@@ -363,26 +363,27 @@ def train(cfg: Config) -> dict:
 
 
 def trainer_record(cfg: Config, world_size: int, step: int) -> dict:
-    """trainer.json's data position: global batches consumed so far (every rank's micro-batches)."""
+    """trainer.json's data position: the samples all ranks consumed so far (every rank's micro-batches)."""
     return {"grad_accum": cfg.train.grad_accum, "batch_size": cfg.train.batch_size,
-            "data": {"order": getattr(cfg.data, "order", "part"),
-                     "global_batches": step * cfg.train.grad_accum * world_size}}
+            "data": {"order": cfg.data.order, "samples": step * cfg.train.grad_accum * world_size * cfg.train.batch_size}}
 
 
 def resume_position(resumed: dict | None, stream, world_size: int, grad_accum: int, say) -> int:
     """Batches this rank's loader must skip to continue where the checkpoint stopped.
 
-    data.order=global: the stream starts at the saved global batch itself (nothing to skip), at any world
-    size or worker count. data.order=part: the same world size replays its own part to the saved step;
+    data.order=global: the stream starts at the saved global sample itself (nothing to skip), at any world
+    size, worker count or batch size. data.order=part: the same world size replays its own part to the saved step;
     another world size cannot be placed exactly, so the stream restarts from its beginning and says so.
     """
     if resumed is None:
         return 0
     data = resumed.get("data", {})
-    consumed = int(data.get("global_batches", resumed["step"] * grad_accum * resumed.get("world_size", 1)))
-    if getattr(stream, "order", "part") == "global":
-        stream.start_batch = consumed
-        say(f"data: global sample order, continuing at global batch {consumed} (world size "
+    consumed = int(data.get("samples", 0))
+    if stream.order == "global":
+        if data.get("order") != "global":
+            raise TrainingError(f"data.order=global cannot resume a run saved with data.order={data.get('order')}")
+        stream.start_sample = consumed
+        say(f"data: global sample order, continuing at global sample {consumed} (world size "
             f"{resumed.get('world_size')} -> {world_size}): the same samples in the same order as an "
             "uninterrupted run")
         return 0
@@ -390,7 +391,7 @@ def resume_position(resumed: dict | None, stream, world_size: int, grad_accum: i
         return resumed["step"] * grad_accum
     say(f"warning: data.order=part resumed at world size {world_size} (saved at {resumed.get('world_size')}): "
         f"the per-rank streams cannot continue exactly, so they restart at their beginning ({consumed} "
-        "global batches were already consumed; some samples repeat). Use data.order=global to resume exactly.")
+        "samples were already consumed; some samples repeat). Use data.order=global to resume exactly.")
     return 0
 
 
