@@ -278,15 +278,21 @@ def _commit(root: Path, tmp: Path, final: Path, step: int, keep: int) -> None:
     os.replace(tmp, final)
     _fsync(root)
     faults.point(f"ckpt_{step}_link")
-    link_tmp = root / ".last-tmp"
-    if link_tmp.is_symlink() or link_tmp.exists():
-        link_tmp.unlink()
-    link_tmp.symlink_to(final.name)
-    os.replace(link_tmp, root / "last")
-    _fsync(root)
+    point_last(final)
     if keep > 0:
         for old in list_checkpoints(root.parent)[:-keep]:
             shutil.rmtree(old)
+
+
+def point_last(ckpt: Path) -> None:
+    """Move `last` to `ckpt` atomically (a symlink renamed over the old one); main process only."""
+    root = ckpt.parent
+    link_tmp = root / ".last-tmp"
+    if link_tmp.is_symlink() or link_tmp.exists():
+        link_tmp.unlink()
+    link_tmp.symlink_to(ckpt.name)
+    os.replace(link_tmp, root / "last")
+    _fsync(root)
 
 
 # ---- reading ----------------------------------------------------------------------------------------------

@@ -32,6 +32,7 @@ from dit_policy.training.checkpoint import (
     latest_checkpoint,
     list_checkpoints,
     load_checkpoint,
+    point_last,
     save_checkpoint,
 )
 
@@ -274,6 +275,8 @@ def train(cfg: Config) -> dict:
         if resume_ckpt is not None:
             resumed = load_checkpoint(accelerator, resume_ckpt, state)
             start_step = resumed["step"]
+            if accelerator.is_main_process:  # a kill between the rename and `last` left it one behind
+                point_last(resume_ckpt)
             accelerator.print(f"Resumed from {resume_ckpt} at step {start_step}")
         else:
             accelerator.print(f"resume=true but {run_dir} has no intact checkpoint yet: starting from step 0")
@@ -405,9 +408,14 @@ def next_batch(batches, step: int) -> dict:
             os.kill(workers[0].pid, signal.SIGKILL)
     try:
         return next(batches)
-    except RuntimeError as err:
-        if "DataLoader worker" in str(err):
-            raise TrainingError(f"a DataLoader worker died at step {step} ({str(err).splitlines()[0]}); "
+    except (RuntimeError, ConnectionError, EOFError) as err:  # how a worker's death surfaces varies
+        workers = getattr(batches, "_workers", [])
+        for w in workers:  # a killed worker may not be reaped yet when its pipe already broke
+            w.join(timeout=5)
+        dead = [w.pid for w in workers if w.exitcode is not None]
+        if dead or "DataLoader worker" in str(err):
+            why = str(err).splitlines()[0] if str(err) else type(err).__name__
+            raise TrainingError(f"a DataLoader worker died at step {step} (pid {dead or '?'}: {why}); "
                                 "resume=true continues from the last checkpoint") from None
         raise
 

@@ -1,0 +1,176 @@
+"""Faults during training: kill -9 anywhere (also mid-checkpoint), damaged checkpoints, a failing disk, a NaN
+batch, a dead DataLoader worker, a planted pickle. Each ends either in a bit-identical resume or in a one-line
+error that names what broke, with the earlier checkpoints intact."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from dit_policy.config import load_config
+from dit_policy.training.checkpoint import (
+    CheckpointError,
+    latest_checkpoint,
+    list_checkpoints,
+    verify_checkpoint,
+)
+from dit_policy.training.loop import TrainingError, train
+from tests.conftest import REPO
+
+DEBUG = REPO / "configs" / "debug.yaml"
+
+
+def weights(ckpt: Path) -> dict:
+    """Raw + EMA weights of a checkpoint."""
+    return load_file(str(ckpt / "train_state" / "model.safetensors")) | {
+        f"ema.{k}": v for k, v in load_file(str(ckpt / "model.safetensors")).items()}
+
+
+def assert_same(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:  # one process on the CPU: the same ops in the same order
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+
+
+def cli(overrides: list[str], fault: str | None = None, **kw) -> subprocess.CompletedProcess:
+    env = {**os.environ, "WANDB_MODE": "offline", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    env.pop("DIT_POLICY_FAULT", None)
+    if fault:
+        env["DIT_POLICY_FAULT"] = fault
+    return subprocess.run([sys.executable, "train.py", "--config", str(DEBUG), *overrides], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=600, **kw)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(debug_data, tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("full")
+    train(load_config(DEBUG, [f"data.root={debug_data}", f"run_root={root}", "data.generate.enabled=false",
+                              "name=full"]))
+    return weights(root / "full" / "checkpoints" / "step_4")
+
+
+def flip_a_bit(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x10
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("point", ["ckpt_4_files", pytest.param("step_3", marks=pytest.mark.slow),
+                                   pytest.param("ckpt_4_manifest", marks=pytest.mark.slow),
+                                   pytest.param("ckpt_4_link", marks=pytest.mark.slow)])
+def test_kill_9_then_resume_is_bit_identical(debug_overrides, uninterrupted, point):
+    proc = cli(debug_overrides + ["name=killed"], fault=f"kill@{point}")
+    assert proc.returncode == -9, proc.stderr[-2000:]  # SIGKILL: no handler ran
+    run = Path(debug_overrides[1].split("=", 1)[1]) / "killed"
+    steps = [c.name for c in list_checkpoints(run)]
+    assert steps == (["step_2", "step_4"] if point == "ckpt_4_link" else ["step_2"])
+    resumed = cli(debug_overrides + ["name=killed", "resume=true"])
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert_same(weights(run / "checkpoints" / "step_4"), uninterrupted)
+    assert (run / "checkpoints" / "last").resolve().name == "step_4"
+    assert not list((run / "checkpoints").glob(".tmp*"))  # the torn temp dir was replaced and renamed
+
+
+def test_damaged_checkpoints_are_never_last_and_resume_falls_back(debug_overrides, capsys):
+    cfg = load_config(DEBUG, debug_overrides + ["name=damaged", "train.steps=6", "train.stop_at=6"])
+    train(cfg)
+    ckpts = cfg.run_dir / "checkpoints"
+    flip_a_bit(ckpts / "step_6" / "train_state" / "optimizer.safetensors")
+    torn = ckpts / "step_4" / "model.safetensors"
+    torn.write_bytes(torn.read_bytes()[:100])
+    with pytest.raises(CheckpointError) as err:
+        verify_checkpoint(ckpts / "step_6")
+    msg = str(err.value)
+    assert "train_state/optimizer.safetensors" in msg and "corrupt" in msg and "\n" not in msg
+    with pytest.raises(CheckpointError, match=r"step_4/model.safetensors is torn"):
+        verify_checkpoint(ckpts / "step_4")
+    assert latest_checkpoint(cfg.run_dir) == ckpts / "step_2"
+    capsys.readouterr()
+    summary = train(load_config(DEBUG, debug_overrides + ["name=damaged", "train.steps=6", "resume=true"]))
+    out = capsys.readouterr().out
+    assert summary["start_step"] == 2 and "skipping damaged checkpoint" in out and "step_6" in out
+    assert f"Resumed from {ckpts / 'step_2'}" in out
+    verify_checkpoint(ckpts / "step_6")  # rewritten whole by the resumed run
+
+
+def test_cli_resume_of_a_damaged_checkpoint_explicitly_is_one_line(debug_overrides, tmp_path):
+    from dit_policy.training.checkpoint import load_checkpoint
+
+    cfg = load_config(DEBUG, debug_overrides + ["name=explicit", "train.steps=2"])
+    train(cfg)
+    ckpt = cfg.run_dir / "checkpoints" / "step_2"
+    (ckpt / "trainer.json").write_text('{"step": 3}')  # a same-size edit: only the checksum tells
+    with pytest.raises(CheckpointError, match=r"step_2/trainer.json is (corrupt|torn)"):
+        load_checkpoint(None, ckpt, None)
+
+
+def test_failing_disk_write_keeps_earlier_checkpoints(debug_overrides, monkeypatch):
+    cfg = load_config(DEBUG, debug_overrides + ["name=disk"])
+    monkeypatch.setenv("DIT_POLICY_FAULT", "oserror@ckpt_4_files")
+    with pytest.raises(CheckpointError) as err:
+        train(cfg)
+    assert "No space left on device" in str(err.value) and "earlier checkpoints are untouched" in str(err.value)
+    ckpts = cfg.run_dir / "checkpoints"
+    assert [c.name for c in list_checkpoints(cfg.run_dir)] == ["step_2"]
+    verify_checkpoint(ckpts / "step_2")
+    assert (ckpts / "last").resolve().name == "step_2" and not list(ckpts.glob(".tmp*"))
+
+
+def test_nan_batch_stops_naming_step_and_keys_and_keeps_the_checkpoint(debug_overrides, monkeypatch):
+    cfg = load_config(DEBUG, debug_overrides + ["name=nan_batch"])
+    monkeypatch.setenv("DIT_POLICY_FAULT", "nan@batch_2")
+    with pytest.raises(TrainingError) as err:
+        train(cfg)
+    msg = str(err.value)
+    assert "non-finite loss" in msg and "at step 2" in msg and "batch keys: " in msg
+    first_key = msg.split("batch keys: ")[1].split(",")[0]
+    assert ":" in first_key and "__" in first_key  # "<episode key>:<window step>"
+    assert [c.name for c in list_checkpoints(cfg.run_dir)] == ["step_2"]
+    verify_checkpoint(cfg.run_dir / "checkpoints" / "step_2")
+
+
+class _Marker:
+    """Unpickling it would create the marker file (what a malicious checkpoint would do instead)."""
+
+    def __init__(self, path: str):
+        self.path = path
+
+    def __reduce__(self):
+        return (Path.touch, (Path(self.path),))
+
+
+def test_a_planted_pickle_is_never_executed_on_resume(debug_overrides, uninterrupted, tmp_path):
+    train(load_config(DEBUG, debug_overrides + ["name=planted", "train.stop_at=2"]))
+    state = Path(debug_overrides[1].split("=", 1)[1]) / "planted" / "checkpoints" / "step_2" / "train_state"
+    marker = tmp_path / "pwned"
+    for name in ("custom_checkpoint_0.pkl", "random_states_0.pkl", "optimizer.bin", "scheduler.bin"):
+        (state / name).write_bytes(pickle.dumps(_Marker(str(marker))))
+    pickle.loads((state / "optimizer.bin").read_bytes())  # the plant works when unpickled ...
+    assert marker.exists()
+    marker.unlink()
+    summary = train(load_config(DEBUG, debug_overrides + ["name=planted", "resume=true"]))
+    assert summary["start_step"] == 2 and not marker.exists()  # ... and resume never unpickled it
+    assert_same(weights(state.parent.parent / "step_4"), uninterrupted)
+
+
+@pytest.mark.slow
+def test_dead_dataloader_worker_stops_clearly_then_resumes(debug_overrides):
+    over = debug_overrides + ["name=worker", "data.num_workers=1"]
+    proc = cli(over, fault="kill_worker@batch_2")
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    err = proc.stderr.strip().splitlines()
+    assert len(err) == 1 and "DataLoader worker died at step 2" in err[0], proc.stderr[-2000:]
+    resumed = cli(over + ["resume=true"])
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    full = cli(debug_overrides + ["name=worker_full", "data.num_workers=1"])
+    assert full.returncode == 0, full.stderr[-2000:]
+    run_root = Path(debug_overrides[1].split("=", 1)[1])
+    assert_same(weights(run_root / "worker" / "checkpoints" / "step_4"),
+                weights(run_root / "worker_full" / "checkpoints" / "step_4"))
