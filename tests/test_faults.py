@@ -165,7 +165,7 @@ def test_dead_dataloader_worker_stops_clearly_then_resumes(debug_overrides):
     over = debug_overrides + ["name=worker", "data.num_workers=1"]
     proc = cli(over, fault="kill_worker@batch_2")
     assert proc.returncode == 2, proc.stderr[-2000:]
-    err = proc.stderr.strip().splitlines()
+    err = [line for line in proc.stderr.strip().splitlines() if not line.startswith("train:")]  # minus tqdm
     assert len(err) == 1 and "DataLoader worker died at step 2" in err[0], proc.stderr[-2000:]
     resumed = cli(over + ["resume=true"])
     assert resumed.returncode == 0, resumed.stderr[-2000:]
