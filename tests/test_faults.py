@@ -4,6 +4,7 @@ error that names what broke, with the earlier checkpoints intact."""
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import subprocess
@@ -174,3 +175,60 @@ def test_dead_dataloader_worker_stops_clearly_then_resumes(debug_overrides):
     run_root = Path(debug_overrides[1].split("=", 1)[1])
     assert_same(weights(run_root / "worker" / "checkpoints" / "step_4"),
                 weights(run_root / "worker_full" / "checkpoints" / "step_4"))
+
+
+LAUNCH_2 = [sys.executable, "-m", "accelerate.commands.launch", "--config_file", "launch/cpu_2proc.yaml"]
+
+
+def probe(world: int, overrides: list[str], fault: str | None = None, fault_rank: int | None = None):
+    env = {**os.environ, "WANDB_MODE": "offline", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    env.pop("DIT_POLICY_FAULT", None)
+    if fault:
+        env["DIT_POLICY_FAULT"], env["DIT_POLICY_FAULT_RANK"] = fault, str(fault_rank)
+    launch = LAUNCH_2 if world == 2 else [sys.executable]
+    return subprocess.run([*launch, "-m", "tests.keys_probe", "--config", str(DEBUG), *overrides], cwd=REPO,
+                          env=env, capture_output=True, text=True, timeout=600)
+
+
+def step_keys(run: Path, start: int) -> dict[int, list[str]]:
+    """{step: the keys of all ranks' batches of that step, rank 0's first}."""
+    files = sorted((run / "keys").glob(f"rank*_from{start}.json"))
+    ranks = [json.loads(f.read_text())["steps"] for f in files]
+    return {int(s): [k for r in ranks for k in r[s]] for s in ranks[0]}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("before,after", [(2, 1), (1, 2)])
+def test_resume_at_another_world_size_trains_on_the_uninterrupted_samples(debug_overrides, before, after):
+    """data.order=global, global batch 8 kept (batch_size 8 / world): the resumed run's steps train on exactly
+    the uninterrupted 1-process run's samples, step for step (key accounting), and the log says so."""
+    common = debug_overrides + ["data.order=global"]
+    full = probe(1, common + ["name=full1", "train.batch_size=8"])
+    assert full.returncode == 0, full.stderr[-2000:]
+    run_root = Path(debug_overrides[1].split("=", 1)[1])
+    want = step_keys(run_root / "full1", 0)
+    assert sorted(want) == [0, 1, 2, 3] and all(len(k) == 8 for k in want.values())
+    name = f"cut{before}to{after}"
+    cut = probe(before, common + [f"name={name}", f"train.batch_size={8 // before}", "train.stop_at=2"])
+    assert cut.returncode == 0, cut.stderr[-2000:]
+    resumed = probe(after, common + [f"name={name}", f"train.batch_size={8 // after}", "resume=true"])
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert f"continuing at global sample 16 (world size {before} -> {after})" in resumed.stdout
+    got = step_keys(run_root / name, 0) | step_keys(run_root / name, 2)
+    assert got == want
+    seen = [k for s in sorted(got) for k in got[s]]
+    assert len(seen) == len(set(seen)) == 32  # 4 steps x 8 windows, none twice, none skipped
+
+
+@pytest.mark.slow
+def test_a_killed_ddp_rank_ends_the_other_and_the_run_resumes(debug_overrides):
+    over = debug_overrides + ["name=rankkill"]
+    proc = probe(2, over, fault="kill@step_3", fault_rank=1)
+    assert proc.returncode != 0
+    assert "SIGKILL" in proc.stderr or "Signal 9" in proc.stderr, proc.stderr[-2000:]
+    run = Path(debug_overrides[1].split("=", 1)[1]) / "rankkill"
+    assert [c.name for c in list_checkpoints(run)] == ["step_2"]
+    resumed = probe(2, over + ["resume=true"])
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert json.loads((run / "summary.json").read_text())["start_step"] == 2
+    verify_checkpoint(run / "checkpoints" / "step_4")
