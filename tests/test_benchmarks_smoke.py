@@ -175,3 +175,22 @@ def test_multimodal_benchmark(tmp_path):
         assert run["trained_here"] and run["steps"] == 2 and "error" not in run, name
         assert 0 <= run["mean_success"] <= 1 and set(run["per_task"]) == set(out["demo_entropy"])
         assert {"rollout_entropy", "routes_successful", "routes_failed", "eval_wall_s"} <= set(run)
+
+
+@pytest.mark.slow  # ~15 tiny training processes (two of them 2-process DDP launches), ~3-6 min
+def test_faults_benchmark(debug_data, tmp_path):
+    from benchmarks.faults import FAULTS
+
+    out = _bench("faults.py", "--kills", "1", "--data", str(debug_data), "--run-root", str(tmp_path))
+    assert (out["benchmark"], out["steps"], out["ckpt_every"]) == ("faults", 6, 2)
+    assert list(out["faults"]) == list(FAULTS) and [r["fault"] for r in out["table"]] == list(FAULTS)
+    for row in out["table"]:
+        assert {"injected", "survived", "steps_lost", "bit_identical"} <= set(row), row
+        assert row["injected"] >= 1 and 0 <= row["survived"] <= row["injected"], row
+    f = out["faults"]
+    assert len(f["kill9"]["kills"]) == 1 and set(f["kill9"]["kills"][0]) >= {"point", "steps_lost", "killed"}
+    assert {"never_chosen_as_last", "errors_one_line", "fallback_logged"} <= set(f["damaged"])
+    assert set(f["corrupt"]["skipped_counted"]) == {"part", "global"} and "all_bad_source" in f["corrupt"]
+    for name in ("worker", "nan", "disk"):
+        assert {"error", "checkpoints_left", "checkpoints_intact"} <= set(f[name]), name
+    assert {"launch_returncode", "launch_ended_s", "error"} <= set(f["ddp_rank"])

@@ -96,6 +96,11 @@ def prepare_run_dir(cfg: Config, accelerator: Accelerator) -> Path:
     """Create the run dir and write the resolved config before step 0; never clobbers saved checkpoints."""
     run_dir = cfg.run_dir
     if accelerator.is_main_process:
+        old = [p.name for p in (run_dir / "checkpoints").glob("step_*")
+               if p.is_dir() and not (p / "manifest.json").is_file()]
+        if old and not list_checkpoints(run_dir):
+            raise TrainingError(f"run dir {run_dir} holds checkpoints without manifest.json ({sorted(old)[:3]}): "
+                                "an older format this version cannot resume; name=<new name> starts a fresh run")
         if list_checkpoints(run_dir) and not cfg.resume:
             raise TrainingError(f"run dir {run_dir} already holds checkpoints; pass resume=true to continue it "
                                 f"or name=<new name> to start a fresh run")
@@ -368,7 +373,8 @@ def train(cfg: Config) -> dict:
 def trainer_record(cfg: Config, world_size: int, step: int) -> dict:
     """trainer.json's data position: the samples all ranks consumed so far (every rank's micro-batches)."""
     return {"grad_accum": cfg.train.grad_accum, "batch_size": cfg.train.batch_size,
-            "data": {"order": cfg.data.order, "samples": step * cfg.train.grad_accum * world_size * cfg.train.batch_size}}
+            "data": {"order": cfg.data.order,
+                     "samples": step * cfg.train.grad_accum * world_size * cfg.train.batch_size}}
 
 
 def resume_position(resumed: dict | None, stream, world_size: int, grad_accum: int, say) -> int:
