@@ -256,12 +256,13 @@ def fault_in_run(run: Runner, name: str, fault: str, at_step: int, steps: int, r
         except CheckpointError:
             intact = False
     last = run.run_dir(name) / "checkpoints" / "last"
+    last_name = last.resolve().name if last.is_symlink() else None
     resumed = run(name, [*extra, "resume=true"])
     final = run.run_dir(name) / "checkpoints" / f"step_{steps}"
     return {"injected": 1, "returncode": proc.returncode, "error": errors[-1] if errors else None,
             "error_one_line": len(errors) == 1, "checkpoints_left": kept, "checkpoints_intact": intact,
             "steps_lost": [at_step - max(kept, default=0)],
-            "last_points_at": last.resolve().name if last.is_symlink() else None,
+            "last_points_at": last_name,
             "survived": int(resumed.returncode == 0 and proc.returncode == 2),
             "bit_identical": resumed.returncode == 0 and identical(final, reference)}
 
@@ -272,14 +273,13 @@ def fault_ddp_rank(run: Runner, steps: int, kill_step: int) -> dict:
     t0 = time.time()
     proc = run("ddp_kill", fault=f"kill@step_{kill_step}", rank=1, world=2, timeout=600)
     ended_s = time.time() - t0
-    tail = [line for line in proc.stderr.splitlines() if "SIGKILL" in line or "Signal 9" in line
-            or "ChildFailedError" in line]
+    tail = [line.strip() for line in proc.stderr.splitlines() if "exitcode" in line or "Signal 9" in line]
+    kept = ckpt_steps(run.run_dir("ddp_kill"))
     resumed = run("ddp_kill", ["resume=true"], world=2)
     final = run.run_dir("ddp_kill") / "checkpoints" / f"step_{steps}"
     return {"injected": 1, "killed_rank": 1, "at_step": kill_step, "launch_returncode": proc.returncode,
-            "launch_ended_s": round(ended_s, 1), "error": tail[:2],
-            "checkpoints_left": ckpt_steps(run.run_dir("ddp_kill")),
-            "steps_lost": [kill_step - max(ckpt_steps(run.run_dir("ddp_kill")), default=0)],
+            "launch_ended_s": round(ended_s, 1), "error": tail[:4],
+            "checkpoints_left": kept, "steps_lost": [kill_step - max(kept, default=0)],
             "survived": int(proc.returncode != 0 and resumed.returncode == 0),
             "bit_identical": resumed.returncode == 0 and identical(
                 final, run.run_dir("ddp_full") / "checkpoints" / f"step_{steps}")}

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
 import os
 import random
 import shutil
@@ -51,7 +50,6 @@ from torch.distributed.checkpoint.state_dict import (
 
 from dit_policy.training import faults
 
-log = logging.getLogger(__name__)
 MANIFEST = "manifest.json"
 FORMAT = "dit-policy-checkpoint/2"
 
@@ -131,7 +129,6 @@ def latest_checkpoint(run_dir: str | Path, verify: bool = True) -> Path | None:
         try:
             verify_checkpoint(ckpt)
         except CheckpointError as err:
-            log.warning("skipping damaged checkpoint: %s", err)
             print(f"warning: skipping damaged checkpoint: {err}", flush=True)
             continue
         return ckpt
