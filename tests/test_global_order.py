@@ -125,3 +125,19 @@ def test_global_order_skips_a_corrupt_episode_on_every_part_alike(sources, tmp_p
     keys = [k for b in _part(stream, 0, 1) for k in b["key"]]
     assert keys and not any(k.startswith(f"arm_a__{i:03d}") for i in range(4) for k in keys)  # shard 0 gone
     assert _interleaved(stream, 2, 4) == _interleaved(stream, 1, 4)
+
+
+def test_dataloader_workers_keep_the_global_order(sources):
+    """Real DataLoader workers (round-robin) give the same batches as no workers, and a resume from a sample
+    position with another worker count continues the same sequence."""
+    from dit_policy.data.stream import make_loader
+
+    def keys(workers: int, n: int, start: int = 0) -> list[list[str]]:
+        stream = _build(sources, "global", 2)
+        stream.start_sample = start
+        it = iter(make_loader(stream, workers, seed=0))
+        return [next(it)["key"] for _ in range(n)]
+
+    plain = keys(0, 12)
+    assert keys(2, 12) == plain
+    assert keys(3, 6, start=6 * 6) == plain[6:]  # batch_size 6: six batches consumed
