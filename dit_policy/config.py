@@ -149,6 +149,10 @@ class DataConfig:
         augment: per-camera training augmentation; the "default" entry covers cameras without their own.
         features: a feature cache dir made by `dit-data embed` (cached frozen-encoder tokens; needs
             policy.vision.freeze=all; bypassed, with a log line, while any augmentation is on). null = off.
+        order: part (each rank and DataLoader worker streams its own shards) | global (one global sample
+            order, a function of the seed and the global sample index only, so a resume at another world
+            size or worker count sees exactly the samples an uninterrupted run would; every part reads every
+            shard's index and decodes the episodes its batches need). Both give one process the same order.
     """
 
     root: str = "data/mt10"
@@ -161,8 +165,10 @@ class DataConfig:
     action_norm: str = "min_max"
     generate: GenerateConfig = field(default_factory=GenerateConfig)
     features: str | None = None
+    order: str = "part"
 
     def __post_init__(self) -> None:
+        _check(self.order in ("part", "global"), "data.order", "must be 'part' or 'global'")
         _check(self.state_norm in NORM_MODES, "data.state_norm", f"must be one of {NORM_MODES}")
         _check(self.action_norm in NORM_MODES, "data.action_norm", f"must be one of {NORM_MODES}")
         _check(self.num_workers >= 0, "data.num_workers", "must be >= 0")

@@ -26,10 +26,13 @@ from dit_policy.config import Config, ConfigError, to_yaml
 from dit_policy.data.mixture import build_stream, embodiments_and_normalizers, served_cameras
 from dit_policy.data.stream import make_loader
 from dit_policy.models.policy import Policy
+from dit_policy.training import faults
 from dit_policy.training.checkpoint import (
+    TrainState,
     latest_checkpoint,
     list_checkpoints,
     load_checkpoint,
+    point_last,
     save_checkpoint,
 )
 
@@ -80,6 +83,11 @@ def prepare_run_dir(cfg: Config, accelerator: Accelerator) -> Path:
     """Create the run dir and write the resolved config before step 0; never clobbers saved checkpoints."""
     run_dir = cfg.run_dir
     if accelerator.is_main_process:
+        old = [p.name for p in (run_dir / "checkpoints").glob("step_*")
+               if p.is_dir() and not (p / "manifest.json").is_file()]
+        if old and not list_checkpoints(run_dir):
+            raise TrainingError(f"run dir {run_dir} holds checkpoints without manifest.json ({sorted(old)[:3]}): "
+                                "an older format this version cannot resume; name=<new name> starts a fresh run")
         if list_checkpoints(run_dir) and not cfg.resume:
             raise TrainingError(f"run dir {run_dir} already holds checkpoints; pass resume=true to continue it "
                                 f"or name=<new name> to start a fresh run")
@@ -253,19 +261,24 @@ def train(cfg: Config) -> dict:
     if cfg.train.ema_decay > 0:
         ema = EMAModel(raw.parameters(), decay=cfg.train.ema_decay, use_ema_warmup=True, power=2 / 3)
         ema.to(accelerator.device)
-        accelerator.register_for_checkpointing(ema)
-    accelerator.register_for_checkpointing(scheduler)
+    state = TrainState(policy, optimizer, scheduler, ema)
 
-    start_step = 0
+    start_step, resumed = 0, None
     if cfg.resume:
-        ckpt = resume_ckpt
-        if ckpt is not None:
-            start_step = load_checkpoint(accelerator, ckpt)
-            accelerator.print(f"Resumed from {ckpt} at step {start_step}")
+        if resume_ckpt is not None:
+            resumed = load_checkpoint(accelerator, resume_ckpt, state)
+            start_step = resumed["step"]
+            if accelerator.is_main_process:  # a kill between the rename and `last` left it one behind
+                point_last(resume_ckpt)
+            accelerator.print(f"Resumed from {resume_ckpt} at step {start_step}")
         else:
-            accelerator.print(f"resume=true but {run_dir} has no checkpoint yet: starting from step 0")
-    if start_step == 0:  # per-rank noise streams; a resumed run continues the restored RNG state instead
+            accelerator.print(f"resume=true but {run_dir} has no intact checkpoint yet: starting from step 0")
+    if resumed is None:  # per-rank noise streams; a resumed run continues the restored RNG state instead
         set_seed(cfg.train.seed, device_specific=True)
+    elif not resumed["rng_restored"]:  # another world size: no saved generator belongs to this rank
+        set_seed(cfg.train.seed + start_step, device_specific=True)
+        accelerator.print(f"world size {resumed.get('world_size')} -> {accelerator.num_processes}: the ranks' "
+                          f"noise generators are re-seeded (seed + step {start_step})")
 
     from dit_policy.data.features import open_features
 
@@ -273,9 +286,10 @@ def train(cfg: Config) -> dict:
     stream = build_stream(roots, manifests, weights, cfg.data.balance, normalizers, policy_names,
                           cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size,
                           cfg.data.shuffle_buffer, seed=cfg.train.seed, cameras=cfg.policy.vision.cameras,
-                          augment=cfg.data.augment, features=features)
+                          augment=cfg.data.augment, features=features, order=cfg.data.order)
+    position = resume_position(resumed, stream, accelerator.num_processes, cfg.train.grad_accum, accelerator.print)
     batches = iter(make_loader(stream, cfg.data.num_workers, seed=cfg.train.seed))
-    for _ in range(start_step * cfg.train.grad_accum):  # exact data position on resume
+    for _ in range(position):  # the per-part stream replays its batches up to the saved step
         next(batches)
     init_logger(cfg, accelerator, run_dir)
 
@@ -295,17 +309,23 @@ def train(cfg: Config) -> dict:
     t_loop, last_log, metrics, step = time.time(), time.time(), {}, start_step
     moe_acc, moe_window, moe_last = {}, None, start_step  # MoE usage summed since the last log; the last window's figures
     policy.train()
+    rank = accelerator.process_index
     for step in bar:
         for _ in range(cfg.train.grad_accum):
-            batch = to_device(next(batches), accelerator.device)
+            batch = to_device(next_batch(batches, step), accelerator.device)
+            if faults.point(f"batch_{step}", rank) == "nan":
+                batch["obs"]["state"][0, -1, 0] = float("nan")
             try:
                 metrics = update_policy(policy, batch, optimizer, scheduler, accelerator, cfg.train.grad_clip)
             except TrainingError as err:
-                raise TrainingError(f"{err} at step {step}") from None
+                keys = batch.get("key", [])
+                shown = ", ".join(keys[:8]) + (f" (+{len(keys) - 8} more)" if len(keys) > 8 else "")
+                raise TrainingError(f"{err} at step {step}; batch keys: {shown or '?'}") from None
             accumulate_moe(moe_acc, metrics)
         if ema is not None:
             ema.step(raw.parameters())
         done = step + 1
+        faults.point(f"step_{done}", rank)
         if done % cfg.train.log_every == 0 or done == cfg.train.steps:
             now = time.time()
             sps = samples_per_step * cfg.train.log_every / max(now - last_log, 1e-9)
@@ -321,7 +341,8 @@ def train(cfg: Config) -> dict:
             bar.set_postfix(loss=f"{logs['train/loss']:.4f}", lr=f"{logs['train/lr']:.1e}", sps=f"{sps:.0f}")
             accelerator.log(logs, step=done)
         if done % cfg.train.ckpt_every == 0 or done == end_step:
-            save_checkpoint(accelerator, run_dir, done, write_inference, cfg.train.keep_checkpoints)
+            save_checkpoint(accelerator, run_dir, done, write_inference, state, keep=cfg.train.keep_checkpoints,
+                            trainer=trainer_record(cfg, accelerator.num_processes, done))
     bar.close()
     t_train = time.time()
     summary = {"run_dir": str(run_dir), "steps": cfg.train.steps, "start_step": start_step, "end_step": end_step,
@@ -338,6 +359,62 @@ def train(cfg: Config) -> dict:
         (run_dir / "summary.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "report"},
                                                          indent=1))
     return summary
+
+
+def trainer_record(cfg: Config, world_size: int, step: int) -> dict:
+    """trainer.json's data position: the samples all ranks consumed so far (every rank's micro-batches)."""
+    return {"grad_accum": cfg.train.grad_accum, "batch_size": cfg.train.batch_size,
+            "data": {"order": cfg.data.order,
+                     "samples": step * cfg.train.grad_accum * world_size * cfg.train.batch_size}}
+
+
+def resume_position(resumed: dict | None, stream, world_size: int, grad_accum: int, say) -> int:
+    """Batches this rank's loader must skip to continue where the checkpoint stopped.
+
+    data.order=global: the stream starts at the saved global sample itself (nothing to skip), at any world
+    size, worker count or batch size. data.order=part: the same world size replays its own part to the saved step;
+    another world size cannot be placed exactly, so the stream restarts from its beginning and says so.
+    """
+    if resumed is None:
+        return 0
+    data = resumed.get("data", {})
+    consumed = int(data.get("samples", 0))
+    if stream.order == "global":
+        if data.get("order") != "global":
+            raise TrainingError(f"data.order=global cannot resume a run saved with data.order={data.get('order')}")
+        stream.start_sample = consumed
+        say(f"data: global sample order, continuing at global sample {consumed} (world size "
+            f"{resumed.get('world_size')} -> {world_size}): the same samples in the same order as an "
+            "uninterrupted run")
+        return 0
+    if resumed.get("world_size", world_size) == world_size:
+        return resumed["step"] * grad_accum
+    say(f"warning: data.order=part resumed at world size {world_size} (saved at {resumed.get('world_size')}): "
+        f"the per-rank streams cannot continue exactly, so they restart at their beginning ({consumed} "
+        "samples were already consumed; some samples repeat). Use data.order=global to resume exactly.")
+    return 0
+
+
+def next_batch(batches, step: int) -> dict:
+    """The loader's next batch; a DataLoader worker that died becomes a one-line TrainingError."""
+    if faults.point(f"batch_{step}") == "kill_worker":
+        import signal
+
+        workers = getattr(batches, "_workers", [])
+        if workers:
+            os.kill(workers[0].pid, signal.SIGKILL)
+    try:
+        return next(batches)
+    except (RuntimeError, ConnectionError, EOFError) as err:  # how a worker's death surfaces varies
+        workers = getattr(batches, "_workers", [])
+        for w in workers:  # a killed worker may not be reaped yet when its pipe already broke
+            w.join(timeout=5)
+        dead = [w.pid for w in workers if w.exitcode is not None]
+        if dead or "DataLoader worker" in str(err):
+            why = str(err).splitlines()[0] if str(err) else type(err).__name__
+            raise TrainingError(f"a DataLoader worker died at step {step} (pid {dead or '?'}: {why}); "
+                                "resume=true continues from the last checkpoint") from None
+        raise
 
 
 def evaluate_run(cfg: Config, run_dir: Path) -> dict:
