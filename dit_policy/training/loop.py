@@ -18,7 +18,6 @@ from pathlib import Path
 import torch
 from accelerate import Accelerator
 from accelerate.utils import DistributedDataParallelKwargs, set_seed
-from diffusers.training_utils import EMAModel
 from torch.optim.lr_scheduler import LambdaLR
 from tqdm.auto import tqdm
 
@@ -32,6 +31,7 @@ from dit_policy.training.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
+from dit_policy.training.sharding import ShardedEMA, enable_cpu_fsdp, full_state_dict
 
 log = logging.getLogger(__name__)
 
@@ -199,8 +199,11 @@ def make_accelerator(cfg: Config) -> Accelerator:
     # A mixture's batch may hold no sample of some robot (or camera): that adapter (or backbone) then gets no
     # gradient on this rank, which DDP must be told to expect. One dataset is one robot: nothing goes unused.
     handlers = [DistributedDataParallelKwargs(find_unused_parameters=True)] if len(cfg.data.sources) > 1 else []
-    return Accelerator(gradient_accumulation_steps=cfg.train.grad_accum, cpu=cpu,
-                       mixed_precision=cfg.train.mixed_precision, log_with=log_with, kwargs_handlers=handlers)
+    accelerator = Accelerator(gradient_accumulation_steps=cfg.train.grad_accum, cpu=cpu,
+                              mixed_precision=cfg.train.mixed_precision, log_with=log_with, kwargs_handlers=handlers)
+    if cpu and os.environ.get("ACCELERATE_USE_FSDP", "false").lower() == "true":
+        enable_cpu_fsdp(accelerator)
+    return accelerator
 
 
 def set_threads(threads: int, accelerator: Accelerator) -> None:
@@ -263,7 +266,7 @@ def train(cfg: Config) -> dict:
     policy_names = list(raw.embodiment_names)  # embodiment_id order (a fine-tune puts the checkpoint's first)
     ema = None
     if cfg.train.ema_decay > 0:
-        ema = EMAModel(raw.parameters(), decay=cfg.train.ema_decay, use_ema_warmup=True, power=2 / 3)
+        ema = ShardedEMA(raw.parameters(), decay=cfg.train.ema_decay, use_ema_warmup=True, power=2 / 3)
         ema.to(accelerator.device)
         accelerator.register_for_checkpointing(ema)
     accelerator.register_for_checkpointing(scheduler)
@@ -288,14 +291,18 @@ def train(cfg: Config) -> dict:
         next(batches)
     init_logger(cfg, accelerator, run_dir)
 
-    def write_inference(path: Path) -> None:
-        sd = None
+    def inference_weights() -> dict | None:
+        """The full weights model.safetensors holds (the EMA's when on); None = raw's own state dict.
+        Under FSDP a collective (shards gathered), so every rank computes it before save_checkpoint."""
+        if ema is None and not accelerator.is_fsdp2:
+            return None
         if ema is not None:
             ema.store(raw.parameters())
             ema.copy_to(raw.parameters())
-            sd = {k: v.detach().clone() for k, v in raw.state_dict().items()}
+        sd = full_state_dict(raw)
+        if ema is not None:
             ema.restore(raw.parameters())
-        raw.save_pretrained(path, state_dict=sd)
+        return sd
 
     samples_per_step = cfg.train.batch_size * cfg.train.grad_accum * accelerator.num_processes
     end_step = min(cfg.train.steps, cfg.train.stop_at or cfg.train.steps)
@@ -330,7 +337,9 @@ def train(cfg: Config) -> dict:
             bar.set_postfix(loss=f"{logs['train/loss']:.4f}", lr=f"{logs['train/lr']:.1e}", sps=f"{sps:.0f}")
             accelerator.log(logs, step=done)
         if done % cfg.train.ckpt_every == 0 or done == end_step:
-            save_checkpoint(accelerator, run_dir, done, write_inference, cfg.train.keep_checkpoints)
+            sd = inference_weights() if accelerator.is_fsdp2 or accelerator.is_main_process else None
+            save_checkpoint(accelerator, run_dir, done, lambda path, sd=sd: raw.save_pretrained(path, state_dict=sd),
+                            cfg.train.keep_checkpoints)
     bar.close()
     t_train = time.time()
     summary = {"run_dir": str(run_dir), "steps": cfg.train.steps, "start_step": start_step, "end_step": end_step,
