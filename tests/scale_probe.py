@@ -5,7 +5,7 @@
 runs the real `train.py` entry (`dit_policy.training.cli.main`) and records what actually ran, from inside the
 loop: every rank writes <run_dir>/rank_report/rank<r>.json with its process index, world size, machine
 (node) rank, the accelerate distributed type, whether the policy is an FSDP2 module and how many of its
-parameters are DTensors (and how many elements this rank holds), the per-step losses, and a SHA-256 of its
+parameters are DTensors (and how many elements this rank holds), how many DiTBlocks are FSDP units, the per-step losses, and a SHA-256 of its
 final full weights; and <run_dir>/rank_report/rank<r>.safetensors with those weights (gathered from the
 shards under FSDP: a collective every rank takes part in).
 """
@@ -23,6 +23,7 @@ from safetensors.torch import save_file
 import dit_policy.training.cli as cli
 import dit_policy.training.loop as loop
 from dit_policy.config import load_config
+from dit_policy.models.dit import DiTBlock
 
 
 def full_weights(module: torch.nn.Module) -> dict[str, torch.Tensor]:
@@ -77,11 +78,13 @@ def main() -> int:
     raw = acc.unwrap_model(policy)
     params = list(raw.parameters())
     report = {"process_index": acc.process_index, "num_processes": acc.num_processes,
-              "machine_rank": int(os.environ.get("GROUP_RANK", os.environ.get("NODE_RANK", "0"))),
+              "machine_rank": int(os.environ["GROUP_RANK"]),  # torchrun's node rank
               "local_rank": acc.local_process_index, "pid": os.getpid(),
               "distributed_type": str(acc.distributed_type).split(".")[-1],
               "fsdp_module": isinstance(policy, FSDPModule),
-              "fsdp_blocks": sum(isinstance(m, FSDPModule) for m in raw.modules()),
+              "dit_blocks": sum(isinstance(m, DiTBlock) for m in raw.modules()),
+              "fsdp_dit_blocks": sum(isinstance(m, DiTBlock) and isinstance(m, FSDPModule) for m in raw.modules()),
+              "slurm_nodeid": os.environ.get("SLURM_NODEID"),
               "dtensor_params": sum(hasattr(p, "full_tensor") for p in params), "params": len(params),
               "local_numel": sum((p.to_local() if hasattr(p, "to_local") else p).numel() for p in params),
               "full_numel": sum(v.numel() for k, v in weights.items() if k in dict(raw.named_parameters())),
