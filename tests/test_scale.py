@@ -132,24 +132,26 @@ def test_fsdp_trains_like_ddp_and_exports_a_full_policy(fsdp_run, ddp_run):
 
 
 @pytest.mark.slow
-def test_fsdp_sharded_checkpoint_resumes_bit_identically(fsdp_run, scale_root):
+def test_fsdp_checkpoint_resumes_bit_identically(fsdp_run, scale_root):
     """2 steps, stop, resume=true to 4 under FSDP: the same ops in the same order as the uninterrupted run, so
-    the gathered weights and the exported EMA policy are equal bit for bit (the EMA's shards are saved whole
-    and re-split on load; saving rank 0's shards alone would break this)."""
+    the gathered weights and the exported EMA policy are equal bit for bit. The checkpoint holds full tensors
+    (dit_policy/training/checkpoint.py: gathered from the shards, and split again on load), the EMA's too: saving
+    rank 0's EMA shards alone would break this."""
     root, data = scale_root
     launch = _launch("launch/fsdp_cpu_2proc.yaml")
     _probe(launch, root, "fsdp_cut", *data, "train.stop_at=2")
     state = root / "fsdp_cut" / "checkpoints" / "step_2" / "train_state"
-    shards = sorted(p.name for p in (state / "pytorch_model_fsdp_0").iterdir())
-    assert shards == [".metadata", "__0_0.distcp", "__1_0.distcp"]  # one weight shard file per rank
-    assert not (state / "model.safetensors").exists()
+    full = _reports(fsdp_run)[0]["full_numel"]
+    assert sum(v.numel() for v in load_file(str(state / "model.safetensors")).values()) >= full  # not a shard
+    shadow = load_file(str(state / "ema.safetensors"))
+    assert sum(v.numel() for v in shadow.values()) == full
     cut = _probe(launch, root, "fsdp_cut", *data, "resume=true")
     summary = json.loads((cut / "summary.json").read_text())
     assert (summary["start_step"], summary["end_step"], summary["num_processes"]) == (2, STEPS, 2)
-    assert [len(r["losses"]) for r in _reports(cut)] == [2, 2]
-    resumed, full = _final(cut), _final(fsdp_run)
-    for k in full:
-        torch.testing.assert_close(resumed[k], full[k], rtol=0, atol=0, msg=k)
+    assert [len(r["losses"]) for r in _reports(cut)] == [2, 2] and _reports(cut)[0]["distributed_type"] == "FSDP"
+    resumed, uninterrupted = _final(cut), _final(fsdp_run)
+    for k in uninterrupted:
+        torch.testing.assert_close(resumed[k], uninterrupted[k], rtol=0, atol=0, msg=k)
     ema_cut, ema_full = (load_file(str(r / "checkpoints" / "step_4" / "model.safetensors")) for r in (cut, fsdp_run))
     for k in ema_full:
         torch.testing.assert_close(ema_cut[k], ema_full[k], rtol=0, atol=0, msg=k)
@@ -220,4 +222,4 @@ def test_two_machines_on_one_host_run_the_slurm_launch(tmp_path, scale_root, ddp
     assert _max_diff(w0, _final(ddp_run)) < 1e-6
     summary = json.loads((run / "summary.json").read_text())
     assert (summary["num_processes"], summary["end_step"]) == (2, STEPS)
-    assert (run / "checkpoints" / "step_4" / "train_state" / "random_states_1.pkl").is_file()
+    assert (run / "checkpoints" / "step_4" / "train_state" / "rng_rank1.json").is_file()  # rank 1 saved its RNG
