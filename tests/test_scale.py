@@ -221,5 +221,6 @@ def test_two_machines_on_one_host_run_the_slurm_launch(tmp_path, scale_root, ddp
     # and it is the 2-process run of one machine (same data split and noise; a different rendezvous)
     assert _max_diff(w0, _final(ddp_run)) < 1e-6
     summary = json.loads((run / "summary.json").read_text())
-    assert (summary["num_processes"], summary["end_step"]) == (2, STEPS)
+    assert (summary["num_processes"], summary["num_machines"], summary["end_step"]) == (2, 2, STEPS)
+    assert json.loads((ddp_run / "summary.json").read_text())["num_machines"] == 1
     assert (run / "checkpoints" / "step_4" / "train_state" / "rng_rank1.json").is_file()  # rank 1 saved its RNG

@@ -357,6 +357,7 @@ def train(cfg: Config) -> dict:
     t_train = time.time()
     summary = {"run_dir": str(run_dir), "steps": cfg.train.steps, "start_step": start_step, "end_step": end_step,
                "num_processes": accelerator.num_processes,
+               "num_machines": int(os.environ.get("GROUP_WORLD_SIZE", "1")),  # torchrun's node count
                "final_loss": float(metrics["loss"]) if metrics else None,
                "wall_s": {"data": round(t_data - t_start, 1), "train": round(t_train - t_loop, 1)}}
     if moe_window is not None:  # the last logging window's expert usage, all ranks
