@@ -159,7 +159,8 @@ def test_slurm_script_builds_a_valid_accelerate_command(tmp_path):
     script = REPO / "launch" / "slurm.sh"
     assert subprocess.run(["bash", "-n", str(script)], capture_output=True).returncode == 0
     # Stub scontrol / srun / accelerate: srun runs its command once as node 1; accelerate parses its argv with
-    # accelerate's own launch parser and prints what it would launch.
+    # accelerate's own launch parser, merges the --config_file as `accelerate launch` does, and prints what it
+    # would launch.
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     # scontrol writes its hosts in two writes, as a long list does: under `set -o pipefail` a reader that stops
@@ -167,8 +168,10 @@ def test_slurm_script_builds_a_valid_accelerate_command(tmp_path):
     (bin_dir / "scontrol").write_text("#!/usr/bin/env bash\necho node-a\nsleep 0.2\necho node-b\n")
     (bin_dir / "srun").write_text('#!/usr/bin/env bash\nSLURM_NODEID=1 exec "$@"\n')
     (bin_dir / "accelerate").write_text(
-        f"#!{sys.executable}\nimport json, sys\nfrom accelerate.commands.launch import launch_command_parser\n"
-        "assert sys.argv[1] == 'launch'\nargs = launch_command_parser().parse_args(sys.argv[2:])\n"
+        f"#!{sys.executable}\nimport json, sys\n"
+        "from accelerate.commands.launch import _validate_launch_command, launch_command_parser\n"
+        "assert sys.argv[1] == 'launch'\n"
+        "args, _, _ = _validate_launch_command(launch_command_parser().parse_args(sys.argv[2:]))\n"
         "print(json.dumps({k: v for k, v in vars(args).items() if k in ('multi_gpu', 'num_machines', "
         "'num_processes', 'machine_rank', 'main_process_ip', 'main_process_port', 'rdzv_backend', "
         "'mixed_precision', 'training_script', 'training_script_args')}))\n")
@@ -181,6 +184,6 @@ def test_slurm_script_builds_a_valid_accelerate_command(tmp_path):
     assert proc.returncode == 0, proc.stderr
     launched = json.loads(proc.stdout)
     assert launched == {"multi_gpu": True, "num_machines": 2, "num_processes": 8, "machine_rank": 1,
-                        "main_process_ip": "node-a", "main_process_port": 29500, "rdzv_backend": "c10d",
+                        "main_process_ip": "node-a", "main_process_port": 29500, "rdzv_backend": "static",
                         "mixed_precision": "bf16", "training_script": "train.py",
                         "training_script_args": ["--config", "configs/default.yaml", "train.steps=10"]}

@@ -157,6 +157,19 @@ def test_fsdp_checkpoint_resumes_bit_identically(fsdp_run, scale_root):
         torch.testing.assert_close(ema_cut[k], ema_full[k], rtol=0, atol=0, msg=k)
 
 
+def test_cpu_fsdp_needs_fsdp2(monkeypatch):
+    """FSDP1 (FullyShardedDataParallel) is not what launch/fsdp*.yaml ask for, and the CPU path only re-applies
+    FSDP2: a version-1 launch config is a one-line config error, not a silent fallback."""
+    from accelerate import Accelerator
+
+    from dit_policy.config import ConfigError
+    from dit_policy.training.sharding import enable_cpu_fsdp
+
+    monkeypatch.setenv("FSDP_VERSION", "1")
+    with pytest.raises(ConfigError, match="fsdp_version: 2, got 1"):
+        enable_cpu_fsdp(Accelerator(cpu=True))
+
+
 def _slurm_command(tmp_path: Path, *train_args: str, **env: str | None) -> subprocess.CompletedProcess:
     """launch/slurm.sh in dry-run mode under fake SLURM_* values; `scontrol` is a stub listing two hosts."""
     fake = tmp_path / "fakebin"
@@ -190,7 +203,7 @@ def test_slurm_script_builds_the_multi_node_launch(tmp_path):
 @pytest.mark.slow
 def test_two_machines_on_one_host_run_the_slurm_launch(tmp_path, scale_root, ddp_run):
     """The per-node command launch/slurm.sh builds (multi_node.yaml with its values overridden), started twice
-    as srun would, with SLURM_NODEID 0 and 1: two launchers meet at a c10d rendezvous on 127.0.0.1."""
+    as srun would, with SLURM_NODEID 0 and 1: two launchers (torchrun agents) meet at 127.0.0.1:<port>."""
     root, data = scale_root
     port = _free_port()
     cmd = _slurm_command(tmp_path, GPUS_PER_NODE="1", MASTER_PORT=str(port))
