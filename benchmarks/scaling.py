@@ -17,14 +17,16 @@ steps; a run's samples/s is its global samples per step over rank 0's median ste
 other in every gradient reduction). Intra-op threads follow train.threads (0: the machine's cores split over
 the processes), reported per run.
 
-Memory per rank: peak RSS (getrusage ru_maxrss: the whole process, torch runtime and data stream included)
-and the RSS when the first step began, plus the model state this rank holds: its trainable parameters (the
-local shard under FSDP) x fp32 x (weights, gradients, AdamW's two moments, EMA) = 5 copies.
+Memory per rank: peak RSS up to the last training step (getrusage ru_maxrss: the whole process, torch runtime
+and data stream included), the RSS when the first step began, the peak including the final checkpoint (which
+gathers full state dicts on rank 0, so FSDP's rank 0 briefly holds the whole model and optimizer state), and
+the model state this rank holds: its trainable parameters (the local shard under FSDP) x fp32 x (weights,
+gradients, AdamW's two moments, EMA) = 5 copies.
 
 JSON: {"benchmark": "scaling", "config", "sizes", "modes", "steps", "warmup", "batch_size_per_process",
 "cpu_count", "runs": {size: {mode: {"processes", "distributed_type", "threads_per_process", "samples_per_s",
 "step_s_median", "timed_steps", "final_loss", "trunk_params", "ranks": [{"peak_rss_mib", "rss_first_step_mib",
-"model_state_mib", "local_params"}]}}}, "speedup_vs_single": {size: {mode: x}},
+"peak_rss_with_checkpoint_mib", "model_state_mib", "local_params"}]}}}, "speedup_vs_single": {size: {mode: x}},
 "model_state_fsdp_over_ddp": {size: x}, "peak_rss_fsdp_over_ddp": {size: x}}.
 """
 
@@ -74,6 +76,7 @@ def worker(config: str, out: Path, overrides: list[str]) -> int:
         metrics = update(policy, batch, optimizer, scheduler, accelerator, grad_clip)
         seen["losses"].append(float(metrics["loss"]))
         seen["ends"].append(time.perf_counter())
+        seen["peak_rss_train"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
         return metrics
 
     loop.update_policy = timed  # train() looks it up in its module at call time
@@ -88,8 +91,8 @@ def worker(config: str, out: Path, overrides: list[str]) -> int:
               "step_ends": seen["ends"], "losses": seen["losses"], "local_params": local,
               "model_state_mib": local * 4 * STATE_COPIES / MIB,
               "trunk_params": sum(v.numel() for k, v in raw.state_dict().items() if k.startswith("trunk.")),
-              "rss_first_step_mib": seen["rss_first_step"],
-              "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}  # Linux: KiB
+              "rss_first_step_mib": seen["rss_first_step"], "peak_rss_mib": seen["peak_rss_train"],
+              "peak_rss_with_checkpoint_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     out.mkdir(parents=True, exist_ok=True)
     (out / f"rank{acc.process_index}.json").write_text(json.dumps(report))
     return 0
@@ -135,6 +138,7 @@ def run_one(mode: str, size: str, args, work: Path) -> dict:
             "step_s_median": round(step_s, 5), "timed_steps": len(steps),
             "final_loss": ranks[0]["losses"][-1], "trunk_params": ranks[0]["trunk_params"],
             "ranks": [{"peak_rss_mib": round(r["peak_rss_mib"], 1), "rss_first_step_mib": round(r["rss_first_step_mib"], 1),
+                       "peak_rss_with_checkpoint_mib": round(r["peak_rss_with_checkpoint_mib"], 1),
                        "model_state_mib": round(r["model_state_mib"], 3), "local_params": r["local_params"]}
                       for r in ranks]}
 

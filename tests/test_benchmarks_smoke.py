@@ -188,7 +188,8 @@ def test_scaling_benchmark(debug_data, tmp_path):
         (1, "NO"), (2, "MULTI_CPU"), (2, "FSDP")]
     for mode, run in runs.items():
         assert run["samples_per_s"] > 0 and run["timed_steps"] == 1 and len(run["ranks"]) == run["processes"]
-        assert all(r["peak_rss_mib"] >= r["rss_first_step_mib"] > 0 for r in run["ranks"]), mode
+        assert all(r["peak_rss_with_checkpoint_mib"] >= r["peak_rss_mib"] >= r["rss_first_step_mib"] > 0
+                   for r in run["ranks"]), mode
     full = runs["ddp"]["ranks"][0]["local_params"]
     assert runs["single"]["ranks"][0]["local_params"] == full  # DDP replicas hold the whole model ...
     assert sum(r["local_params"] for r in runs["fsdp"]["ranks"]) == full  # ... FSDP ranks split it
