@@ -177,21 +177,22 @@ def test_multimodal_benchmark(tmp_path):
         assert {"rollout_entropy", "routes_successful", "routes_failed", "eval_wall_s"} <= set(run)
 
 
-@pytest.mark.slow  # three trainings: 1 process, 2-process DDP, 2-process FSDP (~30 s, start-up dominated)
-def test_scaling_benchmark(debug_data, tmp_path):
-    out = _bench("scaling.py", "--sizes", "tiny", "--steps", "3", "--warmup", "1", "--work-dir", str(tmp_path),
-                 f"data.root={debug_data}", "data.generate.enabled=false", "train.threads=1")
-    assert (out["benchmark"], out["sizes"], out["modes"], out["steps"]) == ("scaling", ["tiny"],
-                                                                           ["single", "ddp", "fsdp"], 3)
+@pytest.mark.slow  # two 2-process trainings, DDP and FSDP (~30 s idle, start-up dominated); `single` is the
+def test_scaling_benchmark(debug_data, tmp_path):  # same worker, started without accelerate launch
+    out = _bench("scaling.py", "--sizes", "tiny", "--modes", "ddp,fsdp", "--steps", "3", "--warmup", "1",
+                 "--work-dir", str(tmp_path), f"data.root={debug_data}", "data.generate.enabled=false",
+                 "train.threads=1")
+    assert (out["benchmark"], out["sizes"], out["modes"], out["steps"]) == ("scaling", ["tiny"], ["ddp", "fsdp"], 3)
     runs = out["runs"]["tiny"]
-    assert [(runs[m]["processes"], runs[m]["distributed_type"]) for m in out["modes"]] == [
-        (1, "NO"), (2, "MULTI_CPU"), (2, "FSDP")]
+    assert [(runs[m]["processes"], runs[m]["distributed_type"]) for m in out["modes"]] == [(2, "MULTI_CPU"),
+                                                                                        (2, "FSDP")]
     for mode, run in runs.items():
         assert run["samples_per_s"] > 0 and run["timed_steps"] == 1 and len(run["ranks"]) == run["processes"]
         assert all(r["peak_rss_with_checkpoint_mib"] >= r["peak_rss_mib"] >= r["rss_first_step_mib"] > 0
                    for r in run["ranks"]), mode
+        assert run["trunk_params"] == runs["ddp"]["trunk_params"] > 0
     full = runs["ddp"]["ranks"][0]["local_params"]
-    assert runs["single"]["ranks"][0]["local_params"] == full  # DDP replicas hold the whole model ...
+    assert all(r["local_params"] == full for r in runs["ddp"]["ranks"])  # DDP replicas hold the whole model ...
     assert sum(r["local_params"] for r in runs["fsdp"]["ranks"]) == full  # ... FSDP ranks split it
-    assert set(out["speedup_vs_single"]["tiny"]) == {"ddp", "fsdp"}
+    assert out["speedup_vs_single"] == {}  # no `single` run to compare with
     assert 0.4 < out["model_state_fsdp_over_ddp"]["tiny"] < 0.6 and out["peak_rss_fsdp_over_ddp"]["tiny"] > 0
