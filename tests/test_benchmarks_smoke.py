@@ -196,3 +196,22 @@ def test_scaling_benchmark(debug_data, tmp_path):  # same worker, started withou
     assert sum(r["local_params"] for r in runs["fsdp"]["ranks"]) == full  # ... FSDP ranks split it
     assert out["speedup_vs_single"] == {}  # no `single` run to compare with
     assert 0.4 < out["model_state_fsdp_over_ddp"]["tiny"] < 0.6 and out["peak_rss_fsdp_over_ddp"]["tiny"] > 0
+
+
+@pytest.mark.slow  # ~15 tiny training processes (two of them 2-process DDP launches), ~3-6 min
+def test_faults_benchmark(debug_data, tmp_path):
+    from benchmarks.faults import FAULTS
+
+    out = _bench("faults.py", "--kills", "1", "--data", str(debug_data), "--run-root", str(tmp_path))
+    assert (out["benchmark"], out["steps"], out["ckpt_every"]) == ("faults", 6, 2)
+    assert list(out["faults"]) == list(FAULTS) and [r["fault"] for r in out["table"]] == list(FAULTS)
+    for row in out["table"]:
+        assert {"injected", "survived", "steps_lost", "bit_identical"} <= set(row), row
+        assert row["injected"] >= 1 and 0 <= row["survived"] <= row["injected"], row
+    f = out["faults"]
+    assert len(f["kill9"]["kills"]) == 1 and set(f["kill9"]["kills"][0]) >= {"point", "steps_lost", "killed"}
+    assert {"never_chosen_as_last", "errors_one_line", "fallback_logged"} <= set(f["damaged"])
+    assert set(f["corrupt"]["skipped_counted"]) == {"part", "global"} and "all_bad_source" in f["corrupt"]
+    for name in ("worker", "nan", "disk"):
+        assert {"error", "checkpoints_left", "checkpoints_intact"} <= set(f[name]), name
+    assert {"launch_returncode", "launch_ended_s", "error"} <= set(f["ddp_rank"])
