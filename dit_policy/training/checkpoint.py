@@ -206,6 +206,7 @@ def save_checkpoint(accelerator: Accelerator, run_dir: str | Path, step: int, wr
     opts = StateDictOptions(full_state_dict=True, cpu_offload=True)
     model_sd = get_model_state_dict(state.model, options=opts)  # collective under FSDP
     optim_sd = get_optimizer_state_dict(state.model, _base_optimizer(state.optimizer), options=opts)
+    esd = state.ema.state_dict() if state.ema is not None else None  # collective too: FSDP shadows are gathered
     ts = tmp / "train_state"
 
     def prepare() -> None:
@@ -224,8 +225,7 @@ def save_checkpoint(accelerator: Accelerator, run_dir: str | Path, step: int, wr
         save_file(tensors, str(ts / "optimizer.safetensors"))
         _write_json(ts / "optimizer.json", meta)
         _write_json(ts / "scheduler.json", state.scheduler.state_dict())
-        if state.ema is not None:
-            esd = state.ema.state_dict()
+        if esd is not None:
             save_file({f"shadow/{i}": p.detach().cpu().contiguous() for i, p in enumerate(esd["shadow_params"])},
                       str(ts / "ema.safetensors"))
             _write_json(ts / "ema.json", {k: v for k, v in esd.items() if k != "shadow_params"})
