@@ -10,11 +10,15 @@ end effector. Phases, each left when its waypoint is reached (or after a step bu
   release  open the gripper and hold
 
 The gripper keeps its reset orientation (a proportional correction on the axis-angle error), except for its yaw,
-which turns to grasp the object across its narrower side. Works from the robosuite observation (`LiberoEnv.obs`),
-so it needs the env, not only the policy's state: `act(lenv)`. `LiberoExpertPolicy` wraps it for the runner.
+which turns to grasp the object across its narrower side. It acts on a `View` (end effector, object and basket poses, the object's
+shape as corner points in its own frame): `view_of_env` reads one from an env's observation (demo generation),
+`view_of_state` from a `with_objects` state (`dit-eval --policy expert`, `LiberoExpertPolicy` in
+`dit_policy.eval.suites.libero`).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
@@ -22,8 +26,10 @@ POS_SCALE = 0.05  # m per unit action (LIBERO's OSC output_max)
 ROT_SCALE = 0.5  # rad per unit action
 GAIN = 1.5  # position gain on the waypoint error (in units of POS_SCALE)
 ABOVE = 0.10  # m above the object before descending
-CARRY_Z = 0.20  # m, carry height (absolute; the basket rim is at ~0.05)
-LOWER_Z = 0.14  # m, release height above the basket
+CARRY_Z = 0.22  # m, the lowest carry height
+LOWER_Z = 0.14  # m, the lowest release height
+CARRY_CLEAR = 0.17  # m, the held object's bottom stays this high while carried (over the basket's handle)
+RELEASE_CLEAR = 0.10  # m, the held object's bottom when it is let go over the basket
 GRASP_DZ = 0.0  # grasp point relative to the object's body origin
 MIN_GRASP_Z = 0.005
 CLOSE_STEPS = 20
@@ -61,93 +67,30 @@ def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return _quat_mul(_quat_mul(q, np.array([*v, 0.0])), _quat_conj(q))[:3]
 
 
-class LiberoObjectExpert:
-    """The pick-and-place waypoint expert of one episode; `begin(lenv)` after each reset, then `act(lenv)`."""
+class View(NamedTuple):
+    """What the expert sees: poses (quaternions x y z w) and the object's shape in its body frame."""
 
-    def __init__(self) -> None:
-        self.phase = "above"
-        self.t_phase = 0
-        self.target_quat: np.ndarray | None = None
-        self.grasp: np.ndarray | None = None  # where the fingers closed
-        self.last: np.ndarray | None = None  # the previous eef position
-
-    def begin(self, lenv) -> None:
-        self.phase, self.t_phase = "above", 0
-        self.grasp = self.last = None
-        obj, _ = lenv.objects
-        eef_q = np.asarray(lenv.obs["robot0_eef_quat"], np.float64)
-        self.target_quat = _quat_mul(_yaw_quat(self._grasp_yaw(lenv, obj, eef_q)), eef_q)
-
-    @staticmethod
-    def _grasp_yaw(lenv, obj: str, eef_q: np.ndarray) -> float:
-        """Yaw turn (rad, in [-pi/2, pi/2)) that closes the fingers along the object's narrower horizontal
-        extent (the minor axis of its collision geoms' corners, seen from above)."""
-        pts = _footprint_points(lenv, obj)  # (n, 2)
-        if len(pts) < 3:
-            return 0.0
-        evals, evecs = np.linalg.eigh(np.cov((pts - pts.mean(0)).T))
-        if evals[1] < 1.2 * evals[0]:  # round from above (a can): keep the reset yaw
-            return 0.0
-        narrow = evecs[:, 0]
-        finger = _rotate(eef_q, np.array([0.0, 1.0, 0.0]))  # the direction the fingers close along (eef y)
-        yaw = np.arctan2(narrow[1], narrow[0]) - np.arctan2(finger[1], finger[0])
-        return float((yaw + np.pi / 2) % np.pi - np.pi / 2)
-
-    def _waypoint(self, lenv) -> tuple[np.ndarray, float]:
-        from dit_policy.envs.libero_env import object_pose
-
-        obj, basket = lenv.objects
-        p_obj, _ = object_pose(lenv, obj)
-        p_bas, _ = object_pose(lenv, basket)
-        eef = np.asarray(lenv.obs["robot0_eef_pos"], np.float64)
-        grasp_z = max(p_obj[2] + GRASP_DZ, MIN_GRASP_Z)
-        ph = self.phase
-        if ph == "above":
-            return np.array([p_obj[0], p_obj[1], max(grasp_z + ABOVE, eef[2] if self.t_phase == 0 else 0)]), -1.0
-        if ph == "descend":
-            return np.array([p_obj[0], p_obj[1], grasp_z]), -1.0
-        if ph == "close":
-            return self.grasp if self.grasp is not None else eef, 1.0
-        if ph == "lift":
-            return np.array([eef[0], eef[1], CARRY_Z]), 1.0
-        if ph == "carry":
-            return np.array([p_bas[0], p_bas[1], CARRY_Z]), 1.0
-        if ph == "lower":
-            return np.array([p_bas[0], p_bas[1], LOWER_Z]), 1.0
-        return eef, -1.0
-
-    def act(self, lenv) -> np.ndarray:
-        """The next 7-D action for the env's latest observation."""
-        if self.target_quat is None:
-            self.begin(lenv)
-        eef = np.asarray(lenv.obs["robot0_eef_pos"], np.float64)
-        for _ in range(len(PHASES)):
-            target, grip = self._waypoint(lenv)
-            err = target - eef
-            done_wp = np.linalg.norm(err) < REACHED or self.phase == "lift" and eef[2] > CARRY_Z - 0.02
-            if self.phase == "close":
-                done_wp = self.t_phase >= CLOSE_STEPS
-            if self.phase == "descend" and self.t_phase > 8 and self.last is not None:
-                done_wp = done_wp or np.linalg.norm(eef - self.last) < 5e-4  # stalled on the object's top
-            if (done_wp or self.t_phase >= BUDGET[self.phase]) and self.phase != "release":
-                if self.phase == "descend":
-                    self.grasp = target
-                self.phase, self.t_phase = PHASES[PHASES.index(self.phase) + 1], 0
-                continue
-            break
-        self.t_phase += 1
-        self.last = eef
-        if self.phase == "above" and np.linalg.norm(err[:2]) > 0.02:
-            err[2] = max(err[2], 0.0)  # never go down before being over the object
-        q = np.asarray(lenv.obs["robot0_eef_quat"], np.float64)
-        rot = _axis_angle(_quat_mul(self.target_quat, _quat_conj(q)))
-        action = np.concatenate([np.clip(GAIN * err / POS_SCALE, -1, 1), np.clip(rot / ROT_SCALE, -1, 1), [grip]])
-        return action.astype(np.float32)
+    eef_pos: np.ndarray  # (3,)
+    eef_quat: np.ndarray  # (4,)
+    obj_pos: np.ndarray  # (3,)
+    obj_quat: np.ndarray  # (4,)
+    basket_pos: np.ndarray  # (3,)
+    obj_points: np.ndarray  # (n, 3) corners of the object's collision boxes, object frame
 
 
-def _footprint_points(lenv, obj: str) -> np.ndarray:
-    """World (x, y) of the bounding-box corners of an object's collision geoms (a robosuite object's bodies)."""
+def _quat_of_axis_angle(v: np.ndarray) -> np.ndarray:
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-9:
+        return np.array([0.0, 0.0, 0.0, 1.0])
+    return np.array([*(np.asarray(v) / angle * np.sin(angle / 2)), np.cos(angle / 2)])
+
+
+def object_points(lenv, obj: str) -> np.ndarray:
+    """Corners (n, 3) of the collision-geom bounding boxes of `obj` (a robosuite object's bodies), in the
+    object's body frame (fixed per object, so computed once per task)."""
     import mujoco
+
+    from dit_policy.envs.libero_env import object_pose
 
     model, data = lenv.env.sim.model._model, lenv.env.sim.data._data
     root = lenv.env.env.objects_dict[obj].root_body
@@ -160,8 +103,115 @@ def _footprint_points(lenv, obj: str) -> np.ndarray:
             b = model.body_parentid[b]
         if b != bid or (model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0):
             continue
-        center, half = model.geom_aabb[g][:3], model.geom_aabb[g][3:]
-        corners = center + signs * half  # (8, 3) in the geom frame
-        world = data.geom_xpos[g] + corners @ data.geom_xmat[g].reshape(3, 3).T  # (8, 3)
-        pts.append(world[:, :2])
-    return np.concatenate(pts) if pts else np.zeros((0, 2))
+        corners = model.geom_aabb[g][:3] + signs * model.geom_aabb[g][3:]  # (8, 3), geom frame
+        pts.append(data.geom_xpos[g] + corners @ data.geom_xmat[g].reshape(3, 3).T)  # (8, 3), world
+    if not pts:
+        return np.zeros((0, 3))
+    pos, quat = object_pose(lenv, obj)
+    world = np.concatenate(pts) - pos  # (n, 3)
+    inv = _quat_conj(quat)
+    return np.stack([_rotate(inv, p) for p in world])
+
+
+def view_of_env(lenv, obj_points: np.ndarray) -> View:
+    """The expert's view of a LIBERO env's latest observation."""
+    from dit_policy.envs.libero_env import object_pose
+
+    obj, basket = lenv.objects
+    o = lenv.obs
+    p, q = object_pose(lenv, obj)
+    return View(np.asarray(o["robot0_eef_pos"], np.float64), np.asarray(o["robot0_eef_quat"], np.float64),
+                p, q, object_pose(lenv, basket)[0], obj_points)
+
+
+def view_of_state(state: np.ndarray, obj_points: np.ndarray) -> View:
+    """The expert's view of a `with_objects` state (`libero_env.embodiment(True)` layout)."""
+    s = np.asarray(state, np.float64)
+    return View(s[0:3], _quat_of_axis_angle(s[3:6]), s[8:11], s[11:15], s[15:18], obj_points)
+
+
+class LiberoObjectExpert:
+    """The pick-and-place waypoint expert of one episode: `act(view)` each step (the first call starts it)."""
+
+    def __init__(self) -> None:
+        self.phase = "above"
+        self.t_phase = 0
+        self.target_quat: np.ndarray | None = None
+        self.grasp: np.ndarray | None = None  # where the fingers closed
+        self.last: np.ndarray | None = None  # the previous eef position
+        self.hang = 0.0  # m, how far the held object reaches below the end effector
+
+    def _begin(self, v: View) -> None:
+        self.phase, self.t_phase = "above", 0
+        self.grasp = self.last = None
+        self.target_quat = _quat_mul(_yaw_quat(grasp_yaw(v)), v.eef_quat)
+
+    def _waypoint(self, v: View) -> tuple[np.ndarray, float]:
+        eef = v.eef_pos
+        grasp_z = max(v.obj_pos[2] + GRASP_DZ, MIN_GRASP_Z)
+        ph = self.phase
+        if ph == "above":
+            z = max(grasp_z + ABOVE, eef[2] if self.t_phase == 0 else 0.0)
+            return np.array([v.obj_pos[0], v.obj_pos[1], z]), -1.0
+        if ph == "descend":
+            return np.array([v.obj_pos[0], v.obj_pos[1], grasp_z]), -1.0
+        if ph == "close":
+            return self.grasp if self.grasp is not None else eef, 1.0
+        carry_z = max(CARRY_Z, CARRY_CLEAR + self.hang)
+        if ph == "lift":
+            return np.array([eef[0], eef[1], carry_z]), 1.0
+        if ph == "carry":
+            return np.array([v.basket_pos[0], v.basket_pos[1], carry_z]), 1.0
+        if ph == "lower":
+            return np.array([v.basket_pos[0], v.basket_pos[1], max(LOWER_Z, RELEASE_CLEAR + self.hang)]), 1.0
+        return eef, -1.0
+
+    def act(self, v: View) -> np.ndarray:
+        """The next 7-D action (float32, in [-1, 1])."""
+        if self.target_quat is None:
+            self._begin(v)
+        eef = v.eef_pos
+        for _ in range(len(PHASES)):
+            target, grip = self._waypoint(v)
+            err = target - eef
+            done_wp = np.linalg.norm(err) < REACHED or self.phase == "lift" and eef[2] > target[2] - 0.02
+            if self.phase == "close":
+                done_wp = self.t_phase >= CLOSE_STEPS
+            if self.phase == "descend" and self.t_phase > 8 and self.last is not None:
+                done_wp = done_wp or np.linalg.norm(eef - self.last) < 5e-4  # stalled on the object's top
+            if (done_wp or self.t_phase >= BUDGET[self.phase]) and self.phase != "release":
+                if self.phase == "descend":
+                    self.grasp = np.array([target[0], target[1], eef[2]])
+                    self.hang = float(eef[2] - _bottom_z(v))
+                self.phase, self.t_phase = PHASES[PHASES.index(self.phase) + 1], 0
+                continue
+            break
+        self.t_phase += 1
+        self.last = eef
+        if self.phase == "above" and np.linalg.norm(err[:2]) > 0.02:
+            err[2] = max(err[2], 0.0)  # never go down before being over the object
+        rot = _axis_angle(_quat_mul(self.target_quat, _quat_conj(v.eef_quat)))
+        action = np.concatenate([np.clip(GAIN * err / POS_SCALE, -1, 1), np.clip(rot / ROT_SCALE, -1, 1), [grip]])
+        return action.astype(np.float32)
+
+
+def _bottom_z(v: View) -> float:
+    """World height of the object's lowest corner (its body origin when its shape is unknown)."""
+    if not len(v.obj_points):
+        return float(v.obj_pos[2])
+    return float(v.obj_pos[2] + min(_rotate(v.obj_quat, p)[2] for p in v.obj_points))
+
+
+def grasp_yaw(v: View) -> float:
+    """Yaw turn (rad, in [-pi/2, pi/2)) that closes the fingers along the object's narrower horizontal extent
+    (the minor axis of its corners seen from above); 0 for objects round from above (cans)."""
+    if len(v.obj_points) < 3:
+        return 0.0
+    pts = np.stack([_rotate(v.obj_quat, p) for p in v.obj_points])[:, :2]  # (n, 2), world-aligned
+    evals, evecs = np.linalg.eigh(np.cov((pts - pts.mean(0)).T))
+    if evals[1] < 1.2 * evals[0]:
+        return 0.0
+    narrow = evecs[:, 0]
+    finger = _rotate(v.eef_quat, np.array([0.0, 1.0, 0.0]))  # the direction the fingers close along (eef y)
+    yaw = np.arctan2(narrow[1], narrow[0]) - np.arctan2(finger[1], finger[0])
+    return float((yaw + np.pi / 2) % np.pi - np.pi / 2)

@@ -1,0 +1,162 @@
+"""Suite "libero-object": LIBERO's libero_object benchmark (Panda, robosuite 1.4), evaluated as LIBERO and openpi
+do: LIBERO's init states (the first N of 50 per task), LIBERO's instructions, LIBERO's success check, 280 steps
+after 10 settle steps (`dit_policy.envs.libero_env`). Needs `pip install -e ".[libero]"` to run; listing and
+looking it up do not.
+
+Evaluations (one pool of env workers, the same init states):
+  main     task A's init states 0..N-1, LIBERO's instruction of A          -> per-task success, Wilson 95% CI
+  heldout  the same scenes, A's held-out paraphrases (written here, round-robin)
+  swap     task A's scene, task B's instruction (B = next task)             -> how often A is done anyway
+Demos (`dit-data generate libero-object`) start from fresh layouts of LIBERO's placement sampler (`demo_seed`,
+>= TRAIN_SEED_BASE), never from one of the 50 init states the evaluations use.
+
+The expert (`LiberoExpertPolicy`, `dit-eval --policy expert`) is `libero_expert.LiberoObjectExpert` on the
+`with_objects` state; the suite's envs then carry the objects of interest in their states.
+"""
+
+from __future__ import annotations
+
+import weakref
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from dit_policy.envs import libero_env as le
+from dit_policy.eval.runner import Episode
+from dit_policy.eval.suites.metaworld import MetaWorldSuite
+
+__all__ = ["LIBERO_OBJECT_TASKS", "LiberoExpertPolicy", "LiberoSuite"]
+
+_PICK = "pick_up_the_{}_and_place_it_in_the_basket"
+# task -> (LIBERO's instruction, held-out paraphrases written for this suite; never in the demos)
+_OBJECTS: dict[str, tuple[str, str]] = {
+    "alphabet_soup": ("put the alphabet soup can into the basket", "grab the can of alphabet soup and drop it in the basket"),
+    "cream_cheese": ("move the cream cheese box into the basket", "take the cream cheese and put it inside the basket"),
+    "salad_dressing": ("put the bottle of salad dressing in the basket", "lift the salad dressing and set it in the basket"),
+    "bbq_sauce": ("place the barbecue sauce bottle in the basket", "grab the bbq sauce and drop it into the basket"),
+    "ketchup": ("put the ketchup bottle into the basket", "take the ketchup and place it inside the basket"),
+    "tomato_sauce": ("move the can of tomato sauce into the basket", "lift the tomato sauce and put it in the basket"),
+    "butter": ("put the butter box in the basket", "grab the butter and set it inside the basket"),
+    "milk": ("place the milk carton into the basket", "take the milk and drop it in the basket"),
+    "chocolate_pudding": ("put the chocolate pudding box in the basket", "move the chocolate pudding into the basket"),
+    "orange_juice": ("place the orange juice carton in the basket", "grab the orange juice and put it into the basket"),
+}
+LIBERO_OBJECT_TASKS: tuple[str, ...] = tuple(_PICK.format(o) for o in _OBJECTS)  # LIBERO's order
+INSTRUCTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    _PICK.format(o): ((f"pick up the {o.replace('_', ' ')} and place it in the basket",), heldout)
+    for o, heldout in _OBJECTS.items()
+}
+
+
+class LiberoSuite(MetaWorldSuite):
+    """A LIBERO suite (see the module doc); the evaluation loop is MetaWorldSuite's (main, heldout, swap).
+
+    Args:
+        name: the registry name, a key of `libero_env.SUITES`.
+        tasks: LIBERO task names in LIBERO's order.
+        instructions: task -> (train: LIBERO's instruction, held-out paraphrases).
+    """
+
+    generator = "libero"
+    default_max_concurrent = 10  # each env holds a few hundred MB in its worker
+
+    def __init__(self, name: str, tasks: Sequence[str],
+                 instructions: dict[str, tuple[tuple[str, ...], tuple[str, ...]]]) -> None:
+        self.name = le.check_suite(name)
+        self._tasks = tuple(tasks)
+        self._instructions = instructions
+        self.generate_name = name
+        self.generate_defaults = {"suite": name}
+        self.max_steps = le.MAX_STEPS[name]
+        self.embodiment = le.embodiment(with_objects=True)
+
+    def instructions(self, task: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        return self._instructions[task]
+
+    def eval_seeds(self, task: str, episodes: int, seed: int = 0) -> list[int]:
+        """LIBERO's init states 0..episodes-1 (the protocol fixes them: `seed` picks nothing)."""
+        if not 1 <= episodes <= le.NUM_INIT_STATES:
+            raise ValueError(f"LIBERO has {le.NUM_INIT_STATES} init states per task, asked for {episodes} episodes")
+        return list(range(episodes))
+
+    def demo_seeds(self, task: str, episodes: int, seed: int = 0) -> list[int]:
+        k = self._tasks.index(task)
+        return [le.demo_seed(seed, k, i) for i in range(episodes)]
+
+    def make_backend(self) -> le.LiberoBackend:
+        return le.LiberoBackend(self.name, with_objects=True)
+
+    def expert(self) -> LiberoExpertPolicy:
+        return LiberoExpertPolicy(self)
+
+    def cameras(self) -> tuple[str, ...]:
+        return le.CAMERAS
+
+    def step_limit(self, tasks: Sequence[str]) -> int:
+        return le.MAX_STEPS[self.name]
+
+    def check_options(self, options) -> None:
+        super().check_options(options)
+        self.eval_seeds(self._tasks[0], options.episodes_per_task)
+
+    def build_episodes(self, tasks: Sequence[str], episodes_per_task: int, seed: int, kind: str = "main"):
+        episodes = []
+        for k, scene in enumerate(tasks):
+            asked = tasks[(k + 1) % len(tasks)] if kind == "swap" else scene
+            train, heldout = self.instructions(asked)
+            texts = heldout if kind == "heldout" else train
+            for i, s in enumerate(self.eval_seeds(scene, episodes_per_task, seed)):
+                episodes.append(Episode(asked, s, texts[i % len(texts)], scene))
+        return episodes
+
+
+class LiberoExpertPolicy:
+    """The libero-object expert behind the policy interface (To = H = Ta = 1), from `with_objects` states.
+
+    Maps each instruction (train or held-out) to its task; the object's shape (`libero_expert.object_points`)
+    comes from one private env per task, built on first use. An episode's waypoint state lives with the
+    episode's generator (the runner passes one per episode), so episodes may share a batch in any order.
+    """
+
+    obs_horizon: int = 1
+    action_horizon: int = 1
+    action_exec: int = 1
+
+    def __init__(self, suite: LiberoSuite) -> None:
+        self.suite = suite
+        self.embodiment = suite.embodiment
+        self.embodiment_names = [suite.embodiment["name"]]
+        self._task_of = {t: task for task in suite.tasks() for split in suite.instructions(task) for t in split}
+        self._points: dict[str, np.ndarray] = {}
+        self._experts: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+    def _object_points(self, task: str) -> np.ndarray:
+        if task not in self._points:
+            from dit_policy.envs import libero_expert as lx
+
+            lenv = le.make_env(self.suite.name, task)
+            le.reset(lenv, 0)
+            self._points[task] = lx.object_points(lenv, lenv.objects[0])
+            lenv.env.close()
+        return self._points[task]
+
+    def predict_action_chunk(self, obs: dict[str, Any], instruction: list[str], generator: Any = None):
+        """obs["state"] [B, To, 22] -> actions [B, 1, 7]; `generator`: one per episode (its expert's key)."""
+        import torch
+
+        from dit_policy.envs import libero_expert as lx
+
+        state = obs["state"][:, -1].detach().cpu().numpy()  # (B, 22)
+        if generator is None or len(generator) != len(instruction) or state.shape[0] != len(instruction):
+            raise ValueError("LiberoExpertPolicy needs one generator per episode and [B, To, S] states")
+        out = np.zeros((len(instruction), 7), np.float32)  # (B, 7)
+        for b, text in enumerate(instruction):
+            if text not in self._task_of:
+                raise ValueError(f"LiberoExpertPolicy does not know the instruction '{text}'")
+            expert = self._experts.setdefault(generator[b], lx.LiberoObjectExpert())
+            out[b] = expert.act(lx.view_of_state(state[b], self._object_points(self._task_of[text])))
+        return torch.from_numpy(out)[:, None]  # (B, 1, 7)
+
+
+SUITE = LiberoSuite("libero-object", LIBERO_OBJECT_TASKS, INSTRUCTIONS)
