@@ -7,6 +7,7 @@ Sources (one module each, imported only when asked for):
 
     metaworld   MetaWorld v3 scripted experts (Sawyer)           data_tools.metaworld_gen
     ogbench     OGBench scene-v0 chains of oracle subtasks       data_tools.ogbench_gen
+    libero      LIBERO libero-object pick-and-place (Panda)      data_tools.libero_gen
 
 Every module defines `NAME`, `HELP`, `add_arguments(parser, fixed)` (its CLI options, leaving out the dests
 in `fixed`, which become the parser's defaults), `run(args) -> exit code` and
@@ -27,6 +28,7 @@ from typing import Any
 GENERATORS: dict[str, str] = {
     "metaworld": "data_tools.metaworld_gen",
     "ogbench": "data_tools.ogbench_gen",
+    "libero": "data_tools.libero_gen",
 }
 
 __all__ = ["GENERATORS", "add_option", "camera_list", "generator", "generator_of", "non_negative", "positive"]

@@ -18,7 +18,7 @@ from dit_policy.models.vision import VisionConfig
 
 NORM_MODES = ("mean_std", "min_max", "quantile", "identity")
 FINETUNE_MODES = ("full", "adapters", "adapters_and_head", "lora")
-GENERATE_SOURCES = ("metaworld", "ogbench")
+GENERATE_SOURCES = ("metaworld", "ogbench", "libero")
 
 
 class ConfigError(ValueError):
@@ -36,7 +36,8 @@ class GenerateConfig:
 
     Args:
         enabled: generate demos into `data.root` if it holds no manifest.json.
-        source: metaworld (scripted experts per task) | ogbench (scene-v0 chains of oracle subtasks).
+        source: metaworld (scripted experts per task) | ogbench (scene-v0 chains of oracle subtasks) | libero
+            (libero-object pick-and-place experts; needs the libero extra).
         suite: the suite whose demos to generate (metaworld: a registered suite or its short name, e.g. mt10;
             null = the default suite); `dit_policy.eval.suites`.
         episodes_per_task: successful expert episodes per task.

@@ -29,8 +29,16 @@ Key roles (`--key ROLE=KEY`); state and camera keys are looked up under `obs/` f
     rotate180   cameras rotated by 180 degrees (rows and columns reversed), the fix OpenVLA-style LIBERO
                 pipelines apply
 
-Nothing is flipped by default: the frames are stored as the file holds them and the file's
+Nothing is flipped by default for robomimic files: the frames are stored as the file holds them and the file's
 `macros_image_convention` attribute, if any, is recorded in the provenance.
+
+LIBERO files (flavor libero) with LIBERO's state keys and 7-D actions and no `--embodiment` get the embodiment
+spec of the LIBERO env (`dit_policy.envs.libero_env.EMBODIMENT`, "panda_libero": ee pos, ee axis-angle,
+gripper qpos; OSC_POSE deltas; 20 fps), the one `dit-data generate libero` writes and the libero-object
+suite evaluates, so a policy trained on converted LIBERO data runs on the suite with no edits. Their cameras
+take the env's names (agentview_rgb -> agentview, eye_in_hand_rgb -> robot0_eye_in_hand) and, unless the file
+says `macros_image_convention` "opencv" or `flip`/`rotate180` is given, are flipped upright (`libero_env.RAW_FIX`:
+LIBERO stores OpenGL's bottom-up rows), as the env renders them.
 
 The instruction of a file's episodes is `opts.instruction`, else the instruction attribute, else (for files
 named like LIBERO's `..._demo.hdf5`) the file name without `_demo` and the leading upper-case scene words,
@@ -89,6 +97,7 @@ STATE_NAMES = {
     "ee_pos": ["ee_x", "ee_y", "ee_z"],
 }
 OSC_ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "delta_rx", "delta_ry", "delta_rz", "gripper"]
+LIBERO_CAMERA_NAMES = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}
 _DEMO = re.compile(r"demo_(\d+)")
 _SUFFIXES = (".hdf5", ".h5")
 
@@ -213,6 +222,7 @@ def open_source(src: Path, opts: ConvertOptions) -> Source:
     cameras = list(dict.fromkeys(camera_list(keys["cameras"])))  # each camera once
     cameras_named = "cameras" in opts.keys
     flips = {"flip": camera_list(keys["flip"]), "rotate180": camera_list(keys["rotate180"])}
+    libero_spec = flavor == "libero" and keys["state"] == LIBERO_KEYS["state"] and not opts.embodiment
 
     demos: list[_Demo] = []
     dims: dict[str, int] = {}
@@ -265,6 +275,12 @@ def open_source(src: Path, opts: ConvertOptions) -> Source:
 
     state_parts = [(k, dims[k]) for k in state_keys]
     action_dim = dims["__action__"]
+    libero_spec = libero_spec and action_dim == 7
+    rename = {c: LIBERO_CAMERA_NAMES.get(c, c) for c in cameras} if libero_spec else {c: c for c in cameras}
+    if libero_spec and "flip" not in opts.keys and "rotate180" not in opts.keys:
+        conventions = {_text(v.get("macros_image_convention")) for v in files_info.values()}
+        if conventions != {"opencv"}:
+            flips["flip"] = list(cameras)  # LIBERO's frames are OpenGL's bottom-up rows: upright them
     fps = float(opts.fps or DEFAULT_FPS[flavor])
     embodiment = {
         "name": opts.embodiment or flavor,
@@ -275,8 +291,13 @@ def open_source(src: Path, opts: ConvertOptions) -> Source:
                          else column_names([(keys["action"], action_dim)])),
         "fps": fps,
         "action_space": action_space,
-        "cameras": [camera_spec(c, np.empty((0, *sizes[c], 3), np.uint8), opts.codec) for c in cameras],
+        "cameras": [camera_spec(rename[c], np.empty((0, *sizes[c], 3), np.uint8), opts.codec) for c in cameras],
     }
+    if libero_spec:
+        from dit_policy.envs.libero_env import EMBODIMENT as LIBERO_EMBODIMENT
+
+        embodiment.update({k: LIBERO_EMBODIMENT[k] for k in ("name", "state_names", "action_names", "action_space")})
+        embodiment["fps"] = float(opts.fps or LIBERO_EMBODIMENT["fps"])
     dataset = src.name if src.is_dir() else demos[0].task
     tasks: list[str] = []
     instructions: dict[str, dict[str, list[str]]] = {}
@@ -292,6 +313,7 @@ def open_source(src: Path, opts: ConvertOptions) -> Source:
         "key_map": {**keys, "cameras": ",".join(cameras)},
         "files": files_info,
         "image_fixes": {k: v for k, v in flips.items() if v},
+        "camera_names": {c: n for c, n in rename.items() if c != n},
     }
 
     def episodes() -> Iterator[Episode]:
@@ -302,7 +324,8 @@ def open_source(src: Path, opts: ConvertOptions) -> Source:
                     if handle is not None:
                         handle.close()
                     handle, opened = h5py.File(d.file, "r"), d.file
-                yield _episode(d, handle["data"][d.name], keys["action"], flips, dataset, embodiment, opts)
+                yield _episode(d, handle["data"][d.name], keys["action"], flips, dataset, embodiment, opts,
+                               cameras)
         finally:
             if handle is not None:
                 handle.close()
@@ -362,18 +385,18 @@ def _key(rel: str, demo: str) -> str:
 
 
 def _episode(d: _Demo, group, action_key: str, flips: dict[str, list[str]], dataset: str, embodiment: dict,
-             opts: ConvertOptions) -> Episode:
+             opts: ConvertOptions, sources: list[str]) -> Episode:
     where = f"data/{d.name}"
     apath = _lookup(group, action_key, obs_first=False)
     action = rows(d.file, f"{where}/{apath}", group[apath][()], d.length)  # (T, A)
     state = np.concatenate([rows(d.file, f"{where}/{p}", group[p][()], d.length) for p in d.state_paths],
                            axis=1)  # (T, S)
     frames = {}
-    for cam, cpath in zip([c["name"] for c in embodiment["cameras"]], d.camera_paths):
+    for src, cam, cpath in zip(sources, [c["name"] for c in embodiment["cameras"]], d.camera_paths):
         f = camera_frames(d.file, f"{where}/{cpath}", group[cpath][()], d.length)  # (T, H, W, 3)
-        if cam in flips["flip"]:
+        if src in flips["flip"]:
             f = f[:, ::-1]
-        if cam in flips["rotate180"]:
+        if src in flips["rotate180"]:
             f = f[:, ::-1, ::-1]
         frames[cam] = f
     segments = [{"start": 0, "end": d.length, "instruction": d.instruction}]

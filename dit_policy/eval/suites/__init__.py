@@ -99,5 +99,6 @@ def evaluate(policy: ChunkPolicy, suite: str | None = None, **options: Any) -> d
 register_suite("metaworld-mt10", "dit_policy.eval.suites.mt10")
 register_suite("metaworld-wall3", "dit_policy.eval.suites.wall3")
 register_suite("ogbench-scene", "dit_policy.eval.suites.ogbench_scene")
+register_suite("libero-object", "dit_policy.eval.suites.libero_object")
 
 DEFAULT_SUITE = list_suites()[0]

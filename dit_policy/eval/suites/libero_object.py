@@ -10,12 +10,15 @@ Evaluations (one pool of env workers, the same init states):
 Demos (`dit-data generate libero-object`) start from fresh layouts of LIBERO's placement sampler (`demo_seed`,
 >= TRAIN_SEED_BASE), never from one of the 50 init states the evaluations use.
 
-The expert (`LiberoExpertPolicy`, `dit-eval --policy expert`) is `libero_expert.LiberoObjectExpert` on the
-`with_objects` state; the suite's envs then carry the objects of interest in their states.
+States: the suite's embodiment is "panda_libero" (8-D proprio, the spec `dit-data convert hdf5` gives LIBERO's
+own datasets and `dit-data generate` writes by default); a policy that serves "panda_libero_objects" (demos made
+with `--with-objects`) gets the objects of interest in its states instead. The expert (`LiberoExpertPolicy`,
+`dit-eval --policy expert`) is `libero_expert.LiberoObjectExpert` on those `with_objects` states.
 """
 
 from __future__ import annotations
 
+import copy
 import weakref
 from collections.abc import Sequence
 from typing import Any
@@ -69,7 +72,8 @@ class LiberoSuite(MetaWorldSuite):
         self.generate_name = name
         self.generate_defaults = {"suite": name}
         self.max_steps = le.MAX_STEPS[name]
-        self.embodiment = le.embodiment(with_objects=True)
+        self.embodiment = le.embodiment(with_objects=False)
+        self.with_objects = False
 
     def instructions(self, task: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
         return self._instructions[task]
@@ -85,7 +89,7 @@ class LiberoSuite(MetaWorldSuite):
         return [le.demo_seed(seed, k, i) for i in range(episodes)]
 
     def make_backend(self) -> le.LiberoBackend:
-        return le.LiberoBackend(self.name, with_objects=True)
+        return le.LiberoBackend(self.name, with_objects=self.with_objects)
 
     def expert(self) -> LiberoExpertPolicy:
         return LiberoExpertPolicy(self)
@@ -99,6 +103,16 @@ class LiberoSuite(MetaWorldSuite):
     def check_options(self, options) -> None:
         super().check_options(options)
         self.eval_seeds(self._tasks[0], options.episodes_per_task)
+
+    def evaluate(self, policy: Any, options) -> dict[str, Any]:
+        """MetaWorldSuite's evaluation, with object states for a policy that serves "panda_libero_objects"."""
+        objects = le.embodiment(with_objects=True)
+        names = getattr(policy, "embodiment_names", None) or [getattr(policy, "embodiment", {}).get("name")]
+        if objects["name"] in names and self.embodiment["name"] not in names:
+            view = copy.copy(self)
+            view.embodiment, view.with_objects = objects, True
+            return MetaWorldSuite.evaluate(view, policy, options)
+        return super().evaluate(policy, options)
 
     def build_episodes(self, tasks: Sequence[str], episodes_per_task: int, seed: int, kind: str = "main"):
         episodes = []
@@ -125,8 +139,8 @@ class LiberoExpertPolicy:
 
     def __init__(self, suite: LiberoSuite) -> None:
         self.suite = suite
-        self.embodiment = suite.embodiment
-        self.embodiment_names = [suite.embodiment["name"]]
+        self.embodiment = le.embodiment(with_objects=True)
+        self.embodiment_names = [self.embodiment["name"]]
         self._task_of = {t: task for task in suite.tasks() for split in suite.instructions(task) for t in split}
         self._points: dict[str, np.ndarray] = {}
         self._experts: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

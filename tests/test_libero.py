@@ -1,0 +1,181 @@
+"""LIBERO: the libero-object suite's protocol (init states for evaluation, sampled layouts for demos, disjoint),
+its paraphrases, the embodiment spec shared by `dit-data convert hdf5` of LIBERO's datasets and by generated
+demos, and (with the `libero` extra) the env backend: reset to an init state, state layout, stepping, LIBERO's
+success check, upright cameras, and one generated demo."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from data_tools.convert import ConvertOptions, convert
+from data_tools.shards import read_dataset
+from dit_policy.envs import libero_env as le
+from dit_policy.eval.suites import get_suite, list_suites
+from tests.test_convert_hdf5 import write_libero
+
+EXTRA = "needs pip install -e '.[libero]'"
+SUITE = "libero-object"
+TASK = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
+
+
+def _libero():
+    pytest.importorskip("libero.libero", reason=EXTRA)
+
+
+# --- without the extra ----------------------------------------------------------------------------------
+
+
+def test_eval_uses_init_states_and_demos_sampled_layouts_disjoint() -> None:
+    suite = get_suite(SUITE)
+    assert SUITE in list_suites() and suite.max_steps == 280 and len(suite.tasks()) == 10
+    for task in suite.tasks():
+        assert suite.eval_seeds(task, 50, 7) == list(range(50))  # LIBERO's first N init states
+        demos = {s for seed in (0, 1, 50, 99) for s in suite.demo_seeds(task, 4000, seed)}
+        assert len(demos) == 4 * 4000 and min(demos) >= le.TRAIN_SEED_BASE
+    every = [s for t in suite.tasks() for seed in range(100) for s in suite.demo_seeds(t, 3, seed)]
+    assert len(set(every)) == len(every)  # no two tasks or dataset seeds share a demo start
+    with pytest.raises(ValueError, match="50 init states"):
+        suite.eval_seeds(TASK, 51)
+    with pytest.raises(ValueError, match="init state index"):
+        le.reset(None, 50)  # neither an init state nor a demo seed: refused before any env is touched
+
+
+def test_instructions_are_libero_s_and_heldout_paraphrases_are_new() -> None:
+    suite = get_suite(SUITE)
+    seen: set[str] = set()
+    for task in suite.tasks():
+        train, heldout = suite.instructions(task)
+        assert train == (task.replace("_", " "),)  # LIBERO's instruction is its task name in words
+        assert len(heldout) >= 2 and not set(heldout) & set(train) and not set(heldout) & seen
+        seen |= set(heldout) | set(train)
+
+
+def test_converted_libero_hdf5_gets_the_env_spec_upright_cameras(tmp_path: Path) -> None:
+    src = tmp_path / "libero_object"
+    src.mkdir()
+    arrays = write_libero(src / f"{TASK}_demo.hdf5", {"demo_0": 4, "demo_1": 3}, TASK.replace("_", " "))
+    manifest = convert("hdf5", src, tmp_path / "out", ConvertOptions(codec="png"), progress=False)
+    _, episodes = read_dataset(tmp_path / "out")
+    emb, spec = manifest["embodiment"], le.embodiment()
+    for key in ("name", "state_dim", "action_dim", "state_names", "action_names", "fps", "action_space"):
+        assert emb[key] == spec[key], key
+    assert [c["name"] for c in emb["cameras"]] == list(le.CAMERAS)  # the env's camera names
+    assert manifest["tasks"] == [TASK] and manifest["instructions"][TASK]["train"] == [TASK.replace("_", " ")]
+    assert get_suite(SUITE).tasks()[0] == TASK  # the same task names as the suite
+    for name, a in arrays.items():
+        ep = episodes[f"{TASK}_demo__{name}"]
+        state = np.concatenate([a["ee_pos"], a["ee_ori"], a["gripper_states"]], 1).astype(np.float32)
+        np.testing.assert_array_equal(ep["state"], state)
+        np.testing.assert_array_equal(ep["frames"]["agentview"], a["agentview_rgb"][:, ::-1])  # upright
+        np.testing.assert_array_equal(ep["frames"]["robot0_eye_in_hand"], a["eye_in_hand_rgb"][:, ::-1])
+    # a file that says its frames are upright already keeps them; an explicit --embodiment keeps the old spec
+    import h5py
+
+    with h5py.File(src / f"{TASK}_demo.hdf5", "a") as f:
+        f["data"].attrs["macros_image_convention"] = "opencv"
+    convert("hdf5", src, tmp_path / "out2", ConvertOptions(codec="png"), progress=False)
+    _, eps2 = read_dataset(tmp_path / "out2")
+    np.testing.assert_array_equal(eps2[f"{TASK}_demo__demo_0"]["frames"]["agentview"],
+                                  arrays["demo_0"]["agentview_rgb"])
+    other = convert("hdf5", src, tmp_path / "out3", ConvertOptions(codec="png", embodiment="mine"), progress=False)
+    assert other["embodiment"]["name"] == "mine" and "agentview_rgb" in [c["name"] for c in other["embodiment"]["cameras"]]
+
+
+def test_object_state_spec_extends_the_proprio_spec() -> None:
+    plain, objects = le.embodiment(False), le.embodiment(True)
+    assert plain["state_dim"] == 8 and plain["action_dim"] == 7 and plain["name"] == "panda_libero"
+    assert objects["state_names"][:8] == plain["state_names"] and objects["state_dim"] == 8 + 7 * 2
+    assert objects["name"] != plain["name"]  # a policy cannot mix the two layouts by accident
+
+
+def test_generate_by_suite_name_fixes_the_suite() -> None:
+    from data_tools.generate import generator_of
+
+    module, fixed = generator_of(SUITE)
+    assert module.NAME == "libero" and fixed == {"suite": SUITE}
+
+
+# --- with the extra -------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def lenv():
+    _libero()
+    env = le.make_env(SUITE, TASK, with_objects=True, raw_cameras=True, image_size=64)
+    yield env
+    env.env.close()
+
+
+def test_suite_matches_libero_s_benchmark() -> None:
+    _libero()
+    suite = get_suite(SUITE)
+    assert le.suite_tasks(SUITE) == tuple((t, suite.instructions(t)[0][0]) for t in suite.tasks())
+
+
+def test_reset_to_an_init_state_layout_step_and_success(lenv) -> None:
+    state = le.reset(lenv, 3)
+    assert state.shape == (22,) and state.dtype == np.float32
+    np.testing.assert_allclose(state[:3], lenv.obs["robot0_eef_pos"], atol=1e-6)
+    obj, basket = lenv.objects
+    assert (obj, basket) == ("alphabet_soup_1", "basket_1")
+    np.testing.assert_allclose(state[8:11], lenv.obs[f"{obj}_pos"], atol=1e-6)
+    np.testing.assert_allclose(state[15:18], lenv.obs[f"{basket}_pos"], atol=1e-6)
+    again = le.reset(lenv, 3)
+    np.testing.assert_allclose(again, state, atol=1e-3)  # an init state is a fixed scene (gripper: ~0.2 mm)
+    assert np.abs(le.reset(lenv, 4)[8:] - state[8:]).max() > 1e-3  # another init state, another scene
+    le.reset(lenv, 3)
+    z0 = lenv.obs["robot0_eef_pos"][2]
+    for _ in range(5):
+        state, success = le.step(lenv, np.array([0, 0, 1, 0, 0, 0, -1], np.float32))  # up
+        assert not success
+    assert state[2] > z0 + 0.02
+    # LIBERO's own check: the soup can put into the basket by hand counts as success
+    sim = lenv.env.sim
+    joint = lenv.env.env.objects_dict[obj].joints[-1]
+    qpos = sim.data.get_joint_qpos(joint).copy()
+    qpos[:3] = np.asarray(lenv.obs[f"{basket}_pos"]) + np.array([0, 0, 0.06])
+    sim.data.set_joint_qpos(joint, qpos)
+    sim.forward()
+    successes = [le.step(lenv, le.NOOP_ACTION)[1] for _ in range(15)]
+    assert successes[-1]
+
+
+def test_cameras_are_upright(lenv) -> None:
+    le.reset(lenv, 0)
+    raw = lenv.obs["agentview_image"].astype(np.float64)  # what LIBERO hands out: bottom-up rows
+    renderer = le.make_renderer(lenv, ["agentview", "robot0_eye_in_hand"], 64)
+    frames = renderer.render()
+    assert frames["agentview"].shape == (64, 64, 3) and frames["agentview"].dtype == np.uint8
+    ours = frames["agentview"].astype(np.float64)
+    assert np.abs(ours - raw[::-1]).mean() < 2.0  # the raw frame turned upright, up to render settings
+    assert np.abs(ours - raw).mean() > 10.0  # and not the raw one
+    renderer.close()
+
+
+def test_demo_seeds_give_new_layouts(lenv) -> None:
+    """A demo start is LIBERO's sampler's, not one of the 50 init states: the can sits elsewhere."""
+    can = le.reset(lenv, le.demo_seed(0, 0, 0))[8:11]
+    inits = []
+    for k in range(50):
+        inits.append(np.asarray(lenv.env.set_init_state(lenv.init_states[k])["alphabet_soup_1_pos"]))
+    assert np.linalg.norm(np.stack(inits) - can, axis=1).min() > 1e-3
+    np.testing.assert_allclose(le.reset(lenv, le.demo_seed(0, 0, 0))[8:11], can, atol=1e-5)  # seeded
+
+
+def test_generate_keeps_successful_expert_demos(tmp_path: Path) -> None:
+    _libero()
+    from data_tools.libero_gen import generate_libero
+
+    manifest = generate_libero(tmp_path / "d", SUITE, episodes_per_task=1, tasks=[TASK], extra_steps=0,
+                               progress=False)
+    _, episodes = read_dataset(tmp_path / "d")
+    assert manifest["embodiment"]["name"] == "panda_libero" and manifest["num_episodes"] == 1
+    ep = next(iter(episodes.values()))
+    assert ep["meta"]["seed"] >= le.TRAIN_SEED_BASE and ep["meta"]["success_step"] == len(ep["action"]) - 1
+    assert ep["state"].shape[1] == 8 and ep["action"].shape[1] == 7 and np.abs(ep["action"]).max() <= 1.0
+    assert json.loads(json.dumps(manifest["instructions"]))[TASK]["heldout"] == list(
+        get_suite(SUITE).instructions(TASK)[1])
