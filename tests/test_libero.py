@@ -179,3 +179,17 @@ def test_generate_keeps_successful_expert_demos(tmp_path: Path) -> None:
     assert ep["state"].shape[1] == 8 and ep["action"].shape[1] == 7 and np.abs(ep["action"]).max() <= 1.0
     assert json.loads(json.dumps(manifest["instructions"]))[TASK]["heldout"] == list(
         get_suite(SUITE).instructions(TASK)[1])
+
+
+def test_the_suite_evaluates_a_policy_on_the_state_layout_it_serves() -> None:
+    suite = get_suite(SUITE)
+
+    class Serves:
+        def __init__(self, *names: str) -> None:
+            self.embodiment_names = list(names)
+
+    assert suite.policy_embodiment(Serves("panda_libero"))["state_dim"] == 8
+    assert suite.policy_embodiment(Serves("panda_libero_objects"))["state_dim"] == 22
+    assert suite.policy_embodiment(Serves("panda_libero", "panda_libero_objects"))["name"] == "panda_libero"
+    assert suite.policy_embodiment(suite.expert())["name"] == "panda_libero_objects"
+    assert get_suite("metaworld-mt10").policy_embodiment(Serves("x")) is get_suite("metaworld-mt10").embodiment

@@ -183,7 +183,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     from dit_policy.eval.embodiment import use_embodiment
 
     try:
-        with use_embodiment(policy, suite.embodiment["name"]):
+        with use_embodiment(policy, suite.policy_embodiment(policy)["name"]):
             pass
     except ValueError as e:
         raise _error(str(e)) from None

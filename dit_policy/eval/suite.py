@@ -128,6 +128,11 @@ class Suite:
         if options.videos and options.out_dir is None:
             raise ValueError("videos > 0 needs out_dir (the videos are written to out_dir/videos/)")
 
+    def policy_embodiment(self, policy: ChunkPolicy) -> Mapping[str, Any]:
+        """The embodiment spec `policy` is evaluated with (a suite whose envs offer several state layouts picks
+        the one the policy serves); default: `embodiment`."""
+        return self.embodiment
+
     def cameras(self) -> tuple[str, ...]:
         """The cameras the suite's envs can render (for `--video-camera` and a policy's cameras)."""
         return ()

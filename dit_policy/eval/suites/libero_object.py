@@ -104,15 +104,20 @@ class LiberoSuite(MetaWorldSuite):
         super().check_options(options)
         self.eval_seeds(self._tasks[0], options.episodes_per_task)
 
-    def evaluate(self, policy: Any, options) -> dict[str, Any]:
-        """MetaWorldSuite's evaluation, with object states for a policy that serves "panda_libero_objects"."""
+    def policy_embodiment(self, policy: Any) -> dict[str, Any]:
+        """"panda_libero_objects" for a policy that serves it and not "panda_libero", else "panda_libero"."""
         objects = le.embodiment(with_objects=True)
         names = getattr(policy, "embodiment_names", None) or [getattr(policy, "embodiment", {}).get("name")]
-        if objects["name"] in names and self.embodiment["name"] not in names:
-            view = copy.copy(self)
-            view.embodiment, view.with_objects = objects, True
-            return MetaWorldSuite.evaluate(view, policy, options)
-        return super().evaluate(policy, options)
+        return objects if objects["name"] in names and self.embodiment["name"] not in names else self.embodiment
+
+    def evaluate(self, policy: Any, options) -> dict[str, Any]:
+        """MetaWorldSuite's evaluation on the state layout of `policy_embodiment(policy)`."""
+        spec = self.policy_embodiment(policy)
+        if spec["name"] == self.embodiment["name"]:
+            return super().evaluate(policy, options)
+        view = copy.copy(self)
+        view.embodiment, view.with_objects = spec, True
+        return MetaWorldSuite.evaluate(view, policy, options)
 
     def build_episodes(self, tasks: Sequence[str], episodes_per_task: int, seed: int, kind: str = "main"):
         episodes = []
