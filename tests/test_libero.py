@@ -193,3 +193,23 @@ def test_the_suite_evaluates_a_policy_on_the_state_layout_it_serves() -> None:
     assert suite.policy_embodiment(Serves("panda_libero", "panda_libero_objects"))["name"] == "panda_libero"
     assert suite.policy_embodiment(suite.expert())["name"] == "panda_libero_objects"
     assert get_suite("metaworld-mt10").policy_embodiment(Serves("x")) is get_suite("metaworld-mt10").embodiment
+
+
+def test_a_worker_env_is_re_aimed_at_another_task_and_its_renderer_follows() -> None:
+    _libero()
+    backend = get_suite(SUITE).make_backend()
+    other = get_suite(SUITE).tasks()[1]
+    assert backend.env_kind(TASK) == backend.env_kind(other)  # idle envs are reused across tasks
+    lenv = backend.make_env(TASK)
+    try:
+        backend.reset(lenv, 0)
+        renderer = backend.make_renderer(lenv, ["agentview"], 32)
+        before = renderer.render()["agentview"]
+        backend.retarget(lenv, other)
+        state = backend.reset(lenv, 0)
+        assert lenv.task == other and lenv.objects[0] == "cream_cheese_1" and state.shape == (8,)
+        after = renderer.render()["agentview"]  # rebuilt on the new scene
+        assert after.shape == (32, 32, 3) and np.abs(after.astype(float) - before).mean() > 1.0
+        renderer.close()
+    finally:
+        lenv.env.close()

@@ -236,7 +236,7 @@ class LiberoRenderer:
         model.vis.global_.offheight = max(model.vis.global_.offheight, size)
         model.vis.quality.offsamples = 0
         model.vis.quality.shadowsize = 0
-        self.cameras, self.size, self._sim = list(cameras), int(size), sim
+        self.cameras, self.size, self._lenv, self._sim = list(cameras), int(size), lenv, sim
         self._ids = [sim.model.camera_name2id(c) for c in cameras]
         self._own = sim._render_context_offscreen is None  # raw_cameras envs have robosuite's context already
         if self._own:
@@ -249,6 +249,9 @@ class LiberoRenderer:
     def render(self) -> dict[str, np.ndarray]:
         if self._ctx is None:
             raise RuntimeError("LiberoRenderer is closed")
+        if self._lenv.env.sim is not self._sim:  # the env was re-aimed at another task (`retarget`): new sim
+            self.close()
+            self.__init__(self._lenv, self.cameras, self.size)
         self._ctx.gl_ctx.make_current()
         out = {}
         for cam, cam_id in zip(self.cameras, self._ids):
@@ -289,6 +292,19 @@ class LiberoBackend:
 
     def make_env(self, task: str) -> LiberoEnv:
         return make_env(self.suite, task, self.with_objects)
+
+    @staticmethod
+    def env_kind(task: str) -> str:
+        """One kind for every task: a worker reuses its idle envs across tasks (`retarget` rebuilds one for a new
+        task), so it holds as many envs as episodes in flight, not one per task it has served (~1 GB each)."""
+        return "libero"
+
+    def retarget(self, lenv: LiberoEnv, task: str) -> None:
+        if lenv.task != task:
+            new = make_env(self.suite, task, self.with_objects)
+            lenv.env.close()
+            for f in ("task", "instruction", "env", "init_states", "obs"):
+                setattr(lenv, f, getattr(new, f))
 
     @staticmethod
     def reset(lenv: LiberoEnv, seed: int) -> np.ndarray:

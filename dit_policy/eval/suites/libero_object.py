@@ -62,7 +62,7 @@ class LiberoSuite(MetaWorldSuite):
     """
 
     generator = "libero"
-    default_max_concurrent = 10  # each env holds a few hundred MB in its worker
+    default_max_concurrent = 4  # episodes in flight: each env holds ~1 GB in its worker
 
     def __init__(self, name: str, tasks: Sequence[str],
                  instructions: dict[str, tuple[tuple[str, ...], tuple[str, ...]]]) -> None:
