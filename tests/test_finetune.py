@@ -361,7 +361,7 @@ def test_finetune_config_errors_name_the_key():
     with pytest.raises(ConfigError, match=r"'finetune\.adapter_init': .* needs init_from"):
         load_config(DEBUG, ["finetune.adapter_init=sawyer_metaworld"])
     with pytest.raises(ConfigError, match=r"'data\.generate\.source'"):
-        load_config(DEBUG, ["data.generate.source=libero"])
+        load_config(DEBUG, ["data.generate.source=nosuchsource"])
 
 
 def test_adapters_mode_without_a_new_robot_has_nothing_to_train(setup, debug_data, tmp_path):
