@@ -137,6 +137,11 @@ class Suite:
         if options.calvin_chains and not self.has_calvin_chains:
             raise ValueError(f"suite '{self.name}' has no CALVIN-protocol chains (calvin_chains must be 0)")
 
+    def policy_embodiment(self, policy: ChunkPolicy) -> Mapping[str, Any]:
+        """The embodiment spec `policy` is evaluated with (a suite whose envs offer several state layouts picks
+        the one the policy serves); default: `embodiment`."""
+        return self.embodiment
+
     def cameras(self) -> tuple[str, ...]:
         """The cameras the suite's envs can render (for `--video-camera` and a policy's cameras)."""
         return ()
