@@ -50,6 +50,8 @@ class GenerateConfig:
         codec: frame codec of the cameras (h264 | jpeg | png).
         episodes: ogbench: play episodes (chains of `subtasks_per_episode` subtasks) to write.
         subtasks_per_episode: ogbench: subtasks chained per episode.
+        with_objects: libero: add the named object's and the basket's poses to the state (22-D
+            "panda_libero_objects", what a state-only policy needs) instead of the 8-D proprio state.
     """
 
     enabled: bool = False
@@ -64,8 +66,11 @@ class GenerateConfig:
     codec: str = "h264"
     episodes: int = 100
     subtasks_per_episode: int = 4
+    with_objects: bool = False
 
     def __post_init__(self) -> None:
+        _check(not self.with_objects or self.source == "libero", "data.generate.with_objects",
+               "is a libero option (source: libero)")
         _check(self.source in GENERATE_SOURCES, "data.generate.source", f"must be one of {GENERATE_SOURCES}")
         _check(self.episodes >= 1, "data.generate.episodes", "must be >= 1")
         _check(self.subtasks_per_episode >= 1, "data.generate.subtasks_per_episode", "must be >= 1")

@@ -253,3 +253,45 @@ def test_runner_reuses_each_episodes_frames_through_stable_keys() -> None:
     assert sorted(seen) == [(i, t) for i in range(2) for t in range(5)]  # (slot, env step) of every frame
     assert len(set(map(bytes, (f.numpy().tobytes() for f in seen.values())))) == 10  # distinct frames
     assert sum(counter.calls) == 10 and all(c == 2 for c in counter.calls)  # each frame encoded once
+
+
+def test_fast_path_follows_weight_changes() -> None:
+    """The fast path's transposed weight copies are renewed when a weight changes in place (an optimizer step,
+    load_state_dict): after the change it equals the plain path on the new weights, not the old result."""
+    policy = _policy()
+    obs, instr = _obs(2), ["reach the goal"] * 2
+
+    def chunk(fast: bool) -> torch.Tensor:
+        return policy.predict_action_chunk(obs, instr, generator=torch.Generator().manual_seed(3), fast=fast)
+
+    before = chunk(True)
+    with torch.no_grad():
+        for name, p in policy.named_parameters():
+            if name.startswith("trunk.blocks.0.") and p.ndim == 2:
+                p.mul_(1.5)  # every Linear weight of the first block: adaLN, q|kv (fused), proj, cross, fc1/fc2
+    after_fast, after_plain = chunk(True), chunk(False)
+    torch.testing.assert_close(after_fast, after_plain, rtol=0, atol=TOL * 100)  # robot units: actions ~100
+    assert (after_fast - before).abs().max() > 1e-2
+    state = {k: v.clone() for k, v in policy.state_dict().items()}
+    with torch.no_grad():
+        policy.trunk.blocks[1].mlp.fc2.weight.zero_()
+    policy.load_state_dict(state)  # copies in place: the cache sees the versions move
+    torch.testing.assert_close(chunk(True), after_plain, rtol=0, atol=TOL * 100)
+
+
+def test_bf16_backbone_is_close_and_checked() -> None:
+    """policy.vision.backbone_dtype=bf16 runs a frozen backbone under bf16 autocast: float32 tokens close to
+    fp32's (bf16 has an 8-bit mantissa: ~1e-2 relative), and only a frozen backbone may use it."""
+    cams = ("cam",)
+    fp32 = _policy(cameras=cams)
+    bf16 = _policy(cameras=cams)
+    bf16.vision.cfg.backbone_dtype = "bf16"
+    frames = {"cam": torch.randint(0, 256, (3, 3, HW, HW), dtype=torch.uint8)}
+    a, b = fp32.vision.frame_features(frames)["cam"], bf16.vision.frame_features(frames)["cam"]
+    assert b.dtype == torch.float32 and b.shape == a.shape
+    rel = ((a - b).norm() / a.norm()).item()
+    assert 1e-6 < rel < 5e-2, rel  # really ran in bf16, and stayed close
+    with pytest.raises(ValueError, match="policy.vision.backbone_dtype"):
+        VisionConfig(model="test_vit", cameras=["cam"], freeze="none", backbone_dtype="bf16")
+    with pytest.raises(ValueError, match="policy.vision.backbone_dtype"):
+        VisionConfig(model="test_vit", cameras=["cam"], freeze="all", backbone_dtype="fp16")

@@ -457,8 +457,9 @@ def test_encodings_once_per_chunk(monkeypatch, guided: bool, fast: bool) -> None
     kw = {"lang_dropout": 0.1, "guidance_scale": 2.0} if guided else {}
     policy = _policy("dit", 4, fast_inference=fast, **kw)
     _perturb(policy)
-    # the trunk's time embedding runs once per denoising step on both paths; the cross-attention keys/values
-    # of the context once per step and block on the plain path, once per chunk and block on the fast one
+    # the trunk's time embedding runs once per denoising step on the plain path, once per chunk for all the
+    # steps' times on the fast one; the cross-attention keys/values of the context once per step and block on
+    # the plain path, once per chunk and block on the fast one
     state_enc, trunk = _Counter(policy.adapters["toy"].state_enc), _Counter(policy.trunk.t_proj)
     cross_kv = [_Counter(block.cross.kv) for block in policy.trunk.blocks]
     text_calls: list[int] = []
@@ -473,11 +474,12 @@ def test_encodings_once_per_chunk(monkeypatch, guided: bool, fast: bool) -> None
     policy.predict_action_chunk(_obs(b), ["reach the goal"] * b, generator=torch.Generator().manual_seed(0))
     assert state_enc.calls == [b * mult]
     assert text_calls == [b * mult]
-    assert trunk.calls == [b * mult] * 5  # num_inference_steps
+    assert trunk.calls == ([b * mult * 5] if fast else [b * mult] * 5)  # num_inference_steps = 5
     assert all(c.calls == [b * mult] * (1 if fast else 5) for c in cross_kv)
     policy.num_inference_steps = 3
     policy.predict_action_chunk(_obs(b), ["reach the goal"] * b)
-    assert len(state_enc.calls) == 2 and len(text_calls) == 2 and len(trunk.calls) == 5 + 3
+    assert len(state_enc.calls) == 2 and len(text_calls) == 2
+    assert trunk.calls[-1:] == [b * mult * 3] if fast else len(trunk.calls) == 5 + 3
 
 
 def test_guidance_runs_and_changes_the_chunk() -> None:

@@ -9,7 +9,7 @@ stored: the policy pools its own projected tokens (`VisionEncoder.head`), so the
 `DIR/features.json` (written last, so a cut-short run leaves no usable cache) records the encoder's identity:
 
     model, weights_sha256 (of the built backbone's state_dict, after norm conversion), image_size, cameras,
-    norm (resolved: auto -> frozen | group), shared, tokens (P), dim (C), dtype (float16)
+    norm (resolved: auto -> frozen | group), shared, tokens (P), dim (C), dtype (float16), backbone_dtype
 
 plus the dataset's shard list (path, episodes, frames) and bytes per frame. Training with `data.features=DIR`
 (`open_features`) rebuilds the identity from the policy it is about to train and compares field by field: a
@@ -42,7 +42,7 @@ FEATURES_FILE = "features.json"
 FORMAT_VERSION = 1
 # checked in this order: the descriptive fields first, so a changed image size is named as that, not as the
 # weight hash it also changes (a ViT's position embedding); cameras are checked before the hash too
-IDENTITY_FIELDS = ("model", "image_size", "norm", "shared", "tokens", "dim", "dtype")
+IDENTITY_FIELDS = ("model", "image_size", "norm", "shared", "tokens", "dim", "dtype", "backbone_dtype")
 
 
 def weights_sha256(module: torch.nn.Module) -> str:
@@ -61,7 +61,8 @@ def encoder_identity(vision) -> dict:
     norm = cfg.norm if cfg.norm != "auto" else ("frozen" if cfg.pretrained != "false" else "group")
     return {"model": cfg.model, "weights_sha256": weights_sha256(vision.backbones), "image_size": cfg.image_size,
             "cameras": list(vision.cameras), "norm": norm, "shared": bool(cfg.shared),
-            "tokens": int(vision.num_patches), "dim": int(vision.feature_dim), "dtype": "float16"}
+            "tokens": int(vision.num_patches), "dim": int(vision.feature_dim), "dtype": "float16",
+            "backbone_dtype": cfg.backbone_dtype}
 
 
 def check_identity(stored: dict, expected: dict, where: str | Path) -> None:

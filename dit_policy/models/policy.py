@@ -28,7 +28,7 @@ from dit_policy.data.normalize import Normalizer
 from dit_policy.diffusion import build_objective
 from dit_policy.models.dit import DiT, dit_dims
 from dit_policy.models.encoders import StateEncoder, TextEncoder
-from dit_policy.models.fast import linear, sample_chunk, trunk_step
+from dit_policy.models.fast import TimeConditioning, WeightCache, linear, sample_chunk, trunk_step
 from dit_policy.models.moe import MoEStats, RoutingCache, moe_stats_metrics
 from dit_policy.models.rollout import FrameFeatureCache, RolloutState
 from dit_policy.models.vision import VisionEncoder, camera_presence, embodiment_camera_sets
@@ -129,6 +129,7 @@ class Policy(nn.Module):
         self.initialize_weights()
         self._norm_cache: dict = {}  # (field norm id, device) -> its tensors (built once, not per call)
         self._compiled_step = None  # torch.compile of the fast trunk step (policy.compile_inference)
+        self._weight_cache = WeightCache()  # transposed Linear weights of the fast path, renewed on change
         self._rollout: RolloutState | None = None  # select_action's history / queue / features
         self._rollout_generator: torch.Generator | list[torch.Generator] | None = None
 
@@ -427,11 +428,19 @@ class Policy(nn.Module):
             if fast:
                 kv = self.trunk.context_kv(ctx)  # per block (B', h, M, d) x 2: once per chunk, not per step
                 step_fn = self._trunk_fn()
+                # eager: transposed weight copies and the steps' time conditioning, once per chunk
+                wc = None if self.cfg.compile_inference else self._weight_cache
+                tcs: list[TimeConditioning] = []
+
+                def prepare(ts: list[torch.Tensor]) -> None:
+                    if wc is not None:
+                        tcs.append(TimeConditioning(self.trunk, [t.repeat(2) if guided else t for t in ts], cond, wc))
 
                 def predict(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-                    tokens = linear(x_t, adapter.action_in)  # (B', H, D)
-                    feat = step_fn(self.trunk, tokens, t, cond, kv, ctx_mask, cache)  # (B', H, D)
-                    return linear(feat, adapter.action_out)  # (B', H, A)
+                    tokens = linear(x_t, adapter.action_in, wc)  # (B', H, D)
+                    extra = (wc, tcs[0] if tcs else None) if wc is not None else ()
+                    feat = step_fn(self.trunk, tokens, t, cond, kv, ctx_mask, cache, *extra)  # (B', H, D)
+                    return linear(feat, adapter.action_out, wc)  # (B', H, A)
             else:
                 def predict(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
                     return self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups, moe_cache=cache)[0]
@@ -447,7 +456,8 @@ class Policy(nn.Module):
             if fast:  # inference mode skips autograd's version/view bookkeeping on every op of the loop;
                 # the result is cloned outside it so callers get an ordinary tensor
                 with torch.inference_mode():
-                    action = sample_chunk(self.diffusion, model_fn, (b, h, a), device, generator, steps)
+                    action = sample_chunk(self.diffusion, model_fn, (b, h, a), device, generator, steps,
+                                          prepare=prepare)
                 action = action.clone()
             else:
                 action = self.diffusion.sample(model_fn, (b, h, a), device, generator, steps)

@@ -59,6 +59,10 @@ class VisionConfig:
             small per-GPU batches and EMA weights make batch statistics a poor fit for policies). Models
             without BatchNorm are unaffected.
         cameras: camera names, in token order (empty = no vision).
+        backbone_dtype: fp32 | bf16: the dtype a frozen backbone (freeze=all) runs in, through autocast; its
+            tokens come out as float32. bf16 uses the bf16 matrix units of CPUs that have them (AMX, e.g.
+            Sapphire Rapids Xeons) and of GPUs; the policy's own layers stay fp32 (train.mixed_precision is
+            the switch for those). A feature cache records it (`dit-data embed`).
     """
 
     model: str = "resnet18"
@@ -69,6 +73,7 @@ class VisionConfig:
     image_size: int = 128
     norm: str = "auto"
     cameras: list[str] = field(default_factory=list)
+    backbone_dtype: str = "fp32"
 
     def __post_init__(self) -> None:
         if isinstance(self.pretrained, bool):
@@ -86,6 +91,10 @@ class VisionConfig:
         _check(self.lora_rank == 0 or self.freeze == "none", "lora_rank",
                f"LoRA freezes the base weights itself; use freeze=none with it (got freeze={self.freeze})")
         _check(self.image_size >= 16, "image_size", "must be >= 16")
+        _check(self.backbone_dtype in ("fp32", "bf16"), "backbone_dtype", "must be 'fp32' or 'bf16'")
+        _check(self.backbone_dtype == "fp32" or self.freeze == "all", "backbone_dtype",
+               f"bf16 is for a frozen backbone (freeze=all), got freeze={self.freeze}; a trained one uses "
+               "train.mixed_precision")
         _check(len(set(self.cameras)) == len(self.cameras), "cameras", f"duplicate names in {self.cameras}")
         _check(all(c and "." not in c for c in self.cameras), "cameras", "names must be non-empty, without '.'")
 
@@ -331,8 +340,13 @@ class VisionEncoder(nn.Module):
         return self
 
     def _tokens(self, backbone: nn.Module, x: torch.Tensor) -> torch.Tensor:
-        """Pixels (M, 3, S, S) -> spatial tokens (M, P, C)."""
-        feat = backbone(x)
+        """Pixels (M, 3, S, S) -> spatial tokens (M, P, C) float32 (the backbone runs in cfg.backbone_dtype)."""
+        if self.cfg.backbone_dtype == "bf16":
+            with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16):
+                feat = backbone(x)
+            feat = feat.float()
+        else:
+            feat = backbone(x)
         if feat.ndim == 4 and self.output_fmt == "NHWC":  # e.g. swin
             return rearrange(feat, "m h w c -> m (h w) c")  # (M, P, C)
         if feat.ndim == 4:

@@ -1,0 +1,42 @@
+# LIBERO libero-object on states (needs the extra: pip install -e ".[libero]"):
+#   accelerate launch train.py --config configs/libero_object.yaml
+# Generates 30 successful scripted-expert demos per task into data/libero_object if absent (fresh layouts from
+# LIBERO's placement sampler, never one of the 50 init states the evaluation uses), with the named object's and
+# the basket's poses in the state (22-D "panda_libero_objects"), trains a language-conditioned state-only DiT,
+# then evaluates the EMA weights on LIBERO's own init states 0..19 of each task (280-step limit, LIBERO's
+# success check) with LIBERO's instructions and held-out paraphrases.
+name: libero_object
+logger: wandb
+data:
+  root: data/libero_object
+  num_workers: 1
+  shuffle_buffer: 20000
+  generate:
+    enabled: true
+    source: libero
+    suite: libero-object
+    episodes_per_task: 30
+    with_objects: true
+    workers: 2
+policy:
+  type: dit
+  obs_horizon: 1
+  action_horizon: 16
+  action_exec: 8
+  dit: {size: s}
+  num_inference_steps: 10
+train:
+  steps: 3000
+  batch_size: 256
+  lr: 1.0e-3
+  warmup_steps: 100
+  ema_decay: 0.995
+  log_every: 50
+  ckpt_every: 1000
+eval:
+  after_train: true
+  suite: libero-object
+  episodes_per_task: 20
+  seed: 0
+  workers: 2
+  swap: false
