@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from types import ModuleType
 from typing import Any
 
@@ -91,3 +91,21 @@ def add_option(parser: argparse.ArgumentParser, fixed: Mapping[str, Any], flag: 
     dest = kwargs.get("dest") or flag.lstrip("-").replace("-", "_")
     if dest not in fixed:
         parser.add_argument(flag, **kwargs)
+
+
+def add_output_options(parser: argparse.ArgumentParser, fixed: Mapping[str, Any], cameras: Sequence[str],
+                       example: str | None = None) -> None:
+    """The options every generator shares after its own: --cameras (of `cameras`), --image-size, --codec,
+    --overwrite, --no-progress; then the `fixed` defaults."""
+    from dit_policy.data import codecs
+
+    eg = f"e.g. {example}; " if example else ""
+    add_option(parser, fixed, "--cameras", type=camera_list, default=None,
+               help=f"render these cameras each step, comma-separated ({eg}all: {','.join(cameras)})")
+    add_option(parser, fixed, "--image-size", type=positive, default=128,
+               help="camera image height=width (default: 128)")
+    add_option(parser, fixed, "--codec", choices=sorted(codecs.CODEC_IDS), default=codecs.DEFAULT_CODEC,
+               help=f"camera frame codec (default: {codecs.DEFAULT_CODEC}; jpeg needs no PyAV, png is lossless)")
+    add_option(parser, fixed, "--overwrite", action="store_true", help="replace a non-empty --out directory")
+    add_option(parser, fixed, "--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(**fixed)

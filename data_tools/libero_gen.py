@@ -211,7 +211,7 @@ def generate_libero(out_dir: str | Path, suite: str = "libero-object", episodes_
 
 def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
     """The options of `dit-data generate libero` (or of a LIBERO suite: `fixed` gives its suite)."""
-    from data_tools.generate import add_option, camera_list, non_negative, positive
+    from data_tools.generate import add_option, add_output_options, non_negative, positive
 
     add_option(p, fixed, "--suite", default="libero-object", choices=list(SUITES_WITH_EXPERT),
                help="LIBERO suite (default: libero-object)")
@@ -224,14 +224,7 @@ def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
     add_option(p, fixed, "--extra-steps", type=non_negative, default=5, help="steps recorded after success")
     add_option(p, fixed, "--with-objects", action="store_true",
                help="states carry the objects of interest (embodiment panda_libero_objects)")
-    add_option(p, fixed, "--cameras", type=camera_list, default=None,
-               help=f"render these cameras each step, comma-separated (all: {','.join(le.CAMERAS)})")
-    add_option(p, fixed, "--image-size", type=positive, default=128, help="camera image height=width (default: 128)")
-    add_option(p, fixed, "--codec", choices=sorted(codecs.CODEC_IDS), default=codecs.DEFAULT_CODEC,
-               help=f"camera frame codec (default: {codecs.DEFAULT_CODEC})")
-    add_option(p, fixed, "--overwrite", action="store_true", help="replace a non-empty --out directory")
-    add_option(p, fixed, "--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(**fixed)
+    add_output_options(p, fixed, le.CAMERAS)
 
 
 def run(args: Any) -> int:

@@ -413,7 +413,7 @@ HELP = "MetaWorld v3 scripted experts (Sawyer; state, optional cameras)"
 
 def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
     """The options of `dit-data generate metaworld` (or of a MetaWorld suite: `fixed` gives its suite)."""
-    from data_tools.generate import add_option, camera_list, non_negative, positive
+    from data_tools.generate import add_option, add_output_options, non_negative, positive
 
     add_option(p, fixed, "--suite", default=None,
                help="MetaWorld suite: a registered suite or its short name (default: the default suite)")
@@ -424,15 +424,7 @@ def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
     add_option(p, fixed, "--seed", type=non_negative, default=0, help="dataset seed in [0, 99) (default: 0)")
     add_option(p, fixed, "--episodes-per-shard", type=positive, default=100, help="episodes per tar shard")
     add_option(p, fixed, "--extra-steps", type=non_negative, default=5, help="steps recorded after success")
-    add_option(p, fixed, "--cameras", type=camera_list, default=None,
-               help=f"render these cameras each step, comma-separated (e.g. corner2,gripperPOV; "
-                    f"all: {','.join(mw.CAMERAS)})")
-    add_option(p, fixed, "--image-size", type=positive, default=128, help="camera image height=width (default: 128)")
-    add_option(p, fixed, "--codec", choices=sorted(codecs.CODEC_IDS), default=codecs.DEFAULT_CODEC,
-               help=f"camera frame codec (default: {codecs.DEFAULT_CODEC}; jpeg needs no PyAV, png is lossless)")
-    add_option(p, fixed, "--overwrite", action="store_true", help="replace a non-empty --out directory")
-    add_option(p, fixed, "--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(**fixed)
+    add_output_options(p, fixed, mw.CAMERAS, example="corner2,gripperPOV")
 
 
 def run(args: Any) -> int:

@@ -406,7 +406,7 @@ HELP = "OGBench scene-v0 play data: chains of oracle subtasks (UR5e)"
 
 def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
     """The options of `dit-data generate ogbench` (or of an OGBench suite: `fixed` gives its env)."""
-    from data_tools.generate import add_option, camera_list, non_negative, positive
+    from data_tools.generate import add_option, add_output_options, non_negative, positive
 
     add_option(p, fixed, "--env", default="scene", choices=list(og.ENV_NAMES), help="OGBench env (default: scene)")
     add_option(p, fixed, "--episodes", type=positive, required=True, help="episodes (subtask chains) to write")
@@ -417,14 +417,7 @@ def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
     add_option(p, fixed, "--episodes-per-shard", type=positive, default=100, help="episodes per tar shard")
     add_option(p, fixed, "--oracle", choices=["plan", "markov"], default="plan",
                help="OGBench oracles: plan (smooth 'play' data, default) or markov (closed-loop)")
-    add_option(p, fixed, "--cameras", type=camera_list, default=None,
-               help=f"render these cameras each step, comma-separated (all: {','.join(og.CAMERAS)})")
-    add_option(p, fixed, "--image-size", type=positive, default=128, help="camera image height=width (default: 128)")
-    add_option(p, fixed, "--codec", choices=sorted(codecs.CODEC_IDS), default=codecs.DEFAULT_CODEC,
-               help=f"camera frame codec (default: {codecs.DEFAULT_CODEC}; jpeg needs no PyAV, png is lossless)")
-    add_option(p, fixed, "--overwrite", action="store_true", help="replace a non-empty --out directory")
-    add_option(p, fixed, "--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(**fixed)
+    add_output_options(p, fixed, og.CAMERAS)
 
 
 def run(args: Any) -> int:
