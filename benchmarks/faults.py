@@ -103,11 +103,12 @@ def fault_kill9(run: Runner, steps: int, every: int, kills: int, rng: random.Ran
     phases = ("files", "manifest", "link")
     candidates = [(k, "step", None) for k in range(1, steps)] + [
         (k, "ckpt", p) for k in range(every, steps + 1, every) for p in phases]
-    chosen = sorted(rng.sample(candidates, min(kills, len(candidates))), key=lambda c: (c[0], c[1] == "ckpt"))
-    rows, last_step = [], 0
+    # one kill per drawn step (a second kill at a step the resumed run has passed would never fire), each at a
+    # random point of that step: after it, or inside its checkpoint write where it writes one
+    at = sorted(rng.sample(sorted({c[0] for c in candidates}), min(kills, len({c[0] for c in candidates}))))
+    chosen = [rng.choice([c for c in candidates if c[0] == k]) for k in at]
+    rows = []
     for k, kind, phase in chosen:
-        if k <= last_step:  # already behind the resumed run (two draws at one step)
-            continue
         point = f"step_{k}" if kind == "step" else f"ckpt_{k}_{phase}"
         proc = run("kill9", ["resume=true"], fault=f"kill@{point}")
         saved = ckpt_steps(run.run_dir("kill9"))
@@ -115,7 +116,6 @@ def fault_kill9(run: Runner, steps: int, every: int, kills: int, rng: random.Ran
         rows.append({"point": point, "in_checkpoint_write": kind == "ckpt", "returncode": proc.returncode,
                      "killed": proc.returncode == -9, "resumes_from_step": resumed_from,
                      "steps_lost": k - resumed_from})
-        last_step = k
     final = run("kill9", ["resume=true"])
     must(final, "the final resume after the kills")
     survived = sum(r["killed"] for r in rows)
