@@ -221,7 +221,7 @@ def test_compiled_fast_path_equals_plain_path() -> None:
 
 @pytest.mark.slow  # one MetaWorld env worker (~10 s)
 def test_runner_reuses_each_episodes_frames_through_stable_keys() -> None:
-    from dit_policy.envs.metaworld_env import EMBODIMENT
+    from dit_policy.envs.metaworld_env import EMBODIMENT, MetaWorldBackend
     from dit_policy.eval.runner import Episode, run_episodes
 
     s, a = int(EMBODIMENT["state_dim"]), int(EMBODIMENT["action_dim"])
@@ -248,7 +248,7 @@ def test_runner_reuses_each_episodes_frames_through_stable_keys() -> None:
 
     policy.predict_action_chunk = capture  # type: ignore[method-assign]
     eps = [Episode("reach-v3", 1_000_000, "reach the red goal"), Episode("reach-v3", 1_000_001, "reach it")]
-    results = run_episodes(policy, eps, workers=1, max_steps=5)
+    results = run_episodes(policy, eps, workers=1, max_steps=5, backend=MetaWorldBackend())
     assert [r.steps for r in results] == [5, 5]
     assert sorted(seen) == [(i, t) for i in range(2) for t in range(5)]  # (slot, env step) of every frame
     assert len(set(map(bytes, (f.numpy().tobytes() for f in seen.values())))) == 10  # distinct frames
