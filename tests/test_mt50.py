@@ -17,7 +17,7 @@ from data_tools.shards import read_dataset
 from dit_policy.envs import metaworld_env as mw
 from dit_policy.envs.metaworld_mt50 import MT50_INSTRUCTIONS, MT50_TASKS
 from dit_policy.envs.metaworld_wall import WALL_TASKS
-from dit_policy.eval import runner
+from dit_policy.eval import pool as env_pool
 from dit_policy.eval.expert import ExpertPolicy, instruction_to_task
 from dit_policy.eval.suites import get_suite, list_suites, resolve_tasks
 
@@ -140,13 +140,13 @@ class _Env:
 
 
 def test_worker_drops_idle_envs_of_unused_tasks_past_the_cap(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(runner, "MAX_WORKER_ENVS", 6)
+    monkeypatch.setattr(env_pool, "MAX_WORKER_ENVS", 6)
     free = {k: [_Env() for _ in range(3)] for k in ("a", "b", "c")}  # 9 idle envs
     envs = [e for pool in free.values() for e in pool]
-    runner._drop_unused(free, {"c"}, 3, {})  # the reset needs 3 envs of task c: keep at most 3 others
+    env_pool._drop_unused(free, {"c"}, 3, {})  # the reset needs 3 envs of task c: keep at most 3 others
     assert set(free) == {"c"} and sum(e.closed for e in envs) == 6
     free = {k: [_Env() for _ in range(2)] for k in ("a", "b")}
-    runner._drop_unused(free, {"a"}, 2, {})  # 4 idle + 2 needed <= 6: nothing dropped
+    env_pool._drop_unused(free, {"a"}, 2, {})  # 4 idle + 2 needed <= 6: nothing dropped
     assert {k: len(v) for k, v in free.items()} == {"a": 2, "b": 2}
-    runner._drop_unused(free, {"a", "b"}, 10, {})  # every idle env is of a needed task: all kept
+    env_pool._drop_unused(free, {"a", "b"}, 10, {})  # every idle env is of a needed task: all kept
     assert not any(e.closed for pool in free.values() for e in pool)
