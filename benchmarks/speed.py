@@ -65,7 +65,7 @@ def matmul_peak_gflops(n: int, repeats: int) -> float:
 def flops_of(fn) -> int:
     """FLOPs torch's flop counter sees in one call of fn()."""
     counter = FlopCounterMode(display=False)
-    with counter:
+    with counter, torch.compiler.set_stance("force_eager"):  # compiled code counted as the ops it runs
         fn()
     return int(counter.get_total_flops())
 
@@ -217,6 +217,9 @@ def main() -> None:
             image_batch = next(iter(make_loader(make_stream(cfg, root, manifest, normalizer, 1), 0)))
         obs["images"] = {c: image_batch["obs"]["images"][c][:1] for c in cfg.policy.vision.cameras}
     instr = [manifest["instructions"][manifest["tasks"][0]]["train"][0]]
+    t0 = time.perf_counter()
+    policy.predict_action_chunk(obs, instr)  # the first call compiles what policy.compile_inference /
+    first_call_s = time.perf_counter() - t0  # policy.vision.compile ask for
     lat = timed(lambda: policy.predict_action_chunk(obs, instr), args.latency_calls, args.warmup)
     infer_flops = flops_of(lambda: policy.predict_action_chunk(obs, instr))
     lat_ms = statistics.median(lat)
@@ -231,6 +234,8 @@ def main() -> None:
         "threads": torch.get_num_threads(),
         "compile": cfg.train.compile,
         "compile_inference": cfg.policy.compile_inference,
+        "vision_compile": cfg.policy.vision.compile if has_vision else None,
+        "predict_first_call_s": round(first_call_s, 2),
         "mixed_precision": cfg.train.mixed_precision,
         "matmul_peak_gflops": round(peak, 1),
         "cached_features": cached,

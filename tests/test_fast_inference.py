@@ -209,14 +209,53 @@ def test_select_action_state_only_batch() -> None:
         policy.select_action({"state": states[:, :, None]}, "go")
 
 
-@pytest.mark.slow  # torch.compile of the trunk step: tens of seconds on a CPU
-def test_compiled_fast_path_equals_plain_path() -> None:
+@pytest.mark.slow  # torch.compile of the whole chunk: tens of seconds on a CPU
+def test_compiled_fast_path_equals_plain_path_and_compiles_once_for_any_instruction() -> None:
+    """policy.compile_inference: the K steps of a chunk as one compiled graph, equal to the plain path; the
+    instruction tokens are padded to max_tokens, so instructions of other lengths reuse the same graph."""
+    from torch._dynamo.utils import counters
+
+    torch.compiler.reset()
+    counters.clear()
     policy = _policy(compile_inference=True)
-    obs, instr = _obs(2), ["go", "go"]
-    plain = policy.predict_action_chunk(obs, instr, generator=torch.Generator().manual_seed(4), fast=False)
-    fast = policy.predict_action_chunk(obs, instr, generator=torch.Generator().manual_seed(4))
-    norm = policy.normalizer.action
-    torch.testing.assert_close(norm.normalize(fast), norm.normalize(plain), rtol=0, atol=1e-4)
+    obs = _obs(2)
+    for instr in (["go", "go"], ["open the top drawer of the cabinet", "go"]):
+        plain = policy.predict_action_chunk(obs, instr, generator=torch.Generator().manual_seed(4), fast=False)
+        fast = policy.predict_action_chunk(obs, instr, generator=torch.Generator().manual_seed(4))
+        norm = policy.normalizer.action
+        torch.testing.assert_close(norm.normalize(fast), norm.normalize(plain), rtol=0, atol=1e-4)
+        assert counters["stats"]["unique_graphs"] == 1  # the same graph for both instruction lengths
+    other = policy.predict_action_chunk(obs, instr, generator=torch.Generator().manual_seed(5))
+    assert (other - fast).abs().max() > 1e-2  # the comparison can fail
+
+
+@pytest.mark.slow  # torch.compile of a (tiny) ViT with frozen weights: ~10 s
+def test_compiled_frozen_backbone_equals_eager_and_follows_weight_changes() -> None:
+    """policy.vision.compile: gradient-free backbone calls run a compiled graph with the weights frozen in as
+    constants; it equals the eager backbone, and a weight change compiles again instead of going stale."""
+    cams = ("cam",)
+    policy = _policy(cameras=cams)
+    policy.vision.cfg.compile = True
+    frames = {"cam": torch.randint(0, 256, (3, 3, HW, HW), dtype=torch.uint8)}
+    backbone = policy.vision.backbones["shared"]
+
+    def eager() -> torch.Tensor:
+        policy.vision.cfg.compile = False
+        out = policy.vision.frame_features(frames)["cam"]
+        policy.vision.cfg.compile = True
+        return out
+
+    with torch.no_grad():
+        got = policy.vision.frame_features(frames)["cam"]
+        assert policy.vision._compiled, "the no-grad call did not go through the compiled backbone"
+        torch.testing.assert_close(got, eager(), rtol=0, atol=1e-4)
+        for p in backbone.parameters():
+            p.mul_(1.3)  # every weight, in place
+        changed = policy.vision.frame_features(frames)["cam"]
+        torch.testing.assert_close(changed, eager(), rtol=0, atol=1e-4)
+        assert (changed - got).abs().max() > 1e-2  # the new weights are used, not the frozen old ones
+    with pytest.raises(ValueError, match="policy.vision.compile"):
+        VisionConfig(model="test_vit", cameras=["cam"], freeze="none", compile=True)
 
 
 @pytest.mark.slow  # one MetaWorld env worker (~10 s)

@@ -69,13 +69,16 @@ class TextEncoder:
         self._table, self._mask = self._table.to(device), self._mask.to(device)
         return self
 
-    def encode(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        """texts [B] -> tokens (B, L, Dt) float32, mask (B, L) bool (True = real token)."""
+    def encode(self, texts: list[str], trim: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """texts [B] -> tokens (B, L, Dt) float32, mask (B, L) bool (True = real token). `trim`: L is the
+        batch's longest instruction (columns that are padding in every row dropped), else max_tokens."""
         new = sorted({t for t in texts if t not in self._index})
         if new:
             self._add(new)
         ids = torch.tensor([self._index[t] for t in texts], device=self._table.device)
         mask = self._mask[ids]  # (B, max_tokens)
+        if not trim:
+            return self._table[ids], mask
         length = int(mask.sum(1).max())  # drop columns that are padding for every row: no attention cost
         return self._table[ids, :length], mask[:, :length]  # (B, L, Dt), (B, L)
 

@@ -9,12 +9,20 @@ objective's sampler) repeats in every denoising step, and what this one does ins
     sampler                       diffusers' DDIMScheduler.step (config look-ups, variance, Python per step)
                                   -> its coefficients precomputed per chunk as the same 0-d tensors; the
                                   same tensor ops in the same order (eta = 0, x0 clipped)
-    step-time tensors             `torch.full` of t per step -> built once per chunk
-Every numeric op is the one the plain path runs, on the same shapes and in the same order, so on one machine
-the two paths agree to float rounding (tested to 1e-5; in practice bit for bit) and evaluation results do not
-move. MoE blocks call their own `mlp` (routing cache and all). An objective other than ddpm/flow is sampled by
-its own `sample` with the fast model function. `compile=True` wraps the trunk step in `torch.compile`
-(`policy.compile_inference`, off by default; it recompiles per batch size).
+    step-time tensors             `torch.full` of t per step -> built once (`SamplingPlan`, cached per batch)
+    time conditioning             t embedding, AdaLN modulations per step -> all K steps' in one batched
+                                  matmul per layer (`TimeConditioning`)
+    masked attention              a context mask that masks nothing (batch 1) -> no mask
+Every numeric op is the one the plain path runs, on the same shapes and in the same order, except that matmuls
+run on transposed weight copies and batched over steps, so on one machine the two paths agree to float
+rounding (tested to 1e-5) and evaluation results do not move. MoE blocks call their own `mlp` (routing cache
+and all). An objective other than ddpm/flow is sampled by its own `sample` with the fast model function.
+
+`policy.compile_inference` (off by default) runs the whole chunk, all K steps, through torch.compile as one
+graph (`denoise`): inductor fuses the elementwise ops and the per-step Python is gone. The first chunk
+compiles it (~40 s on a 2-core CPU, reused from inductor's on-disk cache by later processes); a new batch
+size compiles once more with a dynamic batch. The instruction tokens are padded to max_tokens so that the
+context's shape is fixed. MoE trunks stay eager.
 """
 
 from __future__ import annotations
@@ -88,9 +96,9 @@ class TimeConditioning:
     """Everything of a denoising step that depends only on (t, cond), for all the chunk's steps at once.
 
     Per step the trunk needs c = t_embed(t) + cond, SiLU(c), every block's AdaLN modulations and the final
-    layer's shift/scale: ~6 + depth + 1 small matmuls on B rows. They do not depend on x_t, so `prepare` runs
-    them once on the K*B rows of all K steps (a few matmuls in all); `get(t)` returns a step's share by its
-    time value (the sampler's t is one value per step, shared by the batch).
+    layer's shift/scale: ~6 + depth + 1 small matmuls on B rows. They do not depend on x_t, so this runs them
+    once on the K*B rows of all K steps (a few matmuls in all); `steps[k]` is step k's share, what
+    `trunk_step` takes as `pre`: (route_in (B, D), per block (B, 1, 9D), final (B, 1, 2D)).
     """
 
     def __init__(self, trunk: DiT, ts: list[torch.Tensor], cond: torch.Tensor, wc: WeightCache | None):
@@ -104,13 +112,7 @@ class TimeConditioning:
         mods = [linear(silu_c, block.adaLN[-1], wc).view(k, b, 1, -1) for block in trunk.blocks]  # (K, B, 1, 9D)
         final = linear(silu_c, trunk.final_adaLN[-1], wc).view(k, b, 1, -1)  # (K, B, 1, 2D)
         route_in = route_in.view(k, b, -1)
-        self.index = {float(t[0]): i for i, t in enumerate(ts)}
-        self.steps = [(route_in[i], [m[i].chunk(9, dim=-1) for m in mods], final[i].chunk(2, dim=-1))
-                      for i in range(k)]
-
-    def get(self, t: torch.Tensor):
-        i = self.index.get(float(t[0]))
-        return None if i is None else self.steps[i]
+        self.steps = [(route_in[i], [m[i] for m in mods], final[i]) for i in range(k)]  # chunked per step
 
 
 def _heads(x: torch.Tensor, heads: int) -> torch.Tensor:
@@ -121,31 +123,31 @@ def _heads(x: torch.Tensor, heads: int) -> torch.Tensor:
 def trunk_step(trunk: DiT, tokens: torch.Tensor, t: torch.Tensor, cond: torch.Tensor,
                ctx_kv: list[tuple[torch.Tensor, torch.Tensor]], ctx_mask: torch.Tensor | None,
                moe_cache: RoutingCache | None = None, wc: WeightCache | None = None,
-               tc: TimeConditioning | None = None) -> torch.Tensor:
+               pre: tuple | None = None) -> torch.Tensor:
     """`DiT.forward` at inference (eval mode, no padding, no MoE statistics) with precomputed context keys and
     values, written with direct torch calls. tokens (B, H, D), t (B,), cond (B, D) -> (B, H, D).
 
-    `wc` (a WeightCache): matmuls on transposed weight copies, self-attention q and kv fused; `tc` (a
-    TimeConditioning of this chunk): the step's time conditioning precomputed. Without them the ops are
-    exactly the plain path's."""
+    `wc` (a WeightCache): matmuls on transposed weight copies, self-attention q and kv fused; `pre` (this
+    step's `TimeConditioning.steps[k]`): the step's time conditioning precomputed. Without them the ops are
+    exactly the plain path's. `ctx_mask` None: every context token is attended to."""
     x = tokens + trunk.pos[:, : tokens.shape[1]]  # (B, H, D)
-    pre = None if tc is None else tc.get(t)
     if pre is None:
         te = trunk.t_embed
         temb = linear(te.act(linear(trunk.t_proj(t).to(cond.dtype), te.linear_1, wc)), te.linear_2, wc)  # (B, D)
         c = temb + cond  # (B, D)
         silu_c = F.silu(c)
         route_in = c if trunk.moe is not None and trunk.moe.router_cond else temb
-        mods = [linear(silu_c, block.adaLN[-1], wc)[:, None].chunk(9, dim=-1) for block in trunk.blocks]
-        shift, scale = linear(silu_c, trunk.final_adaLN[-1], wc)[:, None].chunk(2, dim=-1)  # 2 x (B, 1, D)
+        mods = [linear(silu_c, block.adaLN[-1], wc)[:, None] for block in trunk.blocks]  # (B, 1, 9D) each
+        final = linear(silu_c, trunk.final_adaLN[-1], wc)[:, None]  # (B, 1, 2D)
     else:
-        route_in, mods, (shift, scale) = pre
+        route_in, mods, final = pre
+    shift, scale = final.chunk(2, dim=-1)  # 2 x (B, 1, D)
     step = moe_cache.begin(t) if moe_cache is not None and trunk.noise_routed else None
     attn_mask = None if ctx_mask is None else ctx_mask[:, None, None, :]  # (B, 1, 1, M)
     b, n, d = x.shape
     for block, (k_c, v_c), mod in zip(trunk.blocks, ctx_kv, mods):
         heads = block.attn.heads
-        sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mod
+        sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mod.chunk(9, dim=-1)  # 9 x (B, 1, D)
         # self-attention over the action tokens
         h = F.layer_norm(x, (d,), None, None, block.norm1.eps) * (1 + sc1) + sh1
         if wc is not None and plain_linear(block.attn.q) and plain_linear(block.attn.kv):
@@ -173,23 +175,24 @@ def trunk_step(trunk: DiT, tokens: torch.Tensor, t: torch.Tensor, cond: torch.Te
 
 
 class SamplingPlan:
-    """The sampler's per-step constants for (objective, steps, batch, device), built once per chunk.
+    """The sampler's per-step constants for (objective, steps, batch, device), built once and reused.
 
     ddpm: DDIM (eta = 0) exactly as diffusers' DDIMScheduler.step computes it, with the same 0-d coefficient
     tensors: x0 = (x - sqrt(1 - a_t) eps) / sqrt(a_t), clipped; x <- sqrt(a_prev) x0 + sqrt(1 - a_prev) eps.
     flow: Euler on t_k = 1 - k/K, x <- x + (t_{k+1} - t_k) v, as RectifiedFlow.sample.
+    `t[k]` (batch,) is step k's time input to the trunk (batch: the trunk's rows, 2B with guidance).
     """
 
     def __init__(self, objective: Objective, steps: int, batch: int, device: torch.device | str):
         self.kind = objective.name if isinstance(objective, (DDPM, RectifiedFlow)) else "other"
-        self.t: list[torch.Tensor] = []  # per step, the trunk's time input (B,)
+        self.t: list[torch.Tensor] = []  # per step, the trunk's time input (batch,)
         self.coef: list[tuple] = []
+        self.clip = None
         if isinstance(objective, DDPM):
             sched = objective.sample_scheduler
             sched.set_timesteps(steps, device=device)
             ratio = sched.config.num_train_timesteps // sched.num_inference_steps
-            clip = sched.config.clip_sample_range if sched.config.clip_sample else None
-            self.clip = clip
+            self.clip = sched.config.clip_sample_range if sched.config.clip_sample else None
             for t in sched.timesteps:
                 t = int(t)
                 prev = t - ratio
@@ -205,29 +208,95 @@ class SamplingPlan:
                 self.t.append(torch.full((batch,), t * objective.time_scale, device=device, dtype=torch.float32))
                 self.coef.append((t_next - t,))
 
-    def run(self, fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
-        """Integrate from the start noise x (B, H, A) to x0, calling fn(x_t, t) once per step."""
+    def run(self, fn: Callable[[torch.Tensor, int], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+        """Integrate from the start noise x (B, H, A) to x0, calling fn(x_t, k) once per step k."""
         if self.kind == "ddpm":
-            for t, (sq_beta, sq_a, sq_a_prev, sq_dir) in zip(self.t, self.coef):
-                eps = fn(x, t)
+            for k, (sq_beta, sq_a, sq_a_prev, sq_dir) in enumerate(self.coef):
+                eps = fn(x, k)
                 x0 = (x - sq_beta * eps) / sq_a
                 if self.clip is not None:
                     x0 = x0.clamp(-self.clip, self.clip)
                 x = sq_a_prev * x0 + sq_dir * eps
             return x
-        for t, (dt,) in zip(self.t, self.coef):
-            x = x + dt * fn(x, t)
+        for k, (dt,) in enumerate(self.coef):
+            x = x + dt * fn(x, k)
         return x
 
 
-def sample_chunk(objective: Objective, fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
-                 shape: tuple[int, int, int], device: torch.device | str, generator, steps: int,
-                 prepare: Callable[[list[torch.Tensor]], None] | None = None) -> torch.Tensor:
-    """objective.sample(fn, shape, device, generator, steps) with the per-step Python removed (ddpm, flow).
-    `prepare` gets the steps' time tensors [(B,)] before the first step (e.g. to build a TimeConditioning)."""
-    plan = SamplingPlan(objective, steps, shape[0], device)
-    if plan.kind == "other":
-        return objective.sample(fn, shape, device, generator, steps)
-    if prepare is not None:
-        prepare(plan.t)
-    return plan.run(fn, start_noise(shape, device, generator))
+def denoise(trunk: DiT, adapter: torch.nn.Module, plan: SamplingPlan, x: torch.Tensor, cond: torch.Tensor,
+            ctx: torch.Tensor, ctx_mask: torch.Tensor | None, guidance: float | None,
+            wc: WeightCache | None = None, moe_cache: RoutingCache | None = None) -> torch.Tensor:
+    """One chunk from its encodings: start noise x (B, H, A) -> x0 (B, H, A) in the plan's K steps.
+
+    cond (B', D), ctx (B', M, D) and ctx_mask (B', M) are the chunk's encodings, with B' = 2B under
+    classifier-free guidance (conditional rows first, then unconditional; `guidance` = w) and B' = B without
+    (`guidance` None). The context's keys/values and the K steps' time conditioning are computed once, here,
+    before the steps. This whole function is what `policy.compile_inference` compiles (one graph per chunk,
+    not one per step), so it holds no Python state.
+    """
+    kv = trunk.context_kv(ctx)  # per block (B', h, M, d) x 2: once per chunk, not per step
+    pre = TimeConditioning(trunk, plan.t, cond, wc).steps  # all K steps' conditioning, batched
+
+    def model(x_t: torch.Tensor, k: int) -> torch.Tensor:
+        x_in = x_t if guidance is None else x_t.repeat(2, 1, 1)  # (B', H, A)
+        tokens = linear(x_in, adapter.action_in, wc)  # (B', H, D)
+        feat = trunk_step(trunk, tokens, plan.t[k], cond, kv, ctx_mask, moe_cache, wc, pre[k])  # (B', H, D)
+        out = linear(feat, adapter.action_out, wc)  # (B', H, A)
+        if guidance is None:
+            return out
+        out_c, out_u = out.chunk(2)  # 2 x (B, H, A)
+        # guidance is linear in the model output, so it is the same for epsilon and for velocity
+        return out_u + guidance * (out_c - out_u)
+
+    return plan.run(model, x)
+
+
+class FastSampler:
+    """A policy's fast-path state: the transposed weight copies, the sampling plans, the compiled chunk."""
+
+    def __init__(self) -> None:
+        self.wc = WeightCache()
+        self._plans: dict[tuple, SamplingPlan] = {}
+        self._compiled: Callable | None = None
+
+    def plan(self, objective: Objective, steps: int, batch: int, device: torch.device | str) -> SamplingPlan:
+        key = (id(objective), steps, batch, str(device))
+        if key not in self._plans:
+            self._plans[key] = SamplingPlan(objective, steps, batch, device)
+        return self._plans[key]
+
+    def sample(self, trunk: DiT, adapter: torch.nn.Module, objective: Objective, steps: int,
+               shape: tuple[int, int, int], device: torch.device | str, generator, cond: torch.Tensor,
+               ctx: torch.Tensor, ctx_mask: torch.Tensor | None, guidance: float | None,
+               moe_cache: RoutingCache | None = None, compile: bool = False) -> torch.Tensor:
+        """One chunk (B, H, A) from the encodings (cond (B', D), ctx (B', M, D), ctx_mask (B', M)).
+
+        `compile`: run `denoise` through torch.compile (a trunk with MoE layers stays eager: its routing is
+        data-dependent Python). The context mask is dropped when it masks nothing (batch 1, say), which
+        saves the masked attention's extra ops; the compiled graph keeps a fixed-size mask (the caller pads
+        the context) so that instructions of other lengths do not recompile it.
+        """
+        compile = compile and trunk.moe is None
+        if ctx_mask is not None and not compile and bool(ctx_mask.all()):
+            ctx_mask = None
+        plan = self.plan(objective, steps, cond.shape[0], device)
+        if plan.kind == "other":  # an objective without a fast plan: its own sampler, the fast trunk step
+            kv = trunk.context_kv(ctx)
+
+            def model_fn(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+                x_in = x_t if guidance is None else x_t.repeat(2, 1, 1)
+                t_in = t if guidance is None else t.repeat(2)
+                out = linear(trunk_step(trunk, linear(x_in, adapter.action_in, self.wc), t_in, cond, kv,
+                                        ctx_mask, moe_cache, self.wc), adapter.action_out, self.wc)
+                if guidance is None:
+                    return out
+                out_c, out_u = out.chunk(2)
+                return out_u + guidance * (out_c - out_u)
+
+            return objective.sample(model_fn, shape, device, generator, steps)
+        x = start_noise(shape, device, generator)  # (B, H, A)
+        if not compile:
+            return denoise(trunk, adapter, plan, x, cond, ctx, ctx_mask, guidance, self.wc, moe_cache)
+        if self._compiled is None:
+            self._compiled = torch.compile(denoise)  # static shapes first; a new batch size makes B dynamic
+        return self._compiled(trunk, adapter, plan, x, cond, ctx, ctx_mask, guidance)

@@ -28,7 +28,7 @@ from dit_policy.data.normalize import Normalizer
 from dit_policy.diffusion import build_objective
 from dit_policy.models.dit import DiT, dit_dims
 from dit_policy.models.encoders import StateEncoder, TextEncoder
-from dit_policy.models.fast import TimeConditioning, WeightCache, linear, sample_chunk, trunk_step
+from dit_policy.models.fast import FastSampler
 from dit_policy.models.moe import MoEStats, RoutingCache, moe_stats_metrics
 from dit_policy.models.rollout import FrameFeatureCache, RolloutState
 from dit_policy.models.vision import VisionEncoder, camera_presence, embodiment_camera_sets
@@ -128,8 +128,7 @@ class Policy(nn.Module):
             self.head = nn.Sequential(*layers)  # shared; each adapter's head_out reads its own actions
         self.initialize_weights()
         self._norm_cache: dict = {}  # (field norm id, device) -> its tensors (built once, not per call)
-        self._compiled_step = None  # torch.compile of the fast trunk step (policy.compile_inference)
-        self._weight_cache = WeightCache()  # transposed Linear weights of the fast path, renewed on change
+        self._fast = FastSampler()  # the fast path's weight copies, sampling plans and compiled chunk
         self._rollout: RolloutState | None = None  # select_action's history / queue / features
         self._rollout_generator: torch.Generator | list[torch.Generator] | None = None
 
@@ -215,9 +214,13 @@ class Policy(nn.Module):
 
     def encode(self, state: torch.Tensor, instruction: list[str], emb_ids: torch.Tensor | None = None,
                drop_lang: torch.Tensor | None = None, images: dict[str, torch.Tensor] | None = None,
-               image_mask: dict[str, torch.Tensor] | None = None, features: dict[str, torch.Tensor] | None = None):
+               image_mask: dict[str, torch.Tensor] | None = None, features: dict[str, torch.Tensor] | None = None,
+               *, full_lang: bool = False):
         """Normalized state (B, To, S*) + instructions [B] -> cond (B, D), ctx (B, L+To[+N], D), ctx_mask,
         pooled (B, 2D).
+
+        `full_lang`: L = max_tokens always (the padding masked), not the batch's longest instruction, so the
+        context's shape does not depend on the instructions (what a compiled chunk needs).
 
         `features` {camera: (B, To, P, C)}: the vision backbone's per-frame tokens (cached by `dit-data embed`
         or reused across rollout calls), in place of `images`: the backbone is skipped, the rest is the same.
@@ -252,7 +255,7 @@ class Policy(nn.Module):
             else:
                 vis_tok, vis_pool, vis_mask = self.vision.masked(images, present, features)  # ..., (B, N) bool
             obs_tok, obs_pool = torch.cat([obs_tok, vis_tok], dim=1), obs_pool + vis_pool
-        lang, lang_mask = self.text.encode(instruction)  # (B, L, Dt), (B, L)
+        lang, lang_mask = self.text.encode(instruction, trim=not full_lang)  # (B, L, Dt), (B, L)
         m = lang_mask[..., None].float()
         sentence = (lang * m).sum(1) / m.sum(1).clamp(min=1.0)  # (B, Dt) mean pooling
         lang_pool = self.lang_pool(sentence)  # (B, D)
@@ -355,14 +358,6 @@ class Policy(nn.Module):
         offset, scale = self._norm_tensors(normalizer.action, y.device)
         return y * scale + offset  # FieldNorm.unnormalize, same ops
 
-    def _trunk_fn(self):
-        """The fast trunk step (dit_policy.models.fast.trunk_step), compiled with policy.compile_inference."""
-        if not self.cfg.compile_inference:
-            return trunk_step
-        if self._compiled_step is None:
-            self._compiled_step = torch.compile(trunk_step, dynamic=False)
-        return self._compiled_step
-
     @torch.no_grad()
     def predict_action_chunk(self, obs: dict, instruction: list[str], embodiment: str | None = None,
                              generator: torch.Generator | list[torch.Generator] | None = None, *,
@@ -403,6 +398,7 @@ class Policy(nn.Module):
         state = self._normalize_state(normalizer, state) if fast else normalizer.state.normalize(state)
         b, h, a = state.shape[0], self.action_horizon, adapter.action_dim
         guided = self.cfg.type == "dit" and self.cfg.guidance_scale != 1.0
+        full_lang = fast and self.cfg.compile_inference  # a compiled chunk sees one context shape
         ids = torch.full((b,), self.embodiment_names.index(name), dtype=torch.long, device=device)
         images = {cam: torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x, device=device)
                   for cam, x in (obs.get("images") or {}).items()}  # {cam: (B, To, 3, h, w)}
@@ -417,50 +413,32 @@ class Policy(nn.Module):
             images2 = {cam: torch.cat([x, x]) for cam, x in images.items()}
             feats2 = None if features is None else {cam: torch.cat([x, x]) for cam, x in features.items()}
             cond, ctx, ctx_mask, pooled, groups = self.encode(state.repeat(2, 1, 1), list(instruction) * 2,
-                                                              ids.repeat(2), drop, images2, None, feats2)
+                                                              ids.repeat(2), drop, images2, None, feats2,
+                                                              full_lang=full_lang)
         else:
             cond, ctx, ctx_mask, pooled, groups = self.encode(state, list(instruction), ids, None, images, None,
-                                                              features)
+                                                              features, full_lang=full_lang)
         if self.cfg.type == "dit":
             w = self.cfg.guidance_scale
             # noise-routed MoE: route once per denoising step of this chunk (the cache dies with the chunk)
             cache = RoutingCache() if self.trunk.noise_routed and self.cfg.dit.moe.cache else None
-            if fast:
-                kv = self.trunk.context_kv(ctx)  # per block (B', h, M, d) x 2: once per chunk, not per step
-                step_fn = self._trunk_fn()
-                # eager: transposed weight copies and the steps' time conditioning, once per chunk
-                wc = None if self.cfg.compile_inference else self._weight_cache
-                tcs: list[TimeConditioning] = []
-
-                def prepare(ts: list[torch.Tensor]) -> None:
-                    if wc is not None:
-                        tcs.append(TimeConditioning(self.trunk, [t.repeat(2) if guided else t for t in ts], cond, wc))
-
-                def predict(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-                    tokens = linear(x_t, adapter.action_in, wc)  # (B', H, D)
-                    extra = (wc, tcs[0] if tcs else None) if wc is not None else ()
-                    feat = step_fn(self.trunk, tokens, t, cond, kv, ctx_mask, cache, *extra)  # (B', H, D)
-                    return linear(feat, adapter.action_out, wc)  # (B', H, A)
-            else:
-                def predict(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-                    return self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups, moe_cache=cache)[0]
-
-            def model_fn(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-                if not guided:
-                    return predict(x_t, t)
-                out_c, out_u = predict(x_t.repeat(2, 1, 1), t.repeat(2)).chunk(2)
-                # guidance is linear in the model output, so it is the same for epsilon and for velocity
-                return out_u + w * (out_c - out_u)
-
-            steps = self.cfg.num_inference_steps
             if fast:  # inference mode skips autograd's version/view bookkeeping on every op of the loop;
                 # the result is cloned outside it so callers get an ordinary tensor
                 with torch.inference_mode():
-                    action = sample_chunk(self.diffusion, model_fn, (b, h, a), device, generator, steps,
-                                          prepare=prepare)
+                    action = self._fast.sample(self.trunk, adapter, self.diffusion, self.cfg.num_inference_steps,
+                                               (b, h, a), device, generator, cond, ctx, ctx_mask,
+                                               w if guided else None, cache, self.cfg.compile_inference)
                 action = action.clone()
             else:
-                action = self.diffusion.sample(model_fn, (b, h, a), device, generator, steps)
+                def model_fn(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+                    if not guided:
+                        return self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups, moe_cache=cache)[0]
+                    out_c, out_u = self._predict(x_t.repeat(2, 1, 1), t.repeat(2), cond, ctx, ctx_mask, pooled,
+                                                 groups, moe_cache=cache)[0].chunk(2)
+                    # guidance is linear in the model output, so it is the same for epsilon and for velocity
+                    return out_u + w * (out_c - out_u)
+
+                action = self.diffusion.sample(model_fn, (b, h, a), device, generator, self.cfg.num_inference_steps)
         else:
             action = self._predict(None, None, cond, ctx, ctx_mask, pooled, groups)[0]
         if was_training:

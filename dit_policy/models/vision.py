@@ -14,6 +14,8 @@ comes after; LoRA renames the wrapped layers' keys (`conv1.base_layer.weight`), 
 from __future__ import annotations
 
 import copy
+import itertools
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,6 +28,8 @@ from safetensors.torch import load_file
 from timm.layers import BatchNormAct2d, GroupNormAct, freeze_batch_norm_2d
 from torch import nn
 from torch.nn.modules.batchnorm import _BatchNorm
+
+log = logging.getLogger(__name__)
 
 FREEZE_MODES = ("none", "all", "all_but_last_stage")
 NORM_MODES = ("auto", "batch", "group", "frozen")
@@ -63,6 +67,11 @@ class VisionConfig:
             tokens come out as float32. bf16 uses the bf16 matrix units of CPUs that have them (AMX, e.g.
             Sapphire Rapids Xeons) and of GPUs; the policy's own layers stay fp32 (train.mixed_precision is
             the switch for those). A feature cache records it (`dit-data embed`).
+        compile: torch.compile a frozen backbone (freeze=all) for every gradient-free call (rollouts,
+            `dit-data embed`, training on the fly), with inductor's weight freezing: the weights become
+            constants, prepacked for the CPU's matrix units. ViT-B/16 at 128 px in bf16 on a 2-core AMX CPU:
+            ~18 ms a frame against ~55 ms eager. The first call compiles (~15 s); a change of the backbone's
+            weights after that is detected and compiles again.
     """
 
     model: str = "resnet18"
@@ -74,6 +83,7 @@ class VisionConfig:
     norm: str = "auto"
     cameras: list[str] = field(default_factory=list)
     backbone_dtype: str = "fp32"
+    compile: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.pretrained, bool):
@@ -95,6 +105,8 @@ class VisionConfig:
         _check(self.backbone_dtype == "fp32" or self.freeze == "all", "backbone_dtype",
                f"bf16 is for a frozen backbone (freeze=all), got freeze={self.freeze}; a trained one uses "
                "train.mixed_precision")
+        _check(not self.compile or self.freeze == "all", "compile",
+               f"compiles a frozen backbone (freeze=all) only, got freeze={self.freeze}")
         _check(len(set(self.cameras)) == len(self.cameras), "cameras", f"duplicate names in {self.cameras}")
         _check(all(c and "." not in c for c in self.cameras), "cameras", "names must be non-empty, without '.'")
 
@@ -292,6 +304,7 @@ class VisionEncoder(nn.Module):
         if not cfg.cameras:
             raise ValueError("config key 'policy.vision.cameras': a VisionEncoder needs at least one camera")
         self.cfg, self.cameras, self.obs_horizon = cfg, list(cfg.cameras), obs_horizon
+        self._compiled: dict[int, tuple] = {}  # id(backbone) -> (backbone, weight stamp, compiled forward)
         first = build_backbone(cfg)
         if cfg.shared:
             self.backbones = nn.ModuleDict({"shared": first})
@@ -305,7 +318,8 @@ class VisionEncoder(nn.Module):
         self.output_fmt = str(getattr(first, "output_fmt", "NCHW"))
         was_training = first.training
         with torch.no_grad():  # one dry run finds the token count P and width C of any timm model
-            probe = self._tokens(first.eval(), torch.zeros(1, 3, cfg.image_size, cfg.image_size))  # (1, P, C)
+            probe = self._tokens(first.eval(), torch.zeros(1, 3, cfg.image_size, cfg.image_size),
+                                 compiled=False)  # (1, P, C)
         first.train(was_training)
         self.num_patches, feat_dim = int(probe.shape[1]), int(probe.shape[2])
         n = len(self.cameras)
@@ -339,14 +353,42 @@ class VisionEncoder(nn.Module):
                     m.eval()
         return self
 
-    def _tokens(self, backbone: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    def _backbone_fn(self, backbone: nn.Module):
+        """The backbone's forward: compiled with frozen weights (cfg.compile, no gradient), else the module.
+        The compiled graph holds the weights as constants, so a weight change (version or storage of any
+        parameter or buffer) drops every compiled graph (torch.compiler.reset) and compiles again."""
+        if not (self.cfg.compile and not torch.is_grad_enabled()):
+            return backbone
+        stamp = tuple((t._version, t.data_ptr()) for t in itertools.chain(backbone.parameters(), backbone.buffers()))
+        hit = self._compiled.get(id(backbone))
+        if hit is None or hit[0] is not backbone or hit[1] != stamp:
+            if hit is not None:
+                log.info("vision backbone weights changed since it was compiled: compiling again")
+                torch.compiler.reset()
+                self._compiled.clear()
+            compiled = torch.compile(backbone.forward)
+
+            def frozen(x: torch.Tensor) -> torch.Tensor:
+                # inductor reads `freezing` when it compiles (first call, recompiles), and only from its
+                # global config: torch.compile(options={"freezing": True}) does not reach it
+                with torch._inductor.config.patch(freezing=True):
+                    return compiled(x)
+
+            hit = (backbone, stamp, frozen)
+            self._compiled[id(backbone)] = hit
+        return hit[2]
+
+    def _tokens(self, backbone: nn.Module, x: torch.Tensor, compiled: bool = True) -> torch.Tensor:
         """Pixels (M, 3, S, S) -> spatial tokens (M, P, C) float32 (the backbone runs in cfg.backbone_dtype)."""
-        if self.cfg.backbone_dtype == "bf16":
-            with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16):
-                feat = backbone(x)
-            feat = feat.float()
-        else:
-            feat = backbone(x)
+        grad = torch.is_grad_enabled() and self.cfg.freeze != "all"  # a frozen backbone needs no graph
+        with torch.set_grad_enabled(grad):
+            fn = self._backbone_fn(backbone) if compiled else backbone
+            if self.cfg.backbone_dtype == "bf16":
+                with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16):
+                    feat = fn(x)
+                feat = feat.float()
+            else:
+                feat = fn(x)
         if feat.ndim == 4 and self.output_fmt == "NHWC":  # e.g. swin
             return rearrange(feat, "m h w c -> m (h w) c")  # (M, P, C)
         if feat.ndim == 4:
