@@ -307,7 +307,9 @@ class PolicyConfig:
         fast_inference: predict_action_chunk projects the context to cross-attention keys/values once per
             chunk and runs trunk and sampler without per-step module overhead (dit_policy.models.fast); the
             same ops as the plain path, so the same actions to float rounding. false = the plain path.
-        compile_inference: torch.compile the fast path's trunk step (recompiles per batch size).
+        compile_inference: torch.compile the fast path's whole chunk (all denoising steps, one graph; the first
+            chunk compiles, ~35 s on a 2-core CPU, seconds from inductor's cache later; MoE trunks stay eager).
+            State-only default chunk at batch 1: ~9.5 ms against ~13.5 eager. See also vision.compile.
     """
 
     type: str = "dit"

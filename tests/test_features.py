@@ -160,3 +160,30 @@ def test_training_reads_the_cache(dataset, cache) -> None:
     cfg_path, out = cache
     summary = train(load_config(cfg_path, [f"data.features={out}"]))
     assert summary["end_step"] == 2 and np.isfinite(summary["final_loss"])
+
+
+def test_global_order_reads_the_cache_for_the_same_windows(dataset, cache) -> None:
+    """data.order=global with data.features: each window's cached tokens are those of its own frames (the
+    global order's episode cache loads the features beside the frames it slices)."""
+    cfg_path, out = cache
+    cfg = load_config(cfg_path, [])
+    manifest = load_manifest(cfg.data.root)
+    specs, norms = embodiments_and_normalizers([manifest], "mean_std", "min_max")
+    torch.manual_seed(0)
+    policy = Policy(cfg.policy, specs, norms, embodiment_cameras=served_cameras([manifest], CAMS))
+
+    def batch(features):
+        stream = build_stream([cfg.data.root], [manifest], [1.0], "weights", norms, ["cam_bot"], 2, 3, 16, 8,
+                              seed=0, resample=False, cameras=CAMS, augment=cfg.data.augment, features=features,
+                              order="global")
+        return next(iter(stream))
+
+    plain, cached = batch(None), batch(FeatureStore(out))
+    assert list(cached["key"]) == list(plain["key"]) and "images" not in cached["obs"]
+    with torch.no_grad():
+        for cam in CAMS:
+            frames = plain["obs"]["images"][cam].flatten(0, 1)  # (B*To, 3, h, w)
+            fly = policy.vision.frame_features({cam: frames})[cam].unflatten(0, (-1, 2))  # (B, To, P, C)
+            got = cached["obs"]["features"][cam].float()
+            torch.testing.assert_close(got, fly, rtol=FP16_RTOL, atol=2e-3)
+            assert (torch.roll(got, 1, dims=0) - fly).abs().max() > 1e-2  # a one-window shift would fail

@@ -78,6 +78,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="record the first K main episodes of each task as mp4 in OUT/videos/ (needs --out)",
     )
     p.add_argument(
+        "--compile",
+        action="store_true",
+        help="torch.compile the denoising chunk and a frozen vision backbone (policy.compile_inference, "
+        "policy.vision.compile): faster chunks after a one-time compile of ~1 min on a CPU",
+    )
+    p.add_argument(
         "--video-camera",
         default=None,
         help="camera of the videos (default: the policy's first, else the suite's)",
@@ -102,6 +108,10 @@ def _load_policy(args: argparse.Namespace, suite: Any) -> Any:
         policy = Policy.from_pretrained(args.checkpoint, device=device)
     except (FileNotFoundError, ValueError, KeyError) as e:
         raise _error(f"cannot load checkpoint '{args.checkpoint}': {type(e).__name__}: {e}") from None
+    if args.compile:
+        policy.cfg.compile_inference = True
+        if policy.vision is not None and policy.vision.cfg.freeze == "all":
+            policy.vision.cfg.compile = True
     if hasattr(policy, "eval"):
         policy.eval()
     return policy
