@@ -4,7 +4,7 @@
 # is empty, trains a language-conditioned state-only DiT on the UR5e, then evaluates the EMA weights: per
 # subtask (train and held-out paraphrases), OGBench's 5 evaluation tasks as instruction chains, and 50
 # CALVIN-protocol chains of 5 subtasks drawn from each reset's symbolic state (avg len, success at 1..5).
-# Sized for a 2-core CPU: the trunk and batch of configs/default.yaml, 4000 steps (~18 min of training).
+# Sized for a 2-core CPU: the trunk and batch of configs/default.yaml, 3000 steps (~13 min of training).
 name: ogbench_scene
 logger: wandb
 data:
@@ -25,7 +25,7 @@ policy:
   dit: {size: s}
   num_inference_steps: 10
 train:
-  steps: 4000
+  steps: 3000
   batch_size: 256
   lr: 1.0e-3
   warmup_steps: 100

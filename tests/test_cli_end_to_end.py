@@ -133,3 +133,15 @@ def test_convert_calvin_through_the_cli(tmp_path, capsys):
     assert TEXTS[0] in {s["instruction"] for s in first["meta"]["segments"]}
     with pytest.raises(SystemExit, match=r"^dit-data: error: unknown key role"):
         dit_data(["convert", "calvin", str(src), "--out", str(tmp_path / "o2"), "--key", "joints=x"])
+
+
+def test_dit_eval_compile_flag_turns_on_compiled_inference(checkpoint):
+    """`dit-eval --compile` loads the checkpoint with policy.compile_inference on (a state policy has no
+    backbone to compile); without the flag both stay off."""
+    from dit_policy.eval.cli import _load_policy, build_parser
+
+    base = ["--checkpoint", str(checkpoint), "--device", "cpu"]
+    on = _load_policy(build_parser().parse_args(base + ["--compile"]), None)
+    off = _load_policy(build_parser().parse_args(base), None)
+    assert on.cfg.compile_inference and not off.cfg.compile_inference
+    assert on.vision is None and not on.training
