@@ -254,6 +254,10 @@ def test_compiled_frozen_backbone_equals_eager_and_follows_weight_changes() -> N
         changed = policy.vision.frame_features(frames)["cam"]
         torch.testing.assert_close(changed, eager(), rtol=0, atol=1e-4)
         assert (changed - got).abs().max() > 1e-2  # the new weights are used, not the frozen old ones
+        import copy
+
+        twin = copy.deepcopy(policy.vision)
+        assert not twin._compiled  # a copy never runs the original's frozen graph
     with pytest.raises(ValueError, match="policy.vision.compile"):
         VisionConfig(model="test_vit", cameras=["cam"], freeze="none", compile=True)
 

@@ -35,6 +35,17 @@ FREEZE_MODES = ("none", "all", "all_but_last_stage")
 NORM_MODES = ("auto", "batch", "group", "frozen")
 
 
+class _CompiledBackbones(dict):
+    """id(backbone) -> (backbone, weight stamp, compiled forward). A copy or a pickle of the encoder starts
+    empty: a compiled graph belongs to the weights it froze, not to a copy's."""
+
+    def __deepcopy__(self, memo: dict) -> _CompiledBackbones:
+        return type(self)()
+
+    def __reduce__(self):
+        return (type(self), ())
+
+
 def _check(ok: bool, key: str, msg: str) -> None:
     # same one-line format as dit_policy.config.ConfigError (not imported: config.py will import this module)
     if not ok:
@@ -304,7 +315,7 @@ class VisionEncoder(nn.Module):
         if not cfg.cameras:
             raise ValueError("config key 'policy.vision.cameras': a VisionEncoder needs at least one camera")
         self.cfg, self.cameras, self.obs_horizon = cfg, list(cfg.cameras), obs_horizon
-        self._compiled: dict[int, tuple] = {}  # id(backbone) -> (backbone, weight stamp, compiled forward)
+        self._compiled = _CompiledBackbones()  # policy.vision.compile's graphs, per backbone
         first = build_backbone(cfg)
         if cfg.shared:
             self.backbones = nn.ModuleDict({"shared": first})
