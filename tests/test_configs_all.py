@@ -75,6 +75,9 @@ def _recipe(name: str, request, tmp_path: Path) -> tuple[list[str], list[str]]:
     if name == "metaworld_mt50.yaml":  # its own generate block (suite mt50), 1 demo of one non-MT10 task
         return [f"data.root={tmp_path / 'mt50'}", "data.generate.episodes_per_task=1",
                 "data.generate.tasks=[assembly-v3]", "data.generate.workers=1"], [SAWYER]
+    if name == "ogbench_scene.yaml":  # its own generate block (source ogbench), 1 episode of 1 subtask
+        return [f"data.root={tmp_path / 'scene'}", "data.generate.episodes=1", "data.generate.subtasks_per_episode=1",
+                "data.generate.workers=1"], [UR5E]
     if name == "libero_object.yaml":  # its own generate block (libero, object poses), 1 demo of one task
         pytest.importorskip("libero", reason="needs pip install -e '.[libero]'")
         from dit_policy.eval.suites.libero_object import LIBERO_OBJECT_TASKS
