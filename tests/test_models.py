@@ -465,9 +465,9 @@ def test_encodings_once_per_chunk(monkeypatch, guided: bool, fast: bool) -> None
     text_calls: list[int] = []
     encode = policy.text.encode
 
-    def counting_encode(texts):
+    def counting_encode(texts, **kw):
         text_calls.append(len(texts))
-        return encode(texts)
+        return encode(texts, **kw)
 
     monkeypatch.setattr(policy.text, "encode", counting_encode)
     b, mult = 3, 2 if guided else 1
