@@ -238,17 +238,26 @@ def denoise(trunk: DiT, adapter: torch.nn.Module, plan: SamplingPlan, x: torch.T
     pre = TimeConditioning(trunk, plan.t, cond, wc).steps  # all K steps' conditioning, batched
 
     def model(x_t: torch.Tensor, k: int) -> torch.Tensor:
-        x_in = x_t if guidance is None else x_t.repeat(2, 1, 1)  # (B', H, A)
-        tokens = linear(x_in, adapter.action_in, wc)  # (B', H, D)
-        feat = trunk_step(trunk, tokens, plan.t[k], cond, kv, ctx_mask, moe_cache, wc, pre[k])  # (B', H, D)
-        out = linear(feat, adapter.action_out, wc)  # (B', H, A)
-        if guidance is None:
-            return out
-        out_c, out_u = out.chunk(2)  # 2 x (B, H, A)
-        # guidance is linear in the model output, so it is the same for epsilon and for velocity
-        return out_u + guidance * (out_c - out_u)
+        return model_output(trunk, adapter, x_t, plan.t[k], cond, kv, ctx_mask, guidance, wc, moe_cache, pre[k])
 
     return plan.run(model, x)
+
+
+def model_output(trunk: DiT, adapter: torch.nn.Module, x_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor,
+                 kv: list[tuple[torch.Tensor, torch.Tensor]], ctx_mask: torch.Tensor | None,
+                 guidance: float | None, wc: WeightCache | None, moe_cache: RoutingCache | None,
+                 pre: tuple | None = None) -> torch.Tensor:
+    """The denoiser's output (epsilon or velocity) for x_t (B, H, A) at the trunk's time input t (B',):
+    the action adapter around one `trunk_step`, with classifier-free guidance w when `guidance` is set."""
+    x_in = x_t if guidance is None else x_t.repeat(2, 1, 1)  # (B', H, A)
+    tokens = linear(x_in, adapter.action_in, wc)  # (B', H, D)
+    feat = trunk_step(trunk, tokens, t, cond, kv, ctx_mask, moe_cache, wc, pre)  # (B', H, D)
+    out = linear(feat, adapter.action_out, wc)  # (B', H, A)
+    if guidance is None:
+        return out
+    out_c, out_u = out.chunk(2)  # 2 x (B, H, A)
+    # guidance is linear in the model output, so it is the same for epsilon and for velocity
+    return out_u + guidance * (out_c - out_u)
 
 
 class FastSampler:
@@ -283,15 +292,9 @@ class FastSampler:
         if plan.kind == "other":  # an objective without a fast plan: its own sampler, the fast trunk step
             kv = trunk.context_kv(ctx)
 
-            def model_fn(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-                x_in = x_t if guidance is None else x_t.repeat(2, 1, 1)
+            def model_fn(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:  # t (B,): the sampler's
                 t_in = t if guidance is None else t.repeat(2)
-                out = linear(trunk_step(trunk, linear(x_in, adapter.action_in, self.wc), t_in, cond, kv,
-                                        ctx_mask, moe_cache, self.wc), adapter.action_out, self.wc)
-                if guidance is None:
-                    return out
-                out_c, out_u = out.chunk(2)
-                return out_u + guidance * (out_c - out_u)
+                return model_output(trunk, adapter, x_t, t_in, cond, kv, ctx_mask, guidance, self.wc, moe_cache)
 
             return objective.sample(model_fn, shape, device, generator, steps)
         x = start_noise(shape, device, generator)  # (B, H, A)
