@@ -41,3 +41,18 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture
+def busy_core():
+    """A process that keeps one core busy for the test's length: CI machines are loaded, and timing races
+    (a signal that lands on another line, a pipe that breaks before the process is reaped) show up there."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        yield proc
+    finally:
+        proc.kill()
+        proc.wait()

@@ -18,6 +18,7 @@ def _x0(shape=(4, 6, 3), seed: int = 0) -> torch.Tensor:
 def test_schedulers_share_one_schedule() -> None:
     d = DDPM(100, "squaredcos_cap_v2", 10)
     abar_train = d.train_scheduler.alphas_cumprod
+    # exact: one diffusers function on the same betas, twice
     torch.testing.assert_close(d.sample_scheduler.alphas_cumprod, abar_train, rtol=0, atol=0)
     assert abar_train.shape == (100,)
     assert (abar_train[1:] < abar_train[:-1]).all()  # monotone decreasing
@@ -103,6 +104,6 @@ def test_sample_is_deterministic_given_generator() -> None:
     a = d.sample(eps_fn, shape, "cpu", generator=torch.Generator().manual_seed(0))
     b = d.sample(eps_fn, shape, "cpu", generator=torch.Generator().manual_seed(0))
     c = d.sample(eps_fn, shape, "cpu", generator=torch.Generator().manual_seed(1))
-    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)  # exact: the same call with the same seed
     assert not torch.equal(a, c)
     assert a.abs().max() <= 1.0 + 1e-6

@@ -190,7 +190,7 @@ def test_select_action_keeps_history_and_queue_across_reset(action_exec: int) ->
     policy.select_action({"state": states[3], "images": {"front": images[3]}}, "go")
     policy.reset(generator=torch.Generator().manual_seed(10))
     again = policy.select_action({"state": states[0], "images": {"front": images[0]}}, "go")
-    torch.testing.assert_close(again, first, rtol=0, atol=0)
+    torch.testing.assert_close(again, first, rtol=0, atol=0)  # exact: the same calls after the same reset and seed
 
 
 def test_select_action_state_only_batch() -> None:

@@ -163,13 +163,20 @@ def test_a_planted_pickle_is_never_executed_on_resume(debug_overrides, tmp_path)
     verify_checkpoint(state.parent.parent / "step_4")
 
 
+KILLS = 10  # the worker's death surfaces on a different line from run to run: try it many times
+
+
 @pytest.mark.slow
-def test_dead_dataloader_worker_stops_clearly_then_resumes(debug_overrides):
+def test_dead_dataloader_worker_stops_clearly_then_resumes(debug_overrides, busy_core):
+    """kill -9 of a DataLoader worker at step 2, KILLS times beside a busy core: every run ends in the one
+    line naming the step and exit code 2 (never torch's traceback), and resuming gives the uninterrupted
+    run's weights."""
     over = debug_overrides + ["name=worker", "data.num_workers=1"]
-    proc = cli(over, fault="kill_worker@batch_2")
-    assert proc.returncode == 2, proc.stderr[-2000:]
-    err = [line for line in proc.stderr.strip().splitlines() if not line.startswith("train:")]  # minus tqdm
-    assert len(err) == 1 and "DataLoader worker died at step 2" in err[0], proc.stderr[-2000:]
+    for attempt in range(KILLS):
+        proc = cli(over + (["resume=true"] if attempt else []), fault="kill_worker@batch_2")  # dies at 2 again
+        assert proc.returncode == 2, f"attempt {attempt}: {proc.stderr[-2000:]}"
+        err = [line for line in proc.stderr.strip().splitlines() if not line.startswith("train:")]  # minus tqdm
+        assert len(err) == 1 and "DataLoader worker died at step 2" in err[0], f"attempt {attempt}: {proc.stderr}"
     resumed = cli(over + ["resume=true"])
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     full = cli(debug_overrides + ["name=worker_full", "data.num_workers=1"])

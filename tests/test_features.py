@@ -108,6 +108,7 @@ def test_cached_batch_gives_the_on_the_fly_loss(dataset, cache) -> None:
     _, cached_stream = _policy_and_stream(cfg, FeatureStore(out))
     plain, cached = next(iter(plain_stream)), next(iter(cached_stream))  # single pass, no shuffle: same windows
     assert "images" not in cached["obs"] and set(cached["obs"]["features"]) == set(CAMS)
+    # exact: the same windows through the same normalize op
     torch.testing.assert_close(cached["obs"]["state"], plain["obs"]["state"], rtol=0, atol=0)
     # the cached tokens are the backbone's tokens of the same frames, in float16
     with torch.no_grad():

@@ -93,6 +93,7 @@ def test_load_report_lists_loaded_created_skipped(setup, tmp_path, capsys):
     assert rep["created"] and all(k.startswith(f"adapters.{NEW}.") for k in rep["created"])
     assert sorted(rep["loaded"] + rep["created"]) == sorted(policy.state_dict()) and rep["skipped"] == []
     for k in rep["loaded"]:
+        # exact: a copy of the checkpoint tensor
         torch.testing.assert_close(policy.state_dict()[k], ck[k], rtol=0, atol=0)
     line = [x for x in capsys.readouterr().out.splitlines() if x.startswith("init_from")]
     assert len(line) == 1 and f"loaded {len(ck)} tensors" in line[0] and "parameters train" in line[0]
@@ -139,10 +140,11 @@ def test_mode_trains_exactly_its_params(setup, tmp_path, mode):
             moved = (v - init[k]).abs().max().item()
             assert moved > 1e-5, f"{k} did not train ({moved:.2e})"
             continue
-        torch.testing.assert_close(v, init[k], rtol=0, atol=0, msg=k)
+        torch.testing.assert_close(v, init[k], rtol=0, atol=0, msg=k)  # exact: frozen, no update touched it
         if _plain(k) in ck:  # frozen: bit-identical to the checkpoint, raw and exported
             torch.testing.assert_close(v, ck[_plain(k)], rtol=0, atol=0, msg=k)
             if mode != "lora" or not k.startswith("trunk."):
+                # exact: EMA of an unchanged tensor moves it by s - p = 0
                 torch.testing.assert_close(ema[k], ck[k], rtol=0, atol=0, msg=k)
     if mode == "lora":
         assert not any("lora_" in k or "base_layer" in k for k in ema)  # merged into plain weights
@@ -162,7 +164,7 @@ def test_mode_trains_exactly_its_params(setup, tmp_path, mode):
     if mode == "adapters":  # nothing the old robot uses changed: the very same actions as the checkpoint's
         ref = Policy.from_pretrained(setup["ckpt"]).predict_action_chunk(
             {"state": torch.zeros(2, 2, 39)}, ["reach the goal"] * 2, generator=torch.Generator().manual_seed(0))
-        torch.testing.assert_close(old, ref, rtol=0, atol=0)
+        torch.testing.assert_close(old, ref, rtol=0, atol=0)  # exact: the same frozen tensors, the same ops
 
 
 def test_lora_export_matches_the_lora_model(setup, tmp_path):
@@ -198,6 +200,7 @@ def test_resume_of_a_finetune_run_ignores_init_from(setup, tmp_path):
         b = load_file(str(tmp_path / "runs" / "cut" / "checkpoints" / "step_3" / rel))
         assert a.keys() == b.keys()
         for k in a:
+            # exact: the same ops on the same batches in the same order
             torch.testing.assert_close(b[k], a[k], rtol=0, atol=0, msg=k)
     with pytest.raises(ConfigError, match="'finetune.mode': 'full' but run .* was started with 'lora'"):
         train(_cfg(setup, tmp_path, "cut", *args, "resume=true", "finetune.mode=full"))
@@ -244,15 +247,18 @@ def test_adapter_init_copies_the_old_robots_adapter_on_matched_dims(setup, tmp_p
     s_cols, a_old = [names.index("hand_x"), names.index("gripper_dist")], [0, 3]  # delta_x, gripper
     w = new["state_enc.mlp.0.weight"]  # (D, 7)
     sign = torch.tensor([1.0, -1.0])  # '-name': the opposite direction
+    # exact: a column copy times +-1
     torch.testing.assert_close(w[:, [0, 3]], old["state_enc.mlp.0.weight"][:, s_cols] * sign, rtol=0, atol=0)
     torch.testing.assert_close(w[:, [1, 2, 4, 5, 6]], ref["state_enc.mlp.0.weight"][:, [1, 2, 4, 5, 6]],
                                rtol=0, atol=0)  # unmatched dims keep their fresh weights
     for k in ("state_enc.mlp.0.bias", "state_enc.mlp.2.weight", "state_enc.pos", "state_enc.pool.1.weight",
               "action_in.bias"):
-        torch.testing.assert_close(new[k], old[k], rtol=0, atol=0, msg=k)
+        torch.testing.assert_close(new[k], old[k], rtol=0, atol=0, msg=k)  # exact: copied
+    # exact: a column copy times +-1
     torch.testing.assert_close(new["action_in.weight"], old["action_in.weight"][:, a_old] * sign, rtol=0, atol=0)
     torch.testing.assert_close(new["action_out.weight"], old["action_out.weight"][a_old] * sign[:, None],
                                rtol=0, atol=0)
+    # exact: a copy times +-1
     torch.testing.assert_close(new["action_out.bias"], old["action_out.bias"][a_old] * sign, rtol=0, atol=0)
     rep = _report(cfg.run_dir)["adapter_init"]
     assert rep["from"] == OLD and rep["state"] == {"s0": "hand_x", "s3": "-gripper_dist"}
@@ -283,8 +289,8 @@ def test_adapter_init_of_an_mlp_bc_head_maps_rows_per_horizon_step(setup, tmp_pa
     init_adapter_from(policy, NEW, OLD, {}, {"a0": "-gripper", "a1": "delta_z"})
     old = policy.adapters[OLD].head_out.weight.view(3, 4, 16)  # (H, A_old, hidden)
     new = policy.adapters[NEW].head_out.weight.view(3, 2, 16)
-    torch.testing.assert_close(new[:, 0], -old[:, 3], rtol=0, atol=0)
-    torch.testing.assert_close(new[:, 1], old[:, 2], rtol=0, atol=0)
+    torch.testing.assert_close(new[:, 0], -old[:, 3], rtol=0, atol=0)  # exact: a copy times -1
+    torch.testing.assert_close(new[:, 1], old[:, 2], rtol=0, atol=0)  # exact: a copy
 
 
 def test_vision_encoder_loads_where_shapes_fit(setup, tmp_path):

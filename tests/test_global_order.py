@@ -60,6 +60,7 @@ def test_one_process_global_order_is_the_part_order(sources, n_sources):
     for _ in range(40):  # 240 windows: several epochs of the 10 + 5 short episodes
         a, b = next(part), next(glob)
         assert a["key"] == b["key"]
+        # exact: the same windows through the same ops
         torch.testing.assert_close(b["obs"]["state"], a["obs"]["state"], rtol=0, atol=0)
         torch.testing.assert_close(b["action"], a["action"], rtol=0, atol=0)
 

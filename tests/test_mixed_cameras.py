@@ -161,7 +161,7 @@ def test_mixed_cameras_train_and_absent_cameras_change_nothing(robots, typ):
     ref, _ = policy(batch)
     torch.manual_seed(3)
     again, _ = policy({**batch, "obs": {**batch["obs"], "images": noisy}})
-    torch.testing.assert_close(again, ref, rtol=0, atol=0)
+    torch.testing.assert_close(again, ref, rtol=0, atol=0)  # exact: absent cameras' pixels are never read
 
     # the absent cameras' tokens are masked out of the context; a robot without cameras pools to zero
     ids = batch["embodiment_id"]
@@ -194,6 +194,7 @@ def test_each_robot_predicts_with_its_own_cameras_and_reloads(robots, tmp_path):
     one = predict(policy, "one_cam", obs("one_cam", ["front"]))
     with_wrist = obs("one_cam", ["front"])
     with_wrist["images"]["wrist"] = torch.full((b, 2, 3, HW, HW), 255, dtype=torch.uint8)
+    # exact: a camera the robot lacks is never read
     torch.testing.assert_close(predict(policy, "one_cam", with_wrist), one, rtol=0, atol=0)
     two = predict(policy, "two_cam", obs("two_cam", CAMS))
     assert blind.shape == (b, 3, 2) and one.shape == (b, 3, 3) and two.shape == (b, 3, 2)
@@ -208,6 +209,7 @@ def test_each_robot_predicts_with_its_own_cameras_and_reloads(robots, tmp_path):
     assert loaded.embodiment_cameras == policy.embodiment_cameras
     loaded.select_embodiment("one_cam")
     assert loaded.cameras == ["front"]  # what the eval runner renders for this robot
+    # exact: save -> load, the same ops
     torch.testing.assert_close(predict(loaded, "one_cam", obs("one_cam", ["front"])), one, rtol=0, atol=0)
     torch.testing.assert_close(predict(loaded, "blind", {"state": torch.zeros(b, 2, 5)}), blind, rtol=0, atol=0)
 

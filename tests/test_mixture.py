@@ -118,7 +118,7 @@ def test_padded_dims_get_zero_gradient(two_robots, typ):
     garbage[pad_a] = 1e3
     torch.manual_seed(1)
     again, _ = policy({**batch, "action": garbage})
-    torch.testing.assert_close(again, ref, rtol=0, atol=0)
+    torch.testing.assert_close(again, ref, rtol=0, atol=0)  # exact: padded dims are sliced off before any op
 
 
 def test_mixed_checkpoint_predicts_in_each_robots_units(two_robots, tmp_path):
@@ -138,7 +138,7 @@ def test_mixed_checkpoint_predicts_in_each_robots_units(two_robots, tmp_path):
         out = loaded.predict_action_chunk(obs, [f"move {name}"] * 3, embodiment=name, generator=g1)
         ref = policy.predict_action_chunk(obs, [f"move {name}"] * 3, embodiment=name, generator=g2)
         assert out.shape == (3, 4, a_dim)
-        torch.testing.assert_close(out, ref, rtol=0, atol=0)
+        torch.testing.assert_close(out, ref, rtol=0, atol=0)  # exact: save -> load, the same ops
         lo, hi = np.array(m["stats"]["action"]["min"]), np.array(m["stats"]["action"]["max"])
         assert (out.numpy() >= lo - 1e-4).all() and (out.numpy() <= hi + 1e-4).all()  # DDIM clips to [-1, 1]
     with pytest.raises(ValueError, match="expected .* for 'arm_b'"):

@@ -109,11 +109,13 @@ def test_dit_blocks_are_identity_at_init() -> None:
             torch.count_nonzero(block.adaLN[-1].weight) == 0
             and torch.count_nonzero(block.adaLN[-1].bias) == 0
         )
+        # exact: x + 0 * f(x), gates start at zero
         torch.testing.assert_close(block(x, c, ctx, mask), x, rtol=0, atol=0)
         torch.testing.assert_close(block(x, c, ctx, None), x, rtol=0, atol=0)
     # and the trunk is final_norm(x + pos), modulated by a zero shift/scale
     t = torch.tensor([0, 17, 99])
     expected = trunk.final_norm(x + trunk.pos)
+    # exact: zero shift/scale: h * (1 + 0) + 0
     torch.testing.assert_close(trunk(x, t, c, ctx, mask), expected, rtol=0, atol=0)
     torch.testing.assert_close(expected, F.layer_norm(x + trunk.pos, (32,), eps=1e-6), rtol=1e-6, atol=1e-6)
     assert torch.count_nonzero(trunk.pos) > 0  # the position embedding is not zero-initialized
@@ -409,7 +411,7 @@ def test_predict_is_deterministic_given_generator() -> None:
     a = policy.predict_action_chunk(obs, instr, generator=torch.Generator().manual_seed(7))
     b = policy.predict_action_chunk(obs, instr, generator=torch.Generator().manual_seed(7))
     c = policy.predict_action_chunk(obs, instr, generator=torch.Generator().manual_seed(8))
-    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)  # exact: the same call with the same seed
     assert not torch.equal(a, c)
 
 
@@ -515,10 +517,10 @@ def test_text_encoder_caches_instructions() -> None:
         longest = int(mask.sum(1).max())
         assert tok.shape == (3, longest, text.dim) and mask.dtype == torch.bool
         assert longest <= policy.cfg.max_tokens and mask[:, -1].any()  # all-padding columns are dropped
-        torch.testing.assert_close(tok[0], tok[1], rtol=0, atol=0)
+        torch.testing.assert_close(tok[0], tok[1], rtol=0, atol=0)  # exact: one encoding, indexed twice
         tok2, mask2 = text.encode([b, a])
         assert calls.calls == [2]  # cached: no transformer pass
-        torch.testing.assert_close(tok2[0], tok[2], rtol=0, atol=0)
+        torch.testing.assert_close(tok2[0], tok[2], rtol=0, atol=0)  # exact: served from the cache
         torch.testing.assert_close(tok2[1], tok[0], rtol=0, atol=0)
         assert torch.equal(mask2[1], mask[0])
         text.encode([b, "cache test: a third one"])
@@ -549,14 +551,14 @@ def test_save_load_exact(tmp_path: Path, type: str) -> None:
     sd, sd2 = policy.state_dict(), loaded.state_dict()
     assert sd.keys() == sd2.keys()
     for k in sd:
-        torch.testing.assert_close(sd2[k], sd[k], rtol=0, atol=0, msg=k)
+        torch.testing.assert_close(sd2[k], sd[k], rtol=0, atol=0, msg=k)  # exact: save -> load
     assert loaded.cfg == policy.cfg and loaded.embodiment == policy.embodiment
     assert loaded.normalizer.to_dict() == policy.normalizer.to_dict()
     assert not loaded.training
     obs, instr = _obs(), ["reach the goal"] * 3
     a = policy.predict_action_chunk(obs, instr, generator=torch.Generator().manual_seed(0))
     b = loaded.predict_action_chunk(obs, instr, generator=torch.Generator().manual_seed(0))
-    torch.testing.assert_close(b, a, rtol=0, atol=0)
+    torch.testing.assert_close(b, a, rtol=0, atol=0)  # exact: save -> load, the same ops
 
 
 def test_checkpoint_has_no_pickle(tmp_path: Path) -> None:

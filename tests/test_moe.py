@@ -269,11 +269,11 @@ def test_moe_policy_save_load_exact(tmp_path: Path) -> None:
     sd, sd2 = policy.state_dict(), loaded.state_dict()
     assert sd.keys() == sd2.keys() and any(".mlp.experts.3.fc2." in k for k in sd)
     for k in sd:
-        torch.testing.assert_close(sd2[k], sd[k], rtol=0, atol=0, msg=k)
+        torch.testing.assert_close(sd2[k], sd[k], rtol=0, atol=0, msg=k)  # exact: save -> load
     obs, instr = _obs(), ["reach the goal"] * 3
     a = policy.predict_action_chunk(obs, instr, generator=torch.Generator().manual_seed(0))
     b = loaded.predict_action_chunk(obs, instr, generator=torch.Generator().manual_seed(0))
-    torch.testing.assert_close(b, a, rtol=0, atol=0)
+    torch.testing.assert_close(b, a, rtol=0, atol=0)  # exact: save -> load, the same ops
 
 
 # ---- training, DDP, FSDP, fine-tuning ----------------------------------------------------------------------
@@ -398,7 +398,7 @@ def test_lora_covers_every_expert(moe_ckpt, debug_data, tmp_path):
              and (after[k] - before[k]).abs().max() > 1e-6]
     assert len(moved) >= 8  # most of the 16 expert weight matrices learned something through LoRA
     k = "trunk.blocks.0.mlp.router.weight"
-    torch.testing.assert_close(after[k], before[k], rtol=0, atol=0)
+    torch.testing.assert_close(after[k], before[k], rtol=0, atol=0)  # exact: the router is frozen under LoRA
 
 
 @pytest.mark.slow

@@ -91,7 +91,25 @@ def test_ddpm_loss_equals_diffusers_ddpm_with_the_same_draws() -> None:
     pred = policy._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups, batch["action_is_pad"])[0]  # padded: masked
     valid = (~batch["action_is_pad"]).to(pred.dtype)[..., None].expand_as(pred)
     expected = ((pred - noise) ** 2 * valid).sum() / valid.sum()
+    # exact: the same draws through the same ops (diffusers add_noise, _predict)
     torch.testing.assert_close(loss, expected, rtol=0, atol=0)
+
+
+def _diffusers_ddim_chunk(policy, obs, t_shift: int = 0, clip_sample: bool = True) -> torch.Tensor:
+    """The chunk from diffusers' DDIM step over policy._predict, with optional bugs: the model told a timestep
+    `t_shift` off the scheduler's, or x0 left unclipped."""
+    state = policy.normalizer.state.normalize(torch.as_tensor(obs["state"], dtype=torch.float32))
+    cond, ctx, ctx_mask, pooled, groups = policy.encode(state, INSTR, torch.zeros(3, dtype=torch.long))
+    sched = _diffusers_schedulers()[1]
+    if not clip_sample:
+        sched = DDIMScheduler.from_config(sched.config, clip_sample=False)
+    sched.set_timesteps(5)
+    x = torch.randn((3, 4, A), generator=torch.Generator().manual_seed(3))
+    for t in sched.timesteps:
+        t_model = torch.full((3,), int(t) + t_shift, dtype=torch.long)
+        eps = policy._predict(x, t_model, cond, ctx, ctx_mask, pooled, groups)[0]
+        x = sched.step(eps, t, x).prev_sample
+    return policy.normalizer.action.unnormalize(x)
 
 
 def test_ddpm_chunk_equals_a_diffusers_ddim_loop() -> None:
@@ -99,15 +117,15 @@ def test_ddpm_chunk_equals_a_diffusers_ddim_loop() -> None:
     _perturb(policy)
     obs = _obs()
     chunk = policy.predict_action_chunk(obs, INSTR, generator=torch.Generator().manual_seed(3))
-    state = policy.normalizer.state.normalize(torch.as_tensor(obs["state"], dtype=torch.float32))
-    cond, ctx, ctx_mask, pooled, groups = policy.encode(state, INSTR, torch.zeros(3, dtype=torch.long))
-    sched = _diffusers_schedulers()[1]
-    sched.set_timesteps(5)
-    x = torch.randn((3, 4, A), generator=torch.Generator().manual_seed(3))
-    for t in sched.timesteps:
-        eps = policy._predict(x, torch.full((3,), int(t), dtype=torch.long), cond, ctx, ctx_mask, pooled, groups)[0]
-        x = sched.step(eps, t, x).prev_sample
-    torch.testing.assert_close(chunk, policy.normalizer.action.unnormalize(x), rtol=0, atol=0)
+    # Not bit-exact: predict_action_chunk runs the fast path (models/fast.py: DDIM coefficients planned once,
+    # every step's time conditioning in one matmul), the reference diffusers' step on policy._predict. The sums
+    # round differently by CPU (measured on an AMD EPYC: 13 of 36 elements off, by up to 7.6e-6).
+    tol = dict(rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(chunk, _diffusers_ddim_chunk(policy, obs), **tol)
+    # ... and the tolerance still catches what this test is for: a timestep off by one, x0 not clipped
+    for bug in (dict(t_shift=1), dict(t_shift=-1), dict(clip_sample=False)):
+        wrong = _diffusers_ddim_chunk(policy, obs, **bug)
+        assert not torch.allclose(chunk, wrong, **tol), bug
 
 
 # ---- flow: noising, t densities, sampler ---------------------------------------------------------------
@@ -277,7 +295,7 @@ def test_checkpoint_without_objective_loads_as_ddpm(tmp_path) -> None:
     assert loaded.cfg.objective == "ddpm" and isinstance(loaded.diffusion, DDPM)
     a = policy.predict_action_chunk(_obs(), INSTR, generator=torch.Generator().manual_seed(0))
     b = loaded.predict_action_chunk(_obs(), INSTR, generator=torch.Generator().manual_seed(0))
-    torch.testing.assert_close(b, a, rtol=0, atol=0)
+    torch.testing.assert_close(b, a, rtol=0, atol=0)  # exact: save -> load, the same ops
 
 
 @pytest.mark.slow
@@ -301,7 +319,7 @@ def test_objective_round_trip_train_save_load_finetune(objective: str, debug_ove
     policy.save_pretrained(tmp_path / "exported")
     again = Policy.from_pretrained(tmp_path / "exported")
     torch.testing.assert_close(again.predict_action_chunk(obs, instr, generator=torch.Generator().manual_seed(0)),
-                               chunk, rtol=0, atol=0)
+                               chunk, rtol=0, atol=0)  # exact: save -> load, the same ops
     ft = train(load_config(DEBUG, [*common, "name=ft", f"init_from={tmp_path / 'exported'}", "train.steps=2"]))
     assert ft["end_step"] == 2 and math.isfinite(ft["final_loss"])
     tuned = Policy.from_pretrained(latest_checkpoint(tmp_path / "runs" / "ft"))

@@ -126,7 +126,7 @@ def test_fsdp_trains_like_ddp_and_exports_a_full_policy(fsdp_run, ddp_run):
     assert _max_diff(exported, load_file(str(ddp_run / "checkpoints" / "step_4" / "model.safetensors"))) < 1e-5
     policy = Policy.from_pretrained(ckpt)
     for k, v in policy.state_dict().items():
-        torch.testing.assert_close(v, exported[k], rtol=0, atol=0, msg=k)
+        torch.testing.assert_close(v, exported[k], rtol=0, atol=0, msg=k)  # exact: loaded from that file
     chunk = policy.predict_action_chunk({"state": torch.zeros(2, 2, 39)}, ["close the drawer"] * 2)
     assert chunk.shape == (2, 8, 4) and torch.isfinite(chunk).all()
 
@@ -151,9 +151,11 @@ def test_fsdp_checkpoint_resumes_bit_identically(fsdp_run, scale_root):
     assert [len(r["losses"]) for r in _reports(cut)] == [2, 2] and _reports(cut)[0]["distributed_type"] == "FSDP"
     resumed, uninterrupted = _final(cut), _final(fsdp_run)
     for k in uninterrupted:
+        # exact: the same ops on the same batches in the same order
         torch.testing.assert_close(resumed[k], uninterrupted[k], rtol=0, atol=0, msg=k)
     ema_cut, ema_full = (load_file(str(r / "checkpoints" / "step_4" / "model.safetensors")) for r in (cut, fsdp_run))
     for k in ema_full:
+        # exact: the same ops on the same batches in the same order
         torch.testing.assert_close(ema_cut[k], ema_full[k], rtol=0, atol=0, msg=k)
 
 

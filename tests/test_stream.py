@@ -237,6 +237,7 @@ def test_shuffled_stream_is_deterministic(toy_root: Path) -> None:
     c = _first_batches(_stream(toy_root, batch_size=8, shuffle_buffer=32, resample=True, seed=4))
     for x, y in zip(a, b):
         assert x["instruction"] == y["instruction"]
+        # exact: the same seed, the same windows
         torch.testing.assert_close(x["obs"]["state"], y["obs"]["state"], rtol=0, atol=0)
         torch.testing.assert_close(x["action"], y["action"], rtol=0, atol=0)
     assert not torch.equal(a[0]["obs"]["state"], c[0]["obs"]["state"])

@@ -58,6 +58,7 @@ def test_resume_matches_an_uninterrupted_run(debug_overrides):
         cut.run_dir / "checkpoints" / "step_4")
     assert full_w.keys() == cut_w.keys()
     for k in full_w:
+        # exact: the same ops on the same batches in the same order
         torch.testing.assert_close(cut_w[k], full_w[k], rtol=0, atol=0, msg=k)
     # and resuming really restored something: the step-2 weights differ from the step-4 weights
     step2 = _weights(cut.run_dir / "checkpoints" / "step_2")

@@ -157,7 +157,7 @@ def test_pretrained_local_file_resnet(tmp_path, norm):
     own = build_backbone(_cfg(pretrained=str(path), norm=norm)).state_dict()
     assert own and all(k in state for k in own)
     for k, v in own.items():
-        torch.testing.assert_close(v, state[k], rtol=0, atol=0, msg=k)
+        torch.testing.assert_close(v, state[k], rtol=0, atol=0, msg=k)  # exact: loaded from the file
 
 
 def test_pretrained_local_file_vit_and_pos_embed_resample(tmp_path):
@@ -166,10 +166,11 @@ def test_pretrained_local_file_vit_and_pos_embed_resample(tmp_path):
     save_file(state, str(path))
     own = build_backbone(_cfg("test_vit", pretrained=str(path))).state_dict()
     for k, v in own.items():
-        torch.testing.assert_close(v, state[k], rtol=0, atol=0, msg=k)
+        torch.testing.assert_close(v, state[k], rtol=0, atol=0, msg=k)  # exact: loaded from the file
     # the same file at another image size: pos_embed is resampled to the new grid, everything else exact
     bigger = build_backbone(_cfg("test_vit", pretrained=str(path), image_size=64)).state_dict()
     assert bigger["pos_embed"].shape == (1, 1 + 16, 64) and state["pos_embed"].shape == (1, 1 + 4, 64)
+    # exact: loaded, not resampled
     torch.testing.assert_close(bigger["blocks.0.attn.qkv.weight"], state["blocks.0.attn.qkv.weight"], rtol=0, atol=0)
 
 
@@ -272,7 +273,7 @@ def test_lora(model):
     assert not torch.allclose(out0, out1)
     after = bb.state_dict()
     for k, v in base0.items():
-        torch.testing.assert_close(after[k], v, rtol=0, atol=0, msg=k)
+        torch.testing.assert_close(after[k], v, rtol=0, atol=0, msg=k)  # exact: frozen under LoRA
 
 
 @pytest.mark.parametrize("shared", [True, False])

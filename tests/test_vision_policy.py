@@ -173,8 +173,9 @@ def test_policy_with_cameras_trains_predicts_and_reloads(image_data, tmp_path):
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = Policy.from_pretrained(tmp_path / "ckpt")
     for k, v in policy.state_dict().items():
-        torch.testing.assert_close(loaded.state_dict()[k], v, rtol=0, atol=0, msg=k)
+        torch.testing.assert_close(loaded.state_dict()[k], v, rtol=0, atol=0, msg=k)  # exact: save -> load
     torch.testing.assert_close(
+        # exact: save -> load, the same ops
         loaded.predict_action_chunk(obs, ["look", "look"], generator=g2), out, rtol=0, atol=0
     )
     with pytest.raises(ValueError, match="needs camera images"):

@@ -34,13 +34,11 @@ from dit_policy.training.checkpoint import (
     point_last,
     save_checkpoint,
 )
+from dit_policy.training.errors import TrainingError
 from dit_policy.training.sharding import ShardedEMA, enable_cpu_fsdp, full_state_dict
+from dit_policy.training.workers import guard, kill_first_worker
 
 log = logging.getLogger(__name__)
-
-
-class TrainingError(RuntimeError):
-    """A run that cannot go on (non-finite loss, refused overwrite); reported as one line."""
 
 
 def lr_lambda(warmup: int, total: int, min_ratio: float):
@@ -292,8 +290,6 @@ def train(cfg: Config) -> dict:
                           augment=cfg.data.augment, features=features, order=cfg.data.order)
     position = resume_position(resumed, stream, accelerator.num_processes, cfg.train.grad_accum, accelerator.print)
     batches = iter(make_loader(stream, cfg.data.num_workers, seed=cfg.train.seed))
-    for _ in range(position):  # the per-part stream replays its batches up to the saved step
-        next(batches)
     init_logger(cfg, accelerator, run_dir)
 
     def inference_weights() -> dict | None:
@@ -311,48 +307,54 @@ def train(cfg: Config) -> dict:
 
     samples_per_step = cfg.train.batch_size * cfg.train.grad_accum * accelerator.num_processes
     end_step = min(cfg.train.steps, cfg.train.stop_at or cfg.train.steps)
-    bar = tqdm(range(start_step, end_step), initial=start_step, total=cfg.train.steps,
+    # updated by hand, not iterated: a generator's finalizer runs while an error unwinds the loop, and
+    # torch's SIGCHLD handler firing inside it would print a traceback no one can catch (workers.py)
+    bar = tqdm(initial=start_step, total=cfg.train.steps,
                disable=not accelerator.is_main_process, desc="train", dynamic_ncols=True)
-    t_loop, last_log, metrics, step = time.time(), time.time(), {}, start_step
-    moe_acc, moe_window, moe_last = {}, None, start_step  # MoE usage summed since the last log; the last window's figures
+    moe_acc, moe_window, moe_last = {}, None, start_step  # MoE usage since the last log; last window's figures
     policy.train()
     rank = accelerator.process_index
-    for step in bar:
-        for _ in range(cfg.train.grad_accum):
-            batch = to_device(next_batch(batches, step), accelerator.device)
-            if faults.point(f"batch_{step}", rank) == "nan":
-                batch["obs"]["state"][0, -1, 0] = float("nan")
-            try:
-                metrics = update_policy(policy, batch, optimizer, scheduler, accelerator, cfg.train.grad_clip)
-            except TrainingError as err:
-                keys = batch.get("key", [])
-                shown = ", ".join(keys[:8]) + (f" (+{len(keys) - 8} more)" if len(keys) > 8 else "")
-                raise TrainingError(f"{err} at step {step}; batch keys: {shown or '?'}") from None
-            accumulate_moe(moe_acc, metrics)
-        if ema is not None:
-            ema.step(raw.parameters())
-        done = step + 1
-        faults.point(f"step_{done}", rank)
-        if done % cfg.train.log_every == 0 or done == cfg.train.steps:
-            now = time.time()
-            sps = samples_per_step * cfg.train.log_every / max(now - last_log, 1e-9)
-            last_log = now
-            logs = {"train/loss": float(metrics["loss"]), "train/lr": scheduler.get_last_lr()[0],
-                    "train/samples_per_s": sps, "data/corrupt_samples": int(batch["corrupt"])}
-            if "grad_norm" in metrics:
-                logs["train/grad_norm"] = float(metrics["grad_norm"])
-            if moe_acc:  # all ranks reach this together (same steps), as reduce_moe's all-reduce needs
-                moe_window = reduce_moe(moe_acc, accelerator) | {"window_steps": done - moe_last}
-                moe_acc, moe_last = {}, done
-                logs |= moe_logs(moe_window)
-            bar.set_postfix(loss=f"{logs['train/loss']:.4f}", lr=f"{logs['train/lr']:.1e}", sps=f"{sps:.0f}")
-            accelerator.log(logs, step=done)
-        if done % cfg.train.ckpt_every == 0 or done == end_step:
-            sd = inference_weights() if accelerator.is_fsdp2 or accelerator.is_main_process else None
-            save_checkpoint(accelerator, run_dir, done, lambda path, sd=sd: raw.save_pretrained(path, state_dict=sd),
-                            state, keep=cfg.train.keep_checkpoints,
-                            trainer=trainer_record(cfg, accelerator.num_processes, done))
-    bar.close()
+    step = start_step
+    with bar, guard(batches, lambda: step, keep=(TrainingError,)):  # a dead worker: one line, wherever it shows
+        for _ in range(position):  # the per-part stream replays its batches up to the saved step
+            next(batches)
+        t_loop, last_log, metrics = time.time(), time.time(), {}
+        for step in range(start_step, end_step):
+            for _ in range(cfg.train.grad_accum):
+                batch = to_device(next_batch(batches, step), accelerator.device)
+                if faults.point(f"batch_{step}", rank) == "nan":
+                    batch["obs"]["state"][0, -1, 0] = float("nan")
+                try:
+                    metrics = update_policy(policy, batch, optimizer, scheduler, accelerator, cfg.train.grad_clip)
+                except TrainingError as err:
+                    keys = batch.get("key", [])
+                    shown = ", ".join(keys[:8]) + (f" (+{len(keys) - 8} more)" if len(keys) > 8 else "")
+                    raise TrainingError(f"{err} at step {step}; batch keys: {shown or '?'}") from None
+                accumulate_moe(moe_acc, metrics)
+            if ema is not None:
+                ema.step(raw.parameters())
+            done = step + 1
+            faults.point(f"step_{done}", rank)
+            if done % cfg.train.log_every == 0 or done == cfg.train.steps:
+                now = time.time()
+                sps = samples_per_step * cfg.train.log_every / max(now - last_log, 1e-9)
+                last_log = now
+                logs = {"train/loss": float(metrics["loss"]), "train/lr": scheduler.get_last_lr()[0],
+                        "train/samples_per_s": sps, "data/corrupt_samples": int(batch["corrupt"])}
+                if "grad_norm" in metrics:
+                    logs["train/grad_norm"] = float(metrics["grad_norm"])
+                if moe_acc:  # all ranks reach this together (same steps), as reduce_moe's all-reduce needs
+                    moe_window = reduce_moe(moe_acc, accelerator) | {"window_steps": done - moe_last}
+                    moe_acc, moe_last = {}, done
+                    logs |= moe_logs(moe_window)
+                bar.set_postfix(loss=f"{logs['train/loss']:.4f}", lr=f"{logs['train/lr']:.1e}", sps=f"{sps:.0f}")
+                accelerator.log(logs, step=done)
+            if done % cfg.train.ckpt_every == 0 or done == end_step:
+                sd = inference_weights() if accelerator.is_fsdp2 or accelerator.is_main_process else None
+                save_checkpoint(accelerator, run_dir, done, lambda path, sd=sd: raw.save_pretrained(path, state_dict=sd),
+                                state, keep=cfg.train.keep_checkpoints,
+                                trainer=trainer_record(cfg, accelerator.num_processes, done))
+            bar.update(1)
     t_train = time.time()
     summary = {"run_dir": str(run_dir), "steps": cfg.train.steps, "start_step": start_step, "end_step": end_step,
                "num_processes": accelerator.num_processes,
@@ -406,25 +408,10 @@ def resume_position(resumed: dict | None, stream, world_size: int, grad_accum: i
 
 
 def next_batch(batches, step: int) -> dict:
-    """The loader's next batch; a DataLoader worker that died becomes a one-line TrainingError."""
+    """The loader's next batch (a worker's death is `guard`'s to report, wherever it surfaces)."""
     if faults.point(f"batch_{step}") == "kill_worker":
-        import signal
-
-        workers = getattr(batches, "_workers", [])
-        if workers:
-            os.kill(workers[0].pid, signal.SIGKILL)
-    try:
-        return next(batches)
-    except (RuntimeError, ConnectionError, EOFError) as err:  # how a worker's death surfaces varies
-        workers = getattr(batches, "_workers", [])
-        for w in workers:  # a killed worker may not be reaped yet when its pipe already broke
-            w.join(timeout=5)
-        dead = [w.pid for w in workers if w.exitcode is not None]
-        if dead or "DataLoader worker" in str(err):
-            why = str(err).splitlines()[0] if str(err) else type(err).__name__
-            raise TrainingError(f"a DataLoader worker died at step {step} (pid {dead or '?'}: {why}); "
-                                "resume=true continues from the last checkpoint") from None
-        raise
+        kill_first_worker(batches)
+    return next(batches)
 
 
 def evaluate_run(cfg: Config, run_dir: Path) -> dict:

@@ -1,0 +1,5 @@
+"""The training side's one error type: a run that cannot go on, reported by the CLIs as one line."""
+
+
+class TrainingError(RuntimeError):
+    """A run that cannot go on (non-finite loss, refused overwrite, a dead DataLoader worker)."""
