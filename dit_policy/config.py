@@ -374,7 +374,9 @@ class TrainConfig:
         warmup_steps: linear warm-up steps.
         weight_decay: AdamW weight decay.
         grad_clip: max gradient norm (0 = off).
-        mixed_precision: no | bf16 | fp16.
+        mixed_precision: no | bf16 | fp16, or null (the default): the launcher decides (a launch file's
+            `mixed_precision`, `accelerate launch --mixed_precision`; fp32 when neither says). Set here it
+            overrides the launcher. The precision in effect is logged at start-up and in summary.json.
         ema_decay: max EMA decay of the weights used for evaluation (warms up as 1-(1+step)^-2/3; 0 = off).
         seed: global seed.
         log_every: steps between logged metrics.
@@ -393,7 +395,7 @@ class TrainConfig:
     warmup_steps: int = 100
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
-    mixed_precision: str = "no"
+    mixed_precision: str | None = None
     ema_decay: float = 0.995
     seed: int = 0
     log_every: int = 50
@@ -409,7 +411,8 @@ class TrainConfig:
         _check(self.lr > 0, "train.lr", "must be > 0")
         if self.mixed_precision == "False":  # YAML reads a bare `no` (train.mixed_precision=no) as false
             self.mixed_precision = "no"
-        _check(self.mixed_precision in ("no", "bf16", "fp16"), "train.mixed_precision", "no | bf16 | fp16")
+        _check(self.mixed_precision in (None, "no", "bf16", "fp16"), "train.mixed_precision",
+               "no | bf16 | fp16 | null (the launcher decides)")
         _check(0.0 <= self.ema_decay < 1.0, "train.ema_decay", "must be in [0, 1)")
         _check(self.ckpt_every >= 1, "train.ckpt_every", "must be >= 1")
         _check(self.log_every >= 1, "train.log_every", "must be >= 1")

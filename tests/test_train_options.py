@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import struct
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -127,6 +130,46 @@ def test_mixed_precision_trains_on_cpu(debug_overrides, precision):
     # AdamW moves a weight with gradient by ~lr (1e-3) per step; decay alone by lr * wd * |w| < 1e-6
     moved = {k for k in after if (after[k] - before[k]).abs().max() > 1e-4}
     assert any(k.startswith("trunk.blocks.") for k in moved) and any(".action_out." in k for k in moved)
+
+
+@pytest.mark.usefixtures("fresh_accelerate_state")
+@pytest.mark.parametrize(("launcher", "config", "expected"),
+                         [("bf16", None, "bf16"), ("bf16", "no", "no"), (None, None, "no"), ("no", "bf16", "bf16")])
+def test_the_launcher_decides_unless_the_config_says(debug_overrides, monkeypatch, capsys, launcher, config,
+                                                     expected):
+    """A launch file's mixed_precision (accelerate launch exports it as ACCELERATE_MIXED_PRECISION) is what
+    runs, unless train.mixed_precision is set; the precision in effect is logged and lands in summary.json."""
+    if launcher is None:
+        monkeypatch.delenv("ACCELERATE_MIXED_PRECISION", raising=False)
+    else:
+        monkeypatch.setenv("ACCELERATE_MIXED_PRECISION", launcher)
+    over = [f"train.mixed_precision={config}"] if config else []
+    cfg = load_config(DEBUG, debug_overrides + [f"name=mp_{launcher}_{config}", "train.steps=2", *over])
+    assert cfg.train.mixed_precision == config
+    summary: dict = {}
+    seen = _linear_dtypes(lambda: summary.update(train(cfg)))
+    assert seen == {(torch.float32, torch.bfloat16 if expected == "bf16" else torch.float32)}
+    assert summary["mixed_precision"] == expected
+    assert json.loads((cfg.run_dir / "summary.json").read_text())["mixed_precision"] == expected
+    said = [line for line in capsys.readouterr().out.splitlines() if line.startswith("mixed precision:")]
+    assert said and said[0].startswith(f"mixed precision: {expected} (")
+    assert ("train.mixed_precision" in said[0]) == (config is not None)
+
+
+@pytest.mark.slow
+def test_a_bf16_launch_file_trains_in_bf16(debug_overrides):
+    """launch/gpu_1.yaml (mixed_precision: bf16) through accelerate launch, the config silent on precision:
+    the run trains in bf16 and says so (it used to be dropped for fp32 by the config's explicit default)."""
+    env = {**os.environ, "WANDB_MODE": "offline", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    env.pop("ACCELERATE_MIXED_PRECISION", None)
+    proc = subprocess.run([sys.executable, "-m", "accelerate.commands.launch", "--config_file", "launch/gpu_1.yaml",
+                           "train.py", "--config", str(DEBUG), *debug_overrides, "name=launch_bf16",
+                           "train.steps=2", "train.threads=1"], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "mixed precision: bf16 (set by the launcher: mixed_precision=bf16)" in proc.stdout, proc.stdout[-2000:]
+    run = Path(debug_overrides[1].split("=", 1)[1]) / "launch_bf16"
+    assert json.loads((run / "summary.json").read_text())["mixed_precision"] == "bf16"
 
 
 # ---- gradient accumulation --------------------------------------------------------------------------------

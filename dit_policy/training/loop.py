@@ -197,7 +197,16 @@ def make_accelerator(cfg: Config) -> Accelerator:
                               mixed_precision=cfg.train.mixed_precision, log_with=log_with, kwargs_handlers=handlers)
     if cpu and os.environ.get("ACCELERATE_USE_FSDP", "false").lower() == "true":
         enable_cpu_fsdp(accelerator)
+    accelerator.print(f"mixed precision: {accelerator.mixed_precision} ({precision_source(cfg)})")
     return accelerator
+
+
+def precision_source(cfg: Config) -> str:
+    """Who chose the precision: the config (it beats the launcher), the launcher, or nobody (fp32)."""
+    if cfg.train.mixed_precision is not None:
+        return "set by train.mixed_precision"
+    launched = os.environ.get("ACCELERATE_MIXED_PRECISION")  # what accelerate launch exports from its config
+    return f"set by the launcher: mixed_precision={launched}" if launched else "nothing set it: fp32"
 
 
 def set_threads(threads: int, accelerator: Accelerator) -> None:
@@ -357,7 +366,7 @@ def train(cfg: Config) -> dict:
             bar.update(1)
     t_train = time.time()
     summary = {"run_dir": str(run_dir), "steps": cfg.train.steps, "start_step": start_step, "end_step": end_step,
-               "num_processes": accelerator.num_processes,
+               "num_processes": accelerator.num_processes, "mixed_precision": accelerator.mixed_precision,
                "num_machines": int(os.environ.get("GROUP_WORLD_SIZE", "1")),  # torchrun's node count
                "final_loss": float(metrics["loss"]) if metrics else None,
                "wall_s": {"data": round(t_data - t_start, 1), "train": round(t_train - t_loop, 1)}}
