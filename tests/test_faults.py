@@ -114,6 +114,34 @@ def test_cli_resume_of_a_damaged_checkpoint_explicitly_is_one_line(debug_overrid
         load_checkpoint(None, ckpt, None)
 
 
+def test_damaged_weights_never_load_for_inference(debug_overrides, tmp_path):
+    """Policy.from_pretrained (dit-eval, init_from, robot loops) checks a training checkpoint's manifest: one
+    flipped byte near the end of model.safetensors (inside the tensor data, so safetensors itself reads it
+    happily) is refused, naming the file, by the API and by dit-eval as one line."""
+    from dit_policy.models.policy import Policy
+
+    cfg = load_config(DEBUG, debug_overrides + ["name=flipped", "train.steps=2"])
+    train(cfg)
+    ckpt = cfg.run_dir / "checkpoints" / "step_2"
+    Policy.from_pretrained(ckpt)  # intact: loads
+    exported = tmp_path / "exported"
+    Policy.from_pretrained(ckpt).save_pretrained(exported)  # no manifest: nothing to check, loads
+    weights_file = ckpt / "model.safetensors"
+    data = bytearray(weights_file.read_bytes())
+    data[-3] ^= 0x01  # the last float's mantissa: still a valid file
+    weights_file.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=r"step_2/model.safetensors is corrupt"):
+        Policy.from_pretrained(cfg.run_dir / "checkpoints" / "last")
+    Policy.from_pretrained(exported)
+    env = {**os.environ, "WANDB_MODE": "offline", "PYTHONPATH": str(REPO)}
+    proc = subprocess.run([sys.executable, "-m", "dit_policy.eval.cli", "--checkpoint", str(ckpt), "--suite",
+                           "metaworld-mt10", "--episodes-per-task", "1", "--out", str(tmp_path / "eval")],
+                          cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode != 0 and not (tmp_path / "eval" / "report.json").exists()
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "model.safetensors is corrupt" in lines[0], proc.stderr[-2000:]
+
+
 def test_failing_disk_write_keeps_earlier_checkpoints(debug_overrides, monkeypatch):
     cfg = load_config(DEBUG, debug_overrides + ["name=disk"])
     monkeypatch.setenv("DIT_POLICY_FAULT", "oserror@ckpt_4_files")

@@ -23,6 +23,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from dit_policy.checksums import MANIFEST, verify
 from dit_policy.config import PolicyConfig
 from dit_policy.data.normalize import Normalizer
 from dit_policy.diffusion import build_objective
@@ -530,13 +531,17 @@ def read_checkpoint(path: str | Path) -> tuple[PolicyConfig, list[dict], dict[st
     """(policy config, embodiment specs, normalizers, state_dict) of a `save_pretrained` / checkpoint dir.
 
     A missing dir or file raises FileNotFoundError, unreadable contents ValueError; one line naming the path.
+    A training checkpoint (with a manifest.json) whose files differ from their sha256 is a CheckpointError.
     """
     path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"checkpoint dir not found: {path}")
-    for name in ("model.safetensors", "config.yaml", "normalization.json"):
+    files = ("model.safetensors", "config.yaml", "normalization.json")
+    for name in files:
         if not (path / name).is_file():
             raise FileNotFoundError(f"checkpoint {path} lacks {name}")
+    if (path / MANIFEST).is_file():  # a training checkpoint: its hashes are checked before anything is read
+        verify(path.resolve(), only=files)  # named by its step dir, not `last`
     try:
         meta = yaml.safe_load((path / "config.yaml").read_text())
         pcfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(PolicyConfig), meta["policy"]))

@@ -27,7 +27,6 @@ dicts, which work for a plain module, DDP and FSDP alike (parameter names as key
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import random
@@ -48,14 +47,10 @@ from torch.distributed.checkpoint.state_dict import (
     set_optimizer_state_dict,
 )
 
+from dit_policy.checksums import MANIFEST, CheckpointError, sha256, verify
 from dit_policy.training import faults
 
-MANIFEST = "manifest.json"
 FORMAT = "dit-policy-checkpoint/2"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that is incomplete, damaged or unwritable; the message is one line naming the file."""
 
 
 @dataclass
@@ -89,34 +84,9 @@ def list_checkpoints(run_dir: str | Path) -> list[Path]:
     return sorted(steps, key=lambda p: int(p.name.split("_")[1]))
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def verify_checkpoint(ckpt: str | Path) -> dict:
     """The manifest of `ckpt` after checking every listed file's size and sha256; CheckpointError otherwise."""
-    ckpt = Path(ckpt)
-    try:
-        manifest = json.loads((ckpt / MANIFEST).read_text())
-        files = manifest["files"]
-    except FileNotFoundError:
-        raise CheckpointError(f"checkpoint {ckpt} has no {MANIFEST} (an incomplete or pre-manifest write)") from None
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise CheckpointError(f"checkpoint file {ckpt / MANIFEST} is unreadable: {err}") from None
-    for rel, entry in files.items():
-        path = ckpt / rel
-        if not path.is_file():
-            raise CheckpointError(f"checkpoint file {path} is missing")
-        if path.stat().st_size != entry["bytes"]:
-            raise CheckpointError(f"checkpoint file {path} is torn: {path.stat().st_size} bytes, the manifest "
-                                  f"says {entry['bytes']}")
-        if _sha256(path) != entry["sha256"]:
-            raise CheckpointError(f"checkpoint file {path} is corrupt: its sha256 differs from the manifest's")
-    return manifest
+    return verify(ckpt)
 
 
 def latest_checkpoint(run_dir: str | Path, verify: bool = True) -> Path | None:
@@ -263,7 +233,7 @@ def _commit(root: Path, tmp: Path, final: Path, step: int, keep: int) -> None:
     files = {}
     for path in sorted(p for p in tmp.rglob("*") if p.is_file()):
         _fsync(path)
-        files[str(path.relative_to(tmp))] = {"sha256": _sha256(path), "bytes": path.stat().st_size}
+        files[str(path.relative_to(tmp))] = {"sha256": sha256(path), "bytes": path.stat().st_size}
     faults.point(f"ckpt_{step}_manifest")
     part = tmp / (MANIFEST + ".part")
     _write_json(part, {"format": FORMAT, "step": step, "files": files})
