@@ -415,6 +415,13 @@ class TrainConfig:
                "no | bf16 | fp16 | null (the launcher decides)")
         _check(0.0 <= self.ema_decay < 1.0, "train.ema_decay", "must be in [0, 1)")
         _check(self.ckpt_every >= 1, "train.ckpt_every", "must be >= 1")
+        _check(self.stop_at is None or self.stop_at >= 1, "train.stop_at",
+               f"must be >= 1, or null to run to train.steps (got {self.stop_at})")
+        _check(0.0 <= self.min_lr_ratio <= 1.0, "train.min_lr_ratio",
+               f"must be in [0, 1]: outside it the cosine ends below zero or rises (got {self.min_lr_ratio})")
+        _check(self.keep_checkpoints >= 0, "train.keep_checkpoints",
+               f"must be >= 0 (0 keeps all; got {self.keep_checkpoints})")
+        _check(self.warmup_steps >= 0, "train.warmup_steps", f"must be >= 0 (got {self.warmup_steps})")
         _check(self.log_every >= 1, "train.log_every", "must be >= 1")
 
 

@@ -119,6 +119,12 @@ def test_action_exec_beyond_horizon() -> None:
         ("train.lr=0", "train.lr"),
         ("train.mixed_precision=fp8", "train.mixed_precision"),
         ("train.ema_decay=1.0", "train.ema_decay"),
+        ("train.stop_at=0", "train.stop_at"),  # was read as "no stop_at" and ran on
+        ("train.stop_at=-2", "train.stop_at"),  # was a run of no steps
+        ("train.min_lr_ratio=-0.5", "train.min_lr_ratio"),  # the cosine would end at a negative lr
+        ("train.min_lr_ratio=1.5", "train.min_lr_ratio"),  # ... or rise
+        ("train.keep_checkpoints=-1", "train.keep_checkpoints"),  # kept everything
+        ("train.warmup_steps=-1", "train.warmup_steps"),
         ("logger=tensorboard", "logger"),
         ("name=a/b", "name"),
     ],

@@ -315,7 +315,7 @@ def train(cfg: Config) -> dict:
         return sd
 
     samples_per_step = cfg.train.batch_size * cfg.train.grad_accum * accelerator.num_processes
-    end_step = min(cfg.train.steps, cfg.train.stop_at or cfg.train.steps)
+    end_step = cfg.train.steps if cfg.train.stop_at is None else min(cfg.train.steps, cfg.train.stop_at)
     # updated by hand, not iterated: a generator's finalizer runs while an error unwinds the loop, and
     # torch's SIGCHLD handler firing inside it would print a traceback no one can catch (workers.py)
     bar = tqdm(initial=start_step, total=cfg.train.steps,
