@@ -366,9 +366,9 @@ class TrainConfig:
         steps: optimizer steps of the whole run (the lr schedule spans them).
         stop_at: end this invocation early at this step, checkpointed, e.g. for time-sliced jobs (null = run on).
         batch_size: samples per process per micro-batch.
-        grad_accum: micro-batches per optimizer step. Each micro-batch's loss is the mean over its own valid
-            (unpadded) action steps and the k means are averaged, as DDP averages ranks: one step of k*b samples
-            when the micro-batches hold equally many valid steps (tested), close to it otherwise.
+        grad_accum: micro-batches per optimizer step. The loss of every micro-batch on every rank is divided
+            by the whole step's count of valid (unpadded) action entries (one all-reduce per step), so k
+            micro-batches on P ranks give the gradient of one batch of k*P*b samples, padding or not (tested).
         lr: peak learning rate (AdamW).
         min_lr_ratio: final lr / peak lr at the end of the cosine.
         warmup_steps: linear warm-up steps.

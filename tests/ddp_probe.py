@@ -12,9 +12,9 @@
 
 Why a fixed batch: the stream splits shards by rank and each rank has its own shuffle buffer, so 2 processes
 at B / 2 do not see the 1-process batch of B; and the diffusion noise is drawn per rank. Fixing both isolates
-what data parallelism promises: averaging the ranks' gradients is the gradient of the whole batch. That holds
-only when every rank's slice has as many valid (unpadded) action steps as the others, since each rank's loss
-is the masked mean over its own slice; the batch below is built that way.
+what data parallelism promises: averaging the ranks' gradients is the gradient of the whole batch, also when
+the ranks' slices hold different numbers of valid (unpadded) action steps (--uneven), because every rank
+divides its error by the whole step's count (loop.step_loss_norm).
 """
 
 from __future__ import annotations
@@ -59,15 +59,18 @@ def run_train(cfg, argv: list[str]) -> int:
     return 0
 
 
-def fixed_batch(spec: dict, b: int, horizon: int, obs_horizon: int, seed: int = 0) -> dict:
-    """B normalized windows; sample i and i + B/2 have the same number of padded action steps."""
+def fixed_batch(spec: dict, b: int, horizon: int, obs_horizon: int, seed: int = 0, uneven: bool = False) -> dict:
+    """B normalized windows; sample i and i + B/2 have the same number of padded action steps, or (uneven)
+    only the first half has padded steps, so that the two ranks' slices hold different valid counts."""
     g = torch.Generator().manual_seed(seed)
     s_dim, a_dim = int(spec["state_dim"]), int(spec["action_dim"])
     pad = torch.zeros(b, horizon, dtype=torch.bool)
     for i in range(b // 2):
-        n = i % (horizon // 2 + 1)  # 0 .. H/2 padded steps at the end of the chunk
+        n = i % (horizon // 2) + 1 if uneven else i % (horizon // 2 + 1)  # padded steps at the chunk's end
         if n:
-            pad[i, -n:] = pad[i + b // 2, -n:] = True
+            pad[i, -n:] = True
+            if not uneven:
+                pad[i + b // 2, -n:] = True
     return {
         "obs": {"state": torch.randn(b, obs_horizon, s_dim, generator=g)},
         "obs_is_pad": torch.zeros(b, obs_horizon, dtype=torch.bool),
@@ -78,7 +81,7 @@ def fixed_batch(spec: dict, b: int, horizon: int, obs_horizon: int, seed: int = 
     }
 
 
-def run_fixed_batch(cfg, out: Path, b: int, steps: int) -> None:
+def run_fixed_batch(cfg, out: Path, b: int, steps: int, uneven: bool = False) -> None:
     accelerator = loop.make_accelerator(cfg)
     world, rank = accelerator.num_processes, accelerator.process_index
     if cfg.train.grad_clip <= 0:
@@ -92,7 +95,7 @@ def run_fixed_batch(cfg, out: Path, b: int, steps: int) -> None:
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         _save(policy, out / "initial.safetensors")
-    full = fixed_batch(specs[0], b, cfg.policy.action_horizon, cfg.policy.obs_horizon)
+    full = fixed_batch(specs[0], b, cfg.policy.action_horizon, cfg.policy.obs_horizon, uneven=uneven)
     part = slice(rank * b // world, (rank + 1) * b // world)
     batch = {k: ({"state": v["state"][part]} if k == "obs" else v[part]) for k, v in full.items()}
     # the whole batch noised once by the policy's objective (ddpm | flow), with a fixed generator; each rank
@@ -107,15 +110,18 @@ def run_fixed_batch(cfg, out: Path, b: int, steps: int) -> None:
     policy, optimizer = accelerator.prepare(policy, optimizer)
     policy.train()
     losses, grad_norms = [], []
-    for _ in range(steps):
-        metrics = loop.update_policy(policy, loop.to_device(batch, accelerator.device), optimizer, scheduler,
-                                     accelerator, cfg.train.grad_clip)
+    batch = loop.to_device(batch, accelerator.device)
+    raw = accelerator.unwrap_model(policy)
+    count = float(raw.action_count(batch))
+    for _ in range(steps):  # the loop's step: the step's global count (one all-reduce), then update_policy
+        batch["loss_norm"] = loop.step_loss_norm(raw, [batch], accelerator)
+        metrics = loop.update_policy(policy, batch, optimizer, scheduler, accelerator, cfg.train.grad_clip)
         losses.append(float(metrics["loss"]))
         grad_norms.append(float(metrics["grad_norm"]))  # of the (all-reduced) gradient, before clipping
     accelerator.wait_for_everyone()
     _save(accelerator.unwrap_model(policy), out / f"world{world}_rank{rank}.safetensors")
     (out / f"world{world}_rank{rank}.json").write_text(json.dumps({"losses": losses, "grad_norms": grad_norms,
-                                                                   "batch": len(t)}))
+                                                                   "batch": len(t), "count": count}))
     accelerator.end_training()
 
 
@@ -126,12 +132,13 @@ def main() -> int:
     parser.add_argument("--out", type=Path)
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--uneven", action="store_true", help="the ranks' slices hold different valid counts")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_intermixed_args()
     cfg = load_config(args.config, args.overrides)
     if args.mode == "train":
         return run_train(cfg, ["--config", args.config, *args.overrides])
-    run_fixed_batch(cfg, args.out, args.batch, args.steps)
+    run_fixed_batch(cfg, args.out, args.batch, args.steps, args.uneven)
     return 0
 
 

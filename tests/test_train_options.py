@@ -26,7 +26,7 @@ from dit_policy.data.mixture import build_stream, embodiments_and_normalizers
 from dit_policy.data.stream import make_loader
 from dit_policy.models.policy import Policy
 from dit_policy.training.checkpoint import latest_checkpoint
-from dit_policy.training.loop import lr_lambda, train, update_policy
+from dit_policy.training.loop import lr_lambda, step_loss_norm, train, update_policy
 from tests.conftest import DEBUG_TASKS, REPO
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -185,9 +185,11 @@ def _rows(batch: dict, idx: torch.Tensor) -> dict:
     return out
 
 
-def _one_optimizer_step(cfg, specs, norms, micro: list[dict], k: int, noise, steps):
-    """The real update_policy on `micro`, accumulating over k, from one fixed perturbed init; every sample gets
-    the same diffusion noise and timestep whichever micro-batch it is in. -> (weights, grads at the step)."""
+def _one_optimizer_step(cfg, specs, norms, micro: list[dict], k: int, noise, steps, global_norm: bool = True):
+    """The loop's step on `micro` (step_loss_norm, then the real update_policy on each micro-batch, accumulating
+    over k) from one fixed perturbed init; every sample gets the same diffusion noise and timestep whichever
+    micro-batch it is in. global_norm=False: each micro-batch's own mean, as before the step norm existed.
+    -> (weights, grads at the step, lr steps)."""
     set_seed(0)
     policy = Policy(cfg.policy, specs, norms)
     with torch.no_grad():  # off the AdaLN-Zero init, so that every tensor has a gradient
@@ -210,27 +212,30 @@ def _one_optimizer_step(cfg, specs, norms, micro: list[dict], k: int, noise, ste
     grads: list[dict] = []  # the gradient AdamW sees at each real step (after accumulation and clipping)
     optimizer.optimizer.register_step_pre_hook(
         lambda *_: grads.append({n: p.grad.clone() for n, p in policy.named_parameters()}))
+    norm = step_loss_norm(accelerator.unwrap_model(policy), micro, accelerator) if global_norm else None
     for batch in micro:
-        update_policy(policy, batch, optimizer, scheduler, accelerator, cfg.train.grad_clip)
+        update_policy(policy, {**batch, "loss_norm": norm} if global_norm else batch, optimizer, scheduler,
+                      accelerator, cfg.train.grad_clip)
     return {n: p.detach().clone() for n, p in policy.named_parameters()}, grads, scheduler.last_epoch
 
 
 def test_grad_accumulation_matches_one_big_batch(debug_data):
-    """grad_accum=k over k micro-batches of b = one step on the same k*b samples, to float tolerance.
-
-    Each micro-batch's loss is the masked mean over its own valid action steps and accumulation averages the k
-    means (as DDP averages ranks), which equals the big batch's mean when the micro-batches hold equally many
-    valid steps. So the samples are stream windows without padded action steps (with them the per-element
-    weights differ: measured up to 12% of a tensor's gradient with 5 of 8 steps padded in one window)."""
+    """grad_accum=k over k micro-batches of b = one step on the same k*b samples, to fp32 tolerance, also when
+    the micro-batches hold different numbers of padded action steps: every micro-batch's loss is divided by
+    the whole step's count of valid action entries (step_loss_norm), not by its own."""
     cfg = load_config(DEBUG, [f"data.root={debug_data}"])
     manifest = load_manifest(debug_data)
     specs, norms = embodiments_and_normalizers([manifest], cfg.data.state_norm, cfg.data.action_norm)
     stream = build_stream([str(debug_data)], [manifest], [1.0], "weights", norms, list(norms), cfg.policy.obs_horizon,
                           cfg.policy.action_horizon, 64, 500, seed=0)
-    pool = next(iter(make_loader(stream, 0)))
-    full = (~pool["action_is_pad"]).all(1).nonzero()[:, 0][:8]
-    assert len(full) == 8
-    big = _rows(pool, full)
+    pool = make_loader(stream, 0)
+    pool = next(iter(pool))
+    padded = pool["action_is_pad"].any(1)
+    full, cut = (~padded).nonzero()[:, 0], padded.nonzero()[:, 0]
+    assert len(full) >= 5 and len(cut) >= 3
+    # the first half gets the episode ends (padded steps), the second none: unequal valid counts
+    big = _rows(pool, torch.cat([cut[:3], full[:5]]))
+    assert int((~big["action_is_pad"][:4]).sum()) < int((~big["action_is_pad"][4:]).sum())
     g = torch.Generator().manual_seed(2)
     noise = torch.randn(big["action"].shape, generator=g)  # (8, H, A)
     steps = torch.randint(0, cfg.policy.num_train_timesteps, (8,), generator=g)
@@ -242,10 +247,14 @@ def test_grad_accumulation_matches_one_big_batch(debug_data):
     assert len(g1) == len(g2) == len(g4) == 1 and s1 == s2 == s4 == 1  # one optimizer and lr step each
     for grads, weights in ((g2, w2), (g4, w4)):
         for n, ref in g1[0].items():
-            # fp32 summation order only: within 1e-4 of the tensor's largest gradient entry (measured ~1e-6)
-            torch.testing.assert_close(grads[0][n], ref, rtol=0, atol=1e-4 * float(ref.abs().max()), msg=n)
-            # AdamW's first step moves each weight by ~lr = 1e-3: equal to 10% of one update (measured 4e-6)
-            torch.testing.assert_close(weights[n], w1[n], rtol=0, atol=1e-4, msg=n)
+            # fp32 summation order only: within 1e-5 of the tensor's largest gradient entry
+            torch.testing.assert_close(grads[0][n], ref, rtol=0, atol=1e-5 * float(ref.abs().max()), msg=n)
+            # AdamW's first step moves each weight by ~lr = 1e-3: equal to 1% of one update
+            torch.testing.assert_close(weights[n], w1[n], rtol=0, atol=1e-5, msg=n)
+    # each micro-batch's own mean (the old normalization) is another gradient here: the tolerance sees it
+    _, g_own, _ = _one_optimizer_step(cfg, specs, norms, halves, 2, noise, steps, global_norm=False)
+    off = max(float((g_own[0][n] - ref).abs().max()) / float(ref.abs().max()) for n, ref in g1[0].items())
+    assert off > 1e-3, off
     # the tolerance tells the difference: one micro-batch alone is another gradient and another step
     w_half, g_half, _ = _one_optimizer_step(cfg, specs, norms, halves[:1], 1, noise, steps)
     assert max(float((w_half[n] - w1[n]).abs().max()) for n in w1) > 5e-4

@@ -121,27 +121,33 @@ def test_two_process_ddp_launch(debug_overrides):
 
 
 @pytest.mark.slow
-def test_two_processes_at_half_batch_match_one_process(debug_overrides, tmp_path):
+@pytest.mark.parametrize("uneven", [False, True])
+def test_two_processes_at_half_batch_match_one_process(debug_overrides, tmp_path, uneven):
     """update_policy under the 2-process Accelerator, each rank on half of a fixed batch of 8 (and its fixed
     noise), matches 1 process on all 8: the losses and gradient norms of 3 AdamW steps agree, and so does
-    every weight to 1e-5, far inside how much the weights move. The stream cannot give both world sizes the same samples (see tests/ddp_probe.py)."""
+    every weight to 1e-5, far inside how much the weights move; also when one rank's half is padded and the
+    other's is not (uneven). The stream cannot give both world sizes the same samples (see tests/ddp_probe.py)."""
     out = tmp_path / "fixed"
     probe = ["-m", "tests.ddp_probe", "fixed-batch", "--config", str(DEBUG), "--out", str(out), "--batch", "8",
-             "--steps", "3", *debug_overrides]
+             "--steps", "3", *(["--uneven"] if uneven else []), *debug_overrides]
     one = _run([sys.executable, *probe])
     assert one.returncode == 0, one.stderr[-3000:]
     two = _run([*LAUNCH_2, *probe])
     assert two.returncode == 0, two.stderr[-3000:]
     logs = {n: json.loads((out / f"{n}.json").read_text()) for n in ("world1_rank0", "world2_rank0", "world2_rank1")}
     assert [v["batch"] for v in logs.values()] == [8, 4, 4]
+    counts = torch.tensor([logs["world2_rank0"]["count"], logs["world2_rank1"]["count"]])  # valid entries per rank
+    assert (counts[0] < counts[1]) == uneven
     halves = torch.tensor([logs["world2_rank0"]["losses"], logs["world2_rank1"]["losses"]])  # (2, steps)
-    # equal valid steps per half: the mean of the ranks' masked means is the whole batch's masked mean
-    torch.testing.assert_close(halves.mean(0), torch.tensor(logs["world1_rank0"]["losses"]), rtol=1e-5, atol=1e-6)
+    # each rank's logged loss is its own masked mean: weighted by the ranks' counts, the whole batch's
+    weighted = (halves * counts[:, None]).sum(0) / counts.sum()
+    torch.testing.assert_close(weighted, torch.tensor(logs["world1_rank0"]["losses"]), rtol=1e-5, atol=1e-6)
     assert not torch.allclose(halves[0], halves[1])  # the ranks did hold different samples
-    # the all-reduced gradient is the ranks' mean, i.e. the whole batch's (AdamW alone would hide a sum)
+    # the all-reduced gradient is the whole batch's (AdamW alone would hide a sum; per-rank means would
+    # weigh the padded half's entries more: up to 12% of a gradient)
     one_norm = torch.tensor(logs["world1_rank0"]["grad_norms"])
     for r in (0, 1):
-        torch.testing.assert_close(torch.tensor(logs[f"world2_rank{r}"]["grad_norms"]), one_norm, rtol=1e-4, atol=0)
+        torch.testing.assert_close(torch.tensor(logs[f"world2_rank{r}"]["grad_norms"]), one_norm, rtol=1e-5, atol=0)
     init, one_w = load_file(str(out / "initial.safetensors")), load_file(str(out / "world1_rank0.safetensors"))
     two_w = [load_file(str(out / f"world2_rank{r}.safetensors")) for r in (0, 1)]
     moved = max((one_w[k] - init[k]).abs().max().item() for k in init)

@@ -301,10 +301,22 @@ class Policy(nn.Module):
         return [self.adapters[name].action_out(feat if idx is None else feat[idx]) for name, idx in groups]
 
     # ---- training --------------------------------------------------------------------------------------
+    def action_count(self, batch: dict) -> torch.Tensor:
+        """The loss's denominator for `batch`: its valid (unpadded) action entries, each sample's valid steps
+        times its embodiment's action dim (what forward sums over). () float."""
+        valid_steps = (~batch["action_is_pad"]).sum(1)  # (B,)
+        dims = torch.tensor([self.adapters[n].action_dim for n in self.embodiment_names], device=valid_steps.device)
+        ids = batch.get("embodiment_id")
+        per_sample = dims[ids] if ids is not None else dims[self.embodiment_names.index(self.active)]  # (B,) | ()
+        return (valid_steps * per_sample).sum().to(batch["action"].dtype)
+
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
-        """(training loss, metrics). metrics["loss"] is the masked denoising (or MLP-BC) error; with MoE layers
-        the returned loss adds aux_loss_coef * moe/aux_loss + z_loss_coef * moe/z_loss (each the mean over
-        MoE layers), and metrics carry each layer's usage sums (moe/block<i>/...) for the training loop."""
+        """(training loss, metrics). metrics["loss"] is this batch's masked denoising (or MLP-BC) error, the mean
+        over its valid (unpadded) action entries. The returned loss divides the error's sum by that count, or by
+        `batch["loss_norm"]` when the training loop sets it (the whole step's count over ranks and micro-
+        batches, scaled so that DDP's and accumulation's averaging give one big batch's mean: training/loop.py).
+        With MoE layers it adds aux_loss_coef * moe/aux_loss + z_loss_coef * moe/z_loss (each the mean over MoE
+        layers), and metrics carry each layer's usage sums (moe/block<i>/...) for the training loop."""
         state = batch["obs"]["state"]  # (B, To, S*), normalized
         action = batch["action"]  # (B, H, A*), normalized, zero-padded beyond each robot's dims
         b = state.shape[0]
@@ -333,8 +345,10 @@ class Policy(nn.Module):
             err_sum, count = err_sum + e, count + c
             if len(groups) > 1:
                 metrics[f"loss/{name}"] = (e / c.clamp(min=1.0)).detach()
-        loss = err_sum / count.clamp(min=1.0)
-        metrics["loss"] = loss.detach()
+        own = err_sum / count.clamp(min=1.0)
+        norm = batch.get("loss_norm")
+        loss = own if norm is None else err_sum / norm
+        metrics["loss"] = own.detach()
         if moe_stats is not None and moe_stats.layers:
             aux, z, moe_metrics = moe_stats_metrics(moe_stats)
             loss = loss + self.cfg.dit.moe.aux_loss_coef * aux + self.cfg.dit.moe.z_loss_coef * z

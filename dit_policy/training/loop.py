@@ -128,6 +128,16 @@ def update_policy(policy, batch: dict, optimizer, scheduler, accelerator: Accele
     return metrics
 
 
+def step_loss_norm(raw: Policy, micro: list[dict], accelerator: Accelerator) -> torch.Tensor:
+    """The `loss_norm` that makes one optimizer step over k micro-batches on P ranks the gradient of one big
+    batch: the step's valid action entries summed over micro-batches and ranks (one all-reduce), divided by
+    k * P, since accelerate divides each micro-batch's loss by k and DDP/FSDP average the ranks."""
+    local = torch.stack([raw.action_count(b) for b in micro]).sum()
+    total = accelerator.reduce(local.to(accelerator.device), reduction="sum") if accelerator.num_processes > 1 \
+        else local
+    return total.clamp(min=1.0) / (len(micro) * accelerator.num_processes)
+
+
 def accumulate_moe(acc: dict[str, torch.Tensor], metrics: dict) -> None:
     """Add one micro-batch's MoE sums (moe/block<i>/counts, entropy_sum, tokens) and losses into `acc`."""
     for key, value in metrics.items():
@@ -329,8 +339,10 @@ def train(cfg: Config) -> dict:
             next(batches)
         t_loop, last_log, metrics = time.time(), time.time(), {}
         for step in range(start_step, end_step):
-            for _ in range(cfg.train.grad_accum):
-                batch = to_device(next_batch(batches, step), accelerator.device)
+            micro = [to_device(next_batch(batches, step), accelerator.device) for _ in range(cfg.train.grad_accum)]
+            norm = step_loss_norm(raw, micro, accelerator)  # the whole step's count: one big batch's mean
+            for batch in micro:
+                batch["loss_norm"] = norm
                 if faults.point(f"batch_{step}", rank) == "nan":
                     batch["obs"]["state"][0, -1, 0] = float("nan")
                 try:
