@@ -7,7 +7,7 @@
     dit-data generate SUITE ...      a registered suite's generator with the suite's options fixed, e.g.
                                      dit-data generate metaworld-mt10 --episodes-per-task 50 --out data/mt10
     dit-data convert lerobot path/to/lerobot_dataset --out data/mine [--key state=observation.state]
-        [--embodiment NAME --instruction TEXT --codec h264|jpeg|png --limit N]   (also hdf5, zarr, calvin)
+        [--embodiment NAME --instruction TEXT --codec h264|jpeg|png --limit N]   (also hdf5, zarr, calvin, rlds)
     dit-data inspect data/mt10
     dit-data validate data/mt10
 
@@ -51,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
         module, fixed = generator_of(name)
         module.add_arguments(sources.add_parser(name, help=f"suite {name}: {module.HELP}"), fixed)
 
-    conv = sub.add_parser("convert", help="convert a LeRobot, HDF5, zarr or CALVIN dataset to shards")
+    conv = sub.add_parser("convert", help="convert a LeRobot, HDF5, zarr, CALVIN or RLDS (Open X-Embodiment) dataset to shards")
     conv.add_argument("format", choices=FORMATS, help="source format")
     conv.add_argument("src", help="source dataset (directory or file)")
     conv.add_argument("--out", required=True, help="output dataset directory")

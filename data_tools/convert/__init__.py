@@ -8,6 +8,7 @@ Formats (one module each, imported only when asked for, so a missing optional re
     hdf5      LIBERO / robomimic-style HDF5                    data_tools.convert.hdf5
     zarr      diffusion_policy zarr replay buffers             data_tools.convert.zarr_replay
     calvin    CALVIN episode npz files + language annotations  data_tools.convert.calvin
+    rlds      RLDS / Open X-Embodiment TFRecord episodes       data_tools.convert.rlds
 
 Every module defines `NAME`, `DEFAULT_KEYS` and `open_source(src, opts) -> Source` (see `common`).
 `convert` opens and checks the source before anything is written, then streams its episodes through
@@ -33,12 +34,13 @@ from data_tools.convert.common import ConvertError, ConvertOptions, Source
 from data_tools.shards import Episode, check_output_dir, write_dataset
 from dit_policy.data import codecs
 
-FORMATS = ("lerobot", "hdf5", "zarr", "calvin")
+FORMATS = ("lerobot", "hdf5", "zarr", "calvin", "rlds")
 _MODULES = {
     "lerobot": "data_tools.convert.lerobot",
     "hdf5": "data_tools.convert.hdf5",
     "zarr": "data_tools.convert.zarr_replay",
     "calvin": "data_tools.convert.calvin",
+    "rlds": "data_tools.convert.rlds",
 }
 
 __all__ = ["FORMATS", "ConvertError", "ConvertOptions", "Source", "convert", "converter"]
