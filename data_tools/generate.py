@@ -25,11 +25,7 @@ from collections.abc import Mapping, Sequence
 from types import ModuleType
 from typing import Any
 
-GENERATORS: dict[str, str] = {
-    "metaworld": "data_tools.metaworld_gen",
-    "ogbench": "data_tools.ogbench_gen",
-    "libero": "data_tools.libero_gen",
-}
+from dit_policy.data.generators import GENERATORS  # the sources: entry points declared in pyproject.toml
 
 __all__ = ["GENERATORS", "add_option", "camera_list", "generator", "generator_of", "non_negative", "positive"]
 
@@ -38,13 +34,13 @@ def generator(source: str) -> ModuleType:
     """The generator module of `source` (a name in GENERATORS, or a dotted module path, e.g. a suite's own
     generator that no source name points at), imported on first use; ValueError for an unknown one."""
     if source in GENERATORS:
-        return importlib.import_module(GENERATORS[source])
+        return GENERATORS.get(source)
     if "." in source:
         try:
             return importlib.import_module(source)
         except ImportError as e:
             raise ValueError(f"demo generator module '{source}' cannot be loaded ({type(e).__name__}: {e})") from None
-    raise ValueError(f"unknown demo generator '{source}', expected one of {list(GENERATORS)}")
+    return GENERATORS.get(source)  # the error that lists the known sources
 
 
 def generator_of(name: str) -> tuple[ModuleType, dict[str, Any]]:
@@ -54,7 +50,7 @@ def generator_of(name: str) -> tuple[ModuleType, dict[str, Any]]:
     from dit_policy.eval.suites import get_suite, list_suites
 
     if name not in list_suites():
-        raise ValueError(f"unknown generator or suite '{name}', expected a source {list(GENERATORS)} or a "
+        raise ValueError(f"unknown generator or suite '{name}', expected a source {GENERATORS.names()} or a "
                          f"suite {list_suites()}")
     suite = get_suite(name)
     if suite.generator is None:

@@ -12,22 +12,23 @@ from pathlib import Path
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from dit_policy.diffusion import OBJECTIVES, T_DENSITIES
+from dit_policy.data.generators import GENERATORS
+from dit_policy.diffusion import OBJECTIVES, FlowConfig
 from dit_policy.eval.suites import DEFAULT_SUITE
+from dit_policy.models.dit import DiTConfig
+from dit_policy.models.moe import MoEConfig
 from dit_policy.models.vision import VisionConfig
+from dit_policy.schema import ConfigError, check
+
+__all__ = ["AugmentConfig", "Config", "ConfigError", "DataConfig", "DiTConfig", "EvalConfig", "FinetuneConfig",
+           "FlowConfig", "GenerateConfig", "MoEConfig", "PolicyConfig", "SourceConfig", "TrainConfig",
+           "VisionConfig", "config_from_dict", "load_config", "to_yaml"]
 
 NORM_MODES = ("mean_std", "min_max", "quantile", "identity")
 FINETUNE_MODES = ("full", "adapters", "adapters_and_head", "lora")
-GENERATE_SOURCES = ("metaworld", "ogbench", "libero")
 
 
-class ConfigError(ValueError):
-    """A configuration problem, reported as one line naming the key."""
-
-
-def _check(ok: bool, key: str, msg: str) -> None:
-    if not ok:
-        raise ConfigError(f"config key '{key}': {msg}")
+_check = check
 
 
 @dataclass
@@ -71,7 +72,7 @@ class GenerateConfig:
     def __post_init__(self) -> None:
         _check(not self.with_objects or self.source == "libero", "data.generate.with_objects",
                "is a libero option (source: libero)")
-        _check(self.source in GENERATE_SOURCES, "data.generate.source", f"must be one of {GENERATE_SOURCES}")
+        _check(self.source in GENERATORS, "data.generate.source", f"must be one of {GENERATORS.names()}")
         _check(self.episodes >= 1, "data.generate.episodes", "must be >= 1")
         _check(self.subtasks_per_episode >= 1, "data.generate.subtasks_per_episode", "must be >= 1")
 
@@ -109,34 +110,6 @@ class SourceConfig:
 
     path: str = ""
     weight: float = 1.0
-
-
-@dataclass
-class FlowConfig:
-    """Rectified flow (policy.objective=flow); see dit_policy.diffusion.RectifiedFlow.
-
-    Convention: x_t = (1 - t) a + t eps, t = 1 is pure noise and t = 0 the clean actions; the model predicts
-    the velocity eps - a and sampling integrates from t = 1 to 0 with policy.num_inference_steps Euler steps.
-
-    Args:
-        t_density: density of the training times t: uniform | beta | logit_normal.
-        beta_alpha: alpha of Beta(alpha, beta) over t (pi0: 1.5; alpha > beta puts the weight on the noisy end).
-        beta_beta: beta of Beta(alpha, beta) over t (pi0: 1).
-        logit_mean: mean of logit(t) (t_density=logit_normal; > 0 favours the noisy end).
-        logit_std: standard deviation of logit(t) (t_density=logit_normal).
-    """
-
-    t_density: str = "beta"
-    beta_alpha: float = 1.5
-    beta_beta: float = 1.0
-    logit_mean: float = 0.0
-    logit_std: float = 1.0
-
-    def __post_init__(self) -> None:
-        _check(self.t_density in T_DENSITIES, "policy.flow.t_density", f"must be one of {T_DENSITIES}")
-        _check(self.beta_alpha > 0, "policy.flow.beta_alpha", "must be > 0")
-        _check(self.beta_beta > 0, "policy.flow.beta_beta", "must be > 0")
-        _check(self.logit_std > 0, "policy.flow.logit_std", "must be > 0")
 
 
 @dataclass
@@ -185,98 +158,6 @@ class DataConfig:
             _check(src.weight >= 0, f"data.sources[{i}].weight", "must be >= 0")
         _check(not self.sources or sum(s.weight for s in self.sources) > 0, "data.sources",
                "weights must have a positive sum")
-
-
-ROUTERS = ("token", "noise")
-
-
-@dataclass
-class MoEConfig:
-    """The optional mixture-of-experts FFN of the DiT (dit_policy.models.moe); off unless `experts` > 0.
-
-    Args:
-        experts: routed experts per MoE layer (0 = off: every block keeps its dense FFN).
-        top_k: experts each token (token router) or sample (noise router) goes to; their softmax weights are
-            renormalized over the chosen k (with top_k = 1 the weight is 1, so the router then learns from
-            the balancing and z losses only).
-        every: the FFN of every `every`-th block is an MoE layer: blocks whose index i (from 0) has
-            i % every == every - 1 (every = 1: all blocks; every = 2 of 4 blocks: blocks 1 and 3).
-        router: token (Switch / Mixtral: a softmax over experts per token, from the token) | noise (MoDE: from
-            the diffusion-time embedding, so all tokens of a sample at one denoising step share their experts,
-            and inference computes the routing once per sample and step; see `cache`).
-        router_cond: noise router only: it sees the time embedding plus the pooled condition (the AdaLN input)
-            instead of the time embedding alone.
-        shared_expert: add a dense expert that every token always goes through (DeepSeek-MoE style).
-        expert_hidden: hidden width of each expert's MLP (null = int(width * mlp_ratio) // (top_k +
-            shared_expert), so the active FFN parameters per token equal the dense FFN's, up to the extra
-            output biases and the router).
-        aux_loss_coef: weight of the load-balancing loss E * sum_i f_i * P_i in the training loss.
-        z_loss_coef: weight of the router z-loss mean(logsumexp(logits)^2) in the training loss.
-        cache: noise router at inference: route once per sample and denoising step and run the chosen
-            experts densely on the whole batch (false = the generic per-token dispatch; same numbers).
-    """
-
-    experts: int = 0
-    top_k: int = 2
-    every: int = 2
-    router: str = "token"
-    router_cond: bool = False
-    shared_expert: bool = False
-    expert_hidden: int | None = None
-    aux_loss_coef: float = 0.01
-    z_loss_coef: float = 1e-3
-    cache: bool = True
-
-    def __post_init__(self) -> None:
-        key = "policy.dit.moe"
-        _check(self.experts == 0 or self.experts >= 2, f"{key}.experts", "must be 0 (off) or >= 2")
-        _check(self.router in ROUTERS, f"{key}.router", f"must be one of {ROUTERS}")
-        if self.experts == 0:
-            return
-        _check(1 <= self.top_k <= self.experts, f"{key}.top_k", f"must be in [1, experts={self.experts}]")
-        _check(self.every >= 1, f"{key}.every", "must be >= 1")
-        _check(not self.router_cond or self.router == "noise", f"{key}.router_cond",
-               "only applies to router=noise (a token router already sees the token)")
-        _check(self.expert_hidden is None or self.expert_hidden >= 1, f"{key}.expert_hidden", "must be >= 1")
-        _check(self.aux_loss_coef >= 0, f"{key}.aux_loss_coef", "must be >= 0")
-        _check(self.z_loss_coef >= 0, f"{key}.z_loss_coef", "must be >= 0")
-
-    @property
-    def enabled(self) -> bool:
-        return self.experts > 0
-
-
-@dataclass
-class DiTConfig:
-    """Denoiser trunk. `size` picks a named preset; non-null fields override it.
-
-    Args:
-        size: preset name registered in dit_policy.models.dit (tiny | s | b | l).
-        width: token width d (null = preset).
-        depth: number of DiT blocks (null = preset).
-        heads: attention heads (null = preset).
-        mlp_ratio: FFN hidden width / d.
-        dropout: attention/FFN dropout.
-        moe: the optional mixture-of-experts FFN (off by default).
-    """
-
-    size: str = "s"
-    width: int | None = None
-    depth: int | None = None
-    heads: int | None = None
-    mlp_ratio: float = 4.0
-    dropout: float = 0.0
-    moe: MoEConfig = field(default_factory=MoEConfig)
-
-    def __post_init__(self) -> None:
-        if not self.moe.enabled:
-            return
-        from dit_policy.models.dit import DIT_PRESETS, dit_dims  # local: the model imports this module
-
-        if self.size in DIT_PRESETS:  # an unknown size is reported by the model with the valid names
-            depth = dit_dims(self.size, depth=self.depth)["depth"]
-            _check(self.moe.every <= depth, "policy.dit.moe.every",
-                   f"{self.moe.every} leaves no MoE layer in a {depth}-block trunk (must be <= depth)")
 
 
 @dataclass

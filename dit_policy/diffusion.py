@@ -16,18 +16,56 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 
-if TYPE_CHECKING:
-    from dit_policy.config import PolicyConfig
+from dit_policy.schema import check as _check
 
 ModelFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 Generators = torch.Generator | Sequence[torch.Generator] | None
 
 T_DENSITIES = ("uniform", "beta", "logit_normal")
+
+
+@dataclass
+class FlowConfig:
+    """Rectified flow (policy.objective=flow); see dit_policy.diffusion.RectifiedFlow.
+
+    Convention: x_t = (1 - t) a + t eps, t = 1 is pure noise and t = 0 the clean actions; the model predicts
+    the velocity eps - a and sampling integrates from t = 1 to 0 with policy.num_inference_steps Euler steps.
+
+    Args:
+        t_density: density of the training times t: uniform | beta | logit_normal.
+        beta_alpha: alpha of Beta(alpha, beta) over t (pi0: 1.5; alpha > beta puts the weight on the noisy end).
+        beta_beta: beta of Beta(alpha, beta) over t (pi0: 1).
+        logit_mean: mean of logit(t) (t_density=logit_normal; > 0 favours the noisy end).
+        logit_std: standard deviation of logit(t) (t_density=logit_normal).
+    """
+
+    t_density: str = "beta"
+    beta_alpha: float = 1.5
+    beta_beta: float = 1.0
+    logit_mean: float = 0.0
+    logit_std: float = 1.0
+
+    def __post_init__(self) -> None:
+        _check(self.t_density in T_DENSITIES, "policy.flow.t_density", f"must be one of {T_DENSITIES}")
+        _check(self.beta_alpha > 0, "policy.flow.beta_alpha", "must be > 0")
+        _check(self.beta_beta > 0, "policy.flow.beta_beta", "must be > 0")
+        _check(self.logit_std > 0, "policy.flow.logit_std", "must be > 0")
+
+
+class ObjectiveSettings(Protocol):
+    """What an objective is built from (PolicyConfig has these fields)."""
+
+    objective: str
+    num_train_timesteps: int
+    num_inference_steps: int
+    beta_schedule: str
+    flow: FlowConfig
 
 
 def start_noise(shape: tuple[int, ...], device: torch.device | str, generator: Generators) -> torch.Tensor:
@@ -59,11 +97,11 @@ class Objective(abc.ABC):
         """From noise of `shape` [B, H, A] to x0, calling `fn(x_t, t_model)` once per step."""
 
 
-OBJECTIVES: dict[str, Callable[[PolicyConfig], Objective]] = {}
+OBJECTIVES: dict[str, Callable[[ObjectiveSettings], Objective]] = {}
 
 
 def register_objective(name: str):
-    def deco(fn: Callable[[PolicyConfig], Objective]) -> Callable[[PolicyConfig], Objective]:
+    def deco(fn: Callable[[ObjectiveSettings], Objective]) -> Callable[[ObjectiveSettings], Objective]:
         if name in OBJECTIVES:
             raise ValueError(f"objective '{name}' is registered twice")
         OBJECTIVES[name] = fn
@@ -72,7 +110,7 @@ def register_objective(name: str):
     return deco
 
 
-def build_objective(cfg: PolicyConfig) -> Objective:
+def build_objective(cfg: ObjectiveSettings) -> Objective:
     """The objective `cfg.objective` names, with its settings from the policy config."""
     if cfg.objective not in OBJECTIVES:
         raise ValueError(f"unknown objective '{cfg.objective}', expected one of {sorted(OBJECTIVES)}")
@@ -190,12 +228,12 @@ class RectifiedFlow(Objective):
 
 
 @register_objective("ddpm")
-def _ddpm(cfg: PolicyConfig) -> Objective:
+def _ddpm(cfg: ObjectiveSettings) -> Objective:
     return DDPM(cfg.num_train_timesteps, cfg.beta_schedule, cfg.num_inference_steps)
 
 
 @register_objective("flow")
-def _flow(cfg: PolicyConfig) -> Objective:
+def _flow(cfg: ObjectiveSettings) -> Objective:
     f = cfg.flow
     return RectifiedFlow(cfg.num_train_timesteps, cfg.num_inference_steps, f.t_density, f.beta_alpha,
                          f.beta_beta, f.logit_mean, f.logit_std)

@@ -135,9 +135,9 @@ def embed_dataset(root: str | Path, manifest: dict, vision, out: str | Path, bat
     from safetensors.numpy import save_file
     from tqdm.auto import tqdm
 
-    from data_tools.shards import iter_tar_samples
     from dit_policy.data.images import decode_cameras
     from dit_policy.data.mixture import source_cameras
+    from dit_policy.data.shard_format import iter_tar_samples
     from dit_policy.data.stream import shard_urls
 
     root, out = Path(root), Path(out)

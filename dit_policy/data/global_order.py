@@ -35,6 +35,7 @@ import webdataset as wds
 from webdataset.tariterators import base_plus_ext
 
 from dit_policy.data.images import decode_cameras
+from dit_policy.data.shard_format import decode_episode
 from dit_policy.data.windows import cut_windows
 
 
@@ -77,7 +78,6 @@ def read_members(url: str, members: dict[str, tuple[int, int]], exts=None) -> di
 
 def build_index(stream) -> list[list[IndexedEpisode]]:
     """Per shard of `stream.urls` its readable episodes; damaged shards/episodes go to stream._on_error."""
-    from dit_policy.data.stream import decode_episode
 
     index = []
     for url in stream.urls:
@@ -138,7 +138,6 @@ class EpisodeCache:
 
     def window(self, ident: tuple[int, int, int]) -> dict | None:
         """The window, or None when its episode fails to decode now (counted as corrupt)."""
-        from dit_policy.data.stream import decode_episode
 
         u, e, w = ident
         if (u, e) not in self.items:

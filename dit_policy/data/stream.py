@@ -12,8 +12,6 @@ counted and logged (its count rides along in every batch as `corrupt`), never fa
 
 from __future__ import annotations
 
-import io
-import json
 import logging
 import os
 import random
@@ -28,6 +26,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from dit_policy.data.global_order import build_index, global_part, part_batches
 from dit_policy.data.images import Augmenter, decode_cameras, stack_images
 from dit_policy.data.normalize import Normalizer
+from dit_policy.data.shard_format import decode_episode  # noqa: F401 - also re-exported: stream.decode_episode
 from dit_policy.data.windows import cut_windows
 
 log = logging.getLogger(__name__)
@@ -37,26 +36,6 @@ def _rank_world() -> tuple[int, int]:
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         return torch.distributed.get_rank(), torch.distributed.get_world_size()
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
-
-
-def decode_episode(sample: dict, state_dim: int, action_dim: int) -> dict:
-    """Raw tar sample (bytes per extension) -> {"meta", "state" [T,S], "action" [T,A]}; raises on corruption."""
-    key = sample.get("__key__", "?")
-    for ext in ("meta.json", "state.npy", "action.npy"):
-        if ext not in sample:
-            raise ValueError(f"sample {key} lacks {ext}")
-    meta = json.loads(sample["meta.json"])
-    state = np.load(io.BytesIO(sample["state.npy"]), allow_pickle=False).astype(np.float32)
-    action = np.load(io.BytesIO(sample["action.npy"]), allow_pickle=False).astype(np.float32)
-    if state.ndim != 2 or state.shape[1] != state_dim:
-        raise ValueError(f"sample {key}: state shape {state.shape}, expected [T, {state_dim}]")
-    if action.ndim != 2 or action.shape[1] != action_dim or len(action) != len(state):
-        raise ValueError(f"sample {key}: action shape {action.shape}, expected [{len(state)}, {action_dim}]")
-    if not (np.isfinite(state).all() and np.isfinite(action).all()):
-        raise ValueError(f"sample {key}: non-finite state/action values")
-    if "segments" not in meta:
-        meta["segments"] = [{"start": 0, "end": len(state), "instruction": meta.get("instruction", "")}]
-    return {"key": key, "meta": meta, "state": state, "action": action}
 
 
 class EpisodeWindowStream(IterableDataset):

@@ -82,7 +82,7 @@ class Suite:
             multi-robot policy.
         max_steps: the default env step limit of one episode (of one goal, for chains).
         generator: the `dit-data generate` source that writes this suite's demos (a name in
-            `data_tools.generate.GENERATORS`, or a generator module's dotted path), or None for none.
+            `dit_policy.data.generators.GENERATORS`, or a generator module's dotted path), or None for none.
         generate_defaults: the generator options this suite fixes (e.g. its task list), as argparse dests.
         default_max_concurrent: episodes in flight when the caller sets none (None: all of one evaluation).
         has_calvin_chains: whether the suite runs CALVIN-protocol chains (`EvalOptions.calvin_chains`).

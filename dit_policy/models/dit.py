@@ -1,12 +1,14 @@
 """The DiT denoiser trunk over action tokens, with AdaLN-Zero conditioning and cross-attention.
 
-Size presets are named factories in a registry (`dit_tiny`, `dit_s`, `dit_b`, `dit_l`); `build_dit` picks
-one by name and applies per-field overrides. A duplicate registration is an error.
+Size presets are named factories in a registry (`dit_tiny`, `dit_s`, `dit_b`, `dit_l`); `dit_dims` picks
+one by name and applies per-field overrides. A duplicate registration is an error. `DiTConfig` is the trunk's
+config schema (`policy.dit`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -15,8 +17,8 @@ from einops import rearrange
 from timm.layers import Mlp
 from torch import nn
 
-from dit_policy.config import MoEConfig
-from dit_policy.models.moe import MoEFFN, MoEStats, RoutingCache, expert_hidden
+from dit_policy.models.moe import MoEConfig, MoEFFN, MoEStats, RoutingCache, expert_hidden
+from dit_policy.schema import check as _check
 
 DIT_PRESETS: dict[str, Callable[[], dict]] = {}
 
@@ -60,6 +62,37 @@ def dit_dims(size: str, width: int | None = None, depth: int | None = None, head
     if dims["width"] % dims["heads"]:
         raise ValueError(f"DiT width {dims['width']} is not divisible by heads {dims['heads']}")
     return dims
+
+
+@dataclass
+class DiTConfig:
+    """Denoiser trunk. `size` picks a named preset; non-null fields override it.
+
+    Args:
+        size: preset name registered in dit_policy.models.dit (tiny | s | b | l).
+        width: token width d (null = preset).
+        depth: number of DiT blocks (null = preset).
+        heads: attention heads (null = preset).
+        mlp_ratio: FFN hidden width / d.
+        dropout: attention/FFN dropout.
+        moe: the optional mixture-of-experts FFN (off by default).
+    """
+
+    size: str = "s"
+    width: int | None = None
+    depth: int | None = None
+    heads: int | None = None
+    mlp_ratio: float = 4.0
+    dropout: float = 0.0
+    moe: MoEConfig = field(default_factory=MoEConfig)
+
+    def __post_init__(self) -> None:
+        if not self.moe.enabled:
+            return
+        if self.size in DIT_PRESETS:  # an unknown size is reported by the model with the valid names
+            depth = dit_dims(self.size, depth=self.depth)["depth"]
+            _check(self.moe.every <= depth, "policy.dit.moe.every",
+                   f"{self.moe.every} leaves no MoE layer in a {depth}-block trunk (must be <= depth)")
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:

@@ -45,6 +45,7 @@ from torch import nn
 from dit_policy.config import Config, ConfigError, PolicyConfig
 from dit_policy.data.normalize import Normalizer
 from dit_policy.models.dit import dit_dims
+from dit_policy.models.lora import merge_trunk_lora  # noqa: F401 - re-exported
 from dit_policy.models.moe import expert_hidden
 from dit_policy.models.policy import Policy, read_checkpoint
 from dit_policy.training.checkpoint import latest_checkpoint
@@ -263,30 +264,6 @@ def apply_mode(policy: Policy, mode: str, new: list[str], in_data: list[str], cr
             train = name in fresh or name.startswith(new_prefixes) or (
                 mode == "adapters_and_head" and name.startswith(HEAD_PREFIX))
         p.requires_grad_(train)
-
-
-def merge_trunk_lora(policy: nn.Module, sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """A state_dict with the trunk's LoRA folded into plain Linear weights: W + (alpha / r) B A.
-
-    `sd` may hold other values than the module (e.g. EMA weights); only the module's LoRA scaling is read.
-    Vision LoRA (policy.vision.lora_rank) is part of the plain policy and is left as it is.
-    """
-    from peft.tuners.lora import LoraLayer
-
-    out = dict(sd)
-    for name, m in policy.named_modules():
-        if not (name.startswith("trunk.") and isinstance(m, LoraLayer)):
-            continue
-        w = out.pop(f"{name}.base_layer.weight")  # (out, in)
-        delta = torch.zeros_like(w, dtype=torch.float32)
-        for adapter, scale in m.scaling.items():
-            a = out.pop(f"{name}.lora_A.{adapter}.weight").float()  # (r, in)
-            b = out.pop(f"{name}.lora_B.{adapter}.weight").float()  # (out, r)
-            delta += scale * (b @ a)  # (out, in)
-        out[f"{name}.weight"] = (w.float() + delta).to(w.dtype)
-        if f"{name}.base_layer.bias" in out:
-            out[f"{name}.bias"] = out.pop(f"{name}.base_layer.bias")
-    return out
 
 
 def param_groups(policy: nn.Module, lr: float, pretrained_lr_scale: float = 1.0) -> list[dict]:

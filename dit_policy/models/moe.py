@@ -26,13 +26,73 @@ batch with no gather / scatter, weighted by the router. It equals the uncached d
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from einops import rearrange
 from timm.layers import Mlp
 from torch import nn
 
-from dit_policy.config import MoEConfig
+from dit_policy.schema import check as _check
+
+ROUTERS = ("token", "noise")
+
+
+@dataclass
+class MoEConfig:
+    """The optional mixture-of-experts FFN of the DiT (`policy.dit.moe`); off unless `experts` > 0.
+
+    Args:
+        experts: routed experts per MoE layer (0 = off: every block keeps its dense FFN).
+        top_k: experts each token (token router) or sample (noise router) goes to; their softmax weights are
+            renormalized over the chosen k (with top_k = 1 the weight is 1, so the router then learns from
+            the balancing and z losses only).
+        every: the FFN of every `every`-th block is an MoE layer: blocks whose index i (from 0) has
+            i % every == every - 1 (every = 1: all blocks; every = 2 of 4 blocks: blocks 1 and 3).
+        router: token (Switch / Mixtral: a softmax over experts per token, from the token) | noise (MoDE: from
+            the diffusion-time embedding, so all tokens of a sample at one denoising step share their experts,
+            and inference computes the routing once per sample and step; see `cache`).
+        router_cond: noise router only: it sees the time embedding plus the pooled condition (the AdaLN input)
+            instead of the time embedding alone.
+        shared_expert: add a dense expert that every token always goes through (DeepSeek-MoE style).
+        expert_hidden: hidden width of each expert's MLP (null = int(width * mlp_ratio) // (top_k +
+            shared_expert), so the active FFN parameters per token equal the dense FFN's, up to the extra
+            output biases and the router).
+        aux_loss_coef: weight of the load-balancing loss E * sum_i f_i * P_i in the training loss.
+        z_loss_coef: weight of the router z-loss mean(logsumexp(logits)^2) in the training loss.
+        cache: noise router at inference: route once per sample and denoising step and run the chosen
+            experts densely on the whole batch (false = the generic per-token dispatch; same numbers).
+    """
+
+    experts: int = 0
+    top_k: int = 2
+    every: int = 2
+    router: str = "token"
+    router_cond: bool = False
+    shared_expert: bool = False
+    expert_hidden: int | None = None
+    aux_loss_coef: float = 0.01
+    z_loss_coef: float = 1e-3
+    cache: bool = True
+
+    def __post_init__(self) -> None:
+        key = "policy.dit.moe"
+        _check(self.experts == 0 or self.experts >= 2, f"{key}.experts", "must be 0 (off) or >= 2")
+        _check(self.router in ROUTERS, f"{key}.router", f"must be one of {ROUTERS}")
+        if self.experts == 0:
+            return
+        _check(1 <= self.top_k <= self.experts, f"{key}.top_k", f"must be in [1, experts={self.experts}]")
+        _check(self.every >= 1, f"{key}.every", "must be >= 1")
+        _check(not self.router_cond or self.router == "noise", f"{key}.router_cond",
+               "only applies to router=noise (a token router already sees the token)")
+        _check(self.expert_hidden is None or self.expert_hidden >= 1, f"{key}.expert_hidden", "must be >= 1")
+        _check(self.aux_loss_coef >= 0, f"{key}.aux_loss_coef", "must be >= 0")
+        _check(self.z_loss_coef >= 0, f"{key}.z_loss_coef", "must be >= 0")
+
+    @property
+    def enabled(self) -> bool:
+        return self.experts > 0
 
 
 def expert_hidden(dim: int, mlp_ratio: float, cfg: MoEConfig) -> int:

@@ -516,7 +516,7 @@ class Policy(nn.Module):
         path.mkdir(parents=True, exist_ok=True)
         sd = state_dict if state_dict is not None else self.state_dict()
         if any(k.startswith("trunk.") and ".lora_A." in k for k in sd):
-            from dit_policy.models.finetune import merge_trunk_lora  # local: finetune imports this module
+            from dit_policy.models.lora import merge_trunk_lora  # peft only when LoRA was used
 
             sd = merge_trunk_lora(self, sd)  # a LoRA fine-tune saves plain weights: from_pretrained needs no peft
         save_file({k: v.detach().cpu().contiguous() for k, v in sd.items()}, str(path / "model.safetensors"))

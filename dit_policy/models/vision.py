@@ -29,6 +29,8 @@ from timm.layers import BatchNormAct2d, GroupNormAct, freeze_batch_norm_2d
 from torch import nn
 from torch.nn.modules.batchnorm import _BatchNorm
 
+from dit_policy.schema import check
+
 log = logging.getLogger(__name__)
 
 FREEZE_MODES = ("none", "all", "all_but_last_stage")
@@ -47,9 +49,7 @@ class _CompiledBackbones(dict):
 
 
 def _check(ok: bool, key: str, msg: str) -> None:
-    # same one-line format as dit_policy.config.ConfigError (not imported: config.py will import this module)
-    if not ok:
-        raise ValueError(f"config key 'policy.vision.{key}': {msg}")
+    check(ok, f"policy.vision.{key}", msg)
 
 
 @dataclass

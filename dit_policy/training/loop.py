@@ -23,6 +23,7 @@ from tqdm.auto import tqdm
 
 from dit_policy.config import Config, ConfigError, to_yaml
 from dit_policy.data.mixture import build_stream, embodiments_and_normalizers, served_cameras
+from dit_policy.data.shard_format import load_manifest
 from dit_policy.data.stream import make_loader
 from dit_policy.models.policy import Policy
 from dit_policy.training import faults
@@ -57,16 +58,14 @@ def ensure_datasets(cfg: Config, accelerator: Accelerator) -> tuple[list[str], l
     """Roots, manifests and weights of the training data: `data.sources`, else `data.root`. `data.root` is
     generated first (MetaWorld demos, or OGBench scene play data) when absent and `data.generate.enabled`,
     also when it is one of the sources (e.g. a new robot's data co-trained with an old robot's)."""
-    from data_tools.shards import load_manifest
-
     root = Path(cfg.data.root)
     gen = cfg.data.generate
     in_use = not cfg.data.sources or any(Path(s.path) == root for s in cfg.data.sources)
     if in_use and accelerator.is_main_process and not (root / "manifest.json").is_file() and gen.enabled:
         t0 = time.time()
-        from data_tools.generate import generator
+        from dit_policy.data.generators import GENERATORS
 
-        generator(gen.source).from_config(root, gen)
+        GENERATORS.get(gen.source).from_config(root, gen)
         print(f"Generated {root} in {time.time() - t0:.1f} s", flush=True)
     accelerator.wait_for_everyone()
     if cfg.data.sources:
