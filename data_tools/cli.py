@@ -25,6 +25,7 @@ from data_tools.generate import GENERATORS, generator, generator_of
 from data_tools.generate import non_negative as _non_negative
 from data_tools.generate import positive as _positive
 from dit_policy.data.codecs import CODEC_IDS, DEFAULT_CODEC
+from dit_policy.errors import ReportedError, one_line
 
 
 def _positive_float(text: str) -> float:
@@ -152,8 +153,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "embed": _embed}
     try:
         code = handlers[args.command](args)
-    except (ValueError, FileNotFoundError, FileExistsError) as e:
-        raise SystemExit(f"dit-data: error: {e}") from None
+    except (ValueError, OSError, ReportedError) as e:  # FileNotFoundError, FileExistsError: OSErrors
+        raise SystemExit(f"dit-data: error: {one_line(e)}") from None
     except KeyboardInterrupt:
         raise SystemExit("dit-data: interrupted; nothing was written to the output directory") from None
     if code:

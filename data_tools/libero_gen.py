@@ -42,14 +42,13 @@ from data_tools.shards import (
 )
 from dit_policy.data import codecs
 from dit_policy.envs import libero_env as le
+from dit_policy.errors import GenerationError  # also <module>.GenerationError
 
 NAME = "libero"
 HELP = "LIBERO scripted experts (Panda; libero-object pick-and-place; state, optional cameras)"
 SUITES_WITH_EXPERT = ("libero-object",)
 
 
-class GenerationError(RuntimeError):
-    """The expert failed too often to yield the requested number of successful episodes."""
 
 
 @dataclass

@@ -57,13 +57,12 @@ from data_tools.shards import (
 from dit_policy.data import codecs
 from dit_policy.envs import metaworld_env as mw
 from dit_policy.envs.metaworld_wall import MODES, classify_route, normalized_entropy
+from dit_policy.errors import GenerationError  # also <module>.GenerationError
 
 CHUNK_EPISODES = 10  # episodes per work item; fixed so scheduling never depends on the worker count
 MAX_EPISODE_INDEX = 10_000  # episode_seed accepts indices below this
 
 
-class GenerationError(RuntimeError):
-    """A scripted expert failed too often to yield the requested number of successful episodes."""
 
 
 @dataclass

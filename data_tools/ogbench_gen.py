@@ -57,6 +57,7 @@ from data_tools.shards import (
 from dit_policy.data import codecs
 from dit_policy.envs import ogbench_env as og
 from dit_policy.envs import ogbench_oracle as oracle_mod
+from dit_policy.errors import GenerationError  # also <module>.GenerationError
 
 CHUNK_EPISODES = 4  # episode indices per work item; fixed so scheduling never depends on the worker count
 MAX_EPISODE_INDEX = 1_000_000
@@ -73,8 +74,6 @@ SUBTASK_WEIGHTS: dict[str, float] = {
 }
 
 
-class GenerationError(RuntimeError):
-    """The oracles failed too often to yield the requested number of episodes."""
 
 
 @dataclass

@@ -269,3 +269,4 @@ def test_a_killed_ddp_rank_ends_the_other_and_the_run_resumes(debug_overrides):
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert json.loads((run / "summary.json").read_text())["start_step"] == 2
     verify_checkpoint(run / "checkpoints" / "step_4")
+

@@ -239,3 +239,30 @@ def test_two_machines_on_one_host_run_the_slurm_launch(tmp_path, scale_root, ddp
     assert (summary["num_processes"], summary["num_machines"], summary["end_step"]) == (2, 2, STEPS)
     assert json.loads((ddp_run / "summary.json").read_text())["num_machines"] == 1
     assert (run / "checkpoints" / "step_4" / "train_state" / "rng_rank1.json").is_file()  # rank 1 saved its RNG
+
+
+@pytest.mark.slow
+def test_a_main_process_failure_before_a_barrier_reaches_the_other_machine(tmp_path, debug_data):
+    """Two machines (two launchers, one rank each, as srun starts them). Rank 0 refuses the run dir
+    (checkpoints there, no resume=true) before the ranks first meet: the other machine's launcher cannot see
+    that rank die, so rank 1 is told through the meeting itself and stops with its own one-line error. Before,
+    rank 1 sat in a barrier until rank 0's connection dropped, then crashed with a gloo traceback (measured)."""
+    common = [f"data.root={debug_data}", f"run_root={tmp_path / 'runs'}", "data.generate.enabled=false",
+              "name=taken", "train.steps=2", "train.threads=1"]
+    first = _run([sys.executable, "train.py", "--config", "configs/debug.yaml", *common])
+    assert first.returncode == 0, first.stderr[-3000:]
+    cmd = _slurm_command(tmp_path, GPUS_PER_NODE="1", MASTER_PORT=str(_free_port()))
+    args = shlex.split(cmd.stdout)
+    procs = [subprocess.Popen([sys.executable, "-m", "accelerate.commands.launch",
+                               *[node if a == "$SLURM_NODEID" else a for a in args[2:-1]], "train.py", "--config",
+                               "configs/debug.yaml", *common], cwd=REPO, env=_env(SLURM_NODEID=node),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for node in ("0", "1")]
+    try:
+        outs = [p.communicate(timeout=300) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    assert all(p.returncode != 0 for p in procs)
+    said = [[line for line in err.splitlines() if line.startswith("error: ")] for _, err in outs]
+    assert any("already holds checkpoints" in e and "main process" not in e for e in said[0]), outs[0][1][-3000:]
+    assert any(e.startswith("error: the main process failed: run dir") for e in said[1]), outs[1][1][-3000:]

@@ -21,6 +21,8 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from dit_policy.errors import RenderError
+
 _LIVE_RENDERERS: weakref.WeakSet = weakref.WeakSet()
 _atexit_hooked = False
 
@@ -97,7 +99,7 @@ class CameraRenderer:
         try:
             self._viewer = OffScreenViewer(model, data, size, size)
         except Exception as e:  # EGL/OSMesa missing or unusable: say what to do instead of a deep GL trace
-            raise RuntimeError(
+            raise RenderError(
                 f"offscreen rendering with MUJOCO_GL={os.environ.get('MUJOCO_GL')} failed "
                 f"({type(e).__name__}: {e}); install EGL (apt-get install libegl1) or set MUJOCO_GL=osmesa"
             ) from e

@@ -221,8 +221,18 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Console entry point (`dit-eval`): exits 0 on success, with a one-line message on bad input."""
-    run(argv)
+    """Console entry point (`dit-eval`): exits 0 on success, with a one-line message on bad input or a known
+    failure (an env worker that died, a renderer that cannot start, a full disk)."""
+    import os
+
+    from dit_policy.errors import ReportedError, one_line
+
+    try:
+        run(argv)
+    except (ReportedError, OSError) as e:
+        if os.environ.get("DIT_POLICY_DEBUG"):
+            raise
+        raise _error(one_line(e)) from None
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from dit_policy.envs.backend import EnvBackend
+from dit_policy.errors import ReportedError
 
 MAX_WORKER_ENVS = 64  # envs (idle + the reset's) past which a worker drops idle envs of unused tasks
 
@@ -37,7 +38,7 @@ View = tuple[str, int]  # (camera, size)
 Frames = dict[View, np.ndarray]  # (camera, size) -> uint8 [size, size, 3]
 
 
-class EnvWorkerError(RuntimeError):
+class EnvWorkerError(ReportedError):
     """An env worker process raised, died, or stopped answering."""
 
 

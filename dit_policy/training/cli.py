@@ -22,15 +22,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     config = args.config or (str(DEFAULT_CONFIG) if DEFAULT_CONFIG.is_file() else None)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from dit_policy.training.loop import TrainingError, train
+    from dit_policy.errors import ReportedError, one_line
+    from dit_policy.training.loop import train
 
     try:
         cfg = load_config(config, args.overrides)
         train(cfg)
-    except (ConfigError, TrainingError, FileNotFoundError, ValueError) as err:
+    except (ConfigError, ReportedError, OSError, ValueError) as err:  # FileNotFoundError is an OSError
         if os.environ.get("DIT_POLICY_DEBUG"):
             raise
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {one_line(err)}", file=sys.stderr)
         return 2
     return 0
 

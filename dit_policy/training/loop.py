@@ -25,6 +25,7 @@ from dit_policy.config import Config, ConfigError, to_yaml
 from dit_policy.data.mixture import build_stream, embodiments_and_normalizers, served_cameras
 from dit_policy.data.shard_format import load_manifest
 from dit_policy.data.stream import make_loader
+from dit_policy.errors import one_line
 from dit_policy.models.policy import Policy
 from dit_policy.training import faults
 from dit_policy.training.checkpoint import (
@@ -61,13 +62,17 @@ def ensure_datasets(cfg: Config, accelerator: Accelerator) -> tuple[list[str], l
     root = Path(cfg.data.root)
     gen = cfg.data.generate
     in_use = not cfg.data.sources or any(Path(s.path) == root for s in cfg.data.sources)
-    if in_use and accelerator.is_main_process and not (root / "manifest.json").is_file() and gen.enabled:
+
+    def generate() -> None:
+        if not in_use or (root / "manifest.json").is_file() or not gen.enabled:
+            return
         t0 = time.time()
         from dit_policy.data.generators import GENERATORS
 
         GENERATORS.get(gen.source).from_config(root, gen)
         print(f"Generated {root} in {time.time() - t0:.1f} s", flush=True)
-    accelerator.wait_for_everyone()
+
+    main_first(accelerator, generate)
     if cfg.data.sources:
         roots = [s.path for s in cfg.data.sources]
         weights = [s.weight for s in cfg.data.sources]
@@ -79,7 +84,8 @@ def ensure_datasets(cfg: Config, accelerator: Accelerator) -> tuple[list[str], l
 def prepare_run_dir(cfg: Config, accelerator: Accelerator) -> Path:
     """Create the run dir and write the resolved config before step 0; never clobbers saved checkpoints."""
     run_dir = cfg.run_dir
-    if accelerator.is_main_process:
+
+    def prepare() -> None:
         old = [p.name for p in (run_dir / "checkpoints").glob("step_*")
                if p.is_dir() and not (p / "manifest.json").is_file()]
         if old and not list_checkpoints(run_dir):
@@ -90,8 +96,29 @@ def prepare_run_dir(cfg: Config, accelerator: Accelerator) -> Path:
                                 f"or name=<new name> to start a fresh run")
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.yaml").write_text(to_yaml(cfg))
-    accelerator.wait_for_everyone()
+
+    main_first(accelerator, prepare)
     return run_dir
+
+
+def main_first(accelerator: Accelerator, work) -> None:
+    """`work()` on the main process only, then every rank meets (where a barrier stood): a failure of the
+    main process reaches the other ranks as one TrainingError instead of leaving them waiting for a process
+    that is gone, and the main process raises its own error."""
+    error = None
+    if accelerator.is_main_process:
+        try:
+            work()
+        except Exception as err:  # noqa: BLE001 - re-raised below, after the others were told
+            error = err
+    if accelerator.num_processes > 1:
+        from accelerate.utils import broadcast_object_list
+
+        said = broadcast_object_list([one_line(error) if error is not None else None], from_process=0)[0]
+        if said is not None and error is None:
+            raise TrainingError(f"the main process failed: {said}")
+    if error is not None:
+        raise error
 
 
 def check_eval(cfg: Config) -> None:
