@@ -154,6 +154,17 @@ def test_failing_disk_write_keeps_earlier_checkpoints(debug_overrides, monkeypat
     assert (ckpts / "last").resolve().name == "step_2" and not list(ckpts.glob(".tmp*"))
 
 
+def test_an_os_error_is_one_line_from_the_cli(debug_overrides, tmp_path):
+    """An OSError (here: a run root below a plain file, so the run dir cannot be made) ends as one line."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    over = [o for o in debug_overrides if not o.startswith("run_root=")] + [f"run_root={blocker / 'runs'}"]
+    proc = cli(over + ["name=os"])
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = [line for line in proc.stderr.strip().splitlines() if not line.startswith("train:")]
+    assert len(lines) == 1 and lines[0].startswith("error: [Errno") and "a_file" in lines[0], proc.stderr
+
+
 def test_nan_batch_stops_naming_step_and_keys_and_keeps_the_checkpoint(debug_overrides, monkeypatch):
     cfg = load_config(DEBUG, debug_overrides + ["name=nan_batch"])
     monkeypatch.setenv("DIT_POLICY_FAULT", "nan@batch_2")
