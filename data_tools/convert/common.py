@@ -73,6 +73,20 @@ def parse_key_overrides(pairs: Sequence[str]) -> dict[str, str]:
     return out
 
 
+def start(src: str | Path, opts: ConvertOptions, defaults: Mapping[str, str],
+          unit: str = "data key") -> tuple[Path, dict[str, str], list[str]]:
+    """What `open_source` starts with: (src as a Path, the key map, the state keys), after checking that the
+    source exists and `--key state=` names at least one `unit`."""
+    src = Path(src)
+    if not src.exists():
+        raise ConvertError(src, None, "does not exist")
+    keys = opts.key_map(defaults)
+    state_keys = camera_list(keys["state"])
+    if not state_keys:
+        raise ValueError(f"--key state= needs at least one {unit}")
+    return src, keys, state_keys
+
+
 def camera_list(value: str | None) -> list[str]:
     """A comma-separated key-map value -> its names (empty string or None -> no cameras)."""
     return [c.strip() for c in (value or "").split(",") if c.strip()]

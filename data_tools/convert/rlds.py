@@ -51,6 +51,7 @@ from data_tools.convert.common import (
     one_line,
     rows,
     segment_meta,
+    start,
 )
 from data_tools.shards import Episode
 from dit_policy.data import codecs
@@ -176,13 +177,7 @@ def open_source(src: Path, opts: ConvertOptions) -> Source:
     """Check every file's framing and the first episode's keys and shapes; return the lazy source."""
     import tfrecord
 
-    src = Path(src)
-    if not src.exists():
-        raise ConvertError(src, None, "does not exist")
-    keys = opts.key_map(DEFAULT_KEYS)
-    state_keys = camera_list(keys["state"])
-    if not state_keys:
-        raise ValueError("--key state= needs at least one step key")
+    src, keys, state_keys = start(src, opts, DEFAULT_KEYS, "step key")
     files = _files(src)
     records = [(path, index) for path in files for index, _, _ in _records(path, check_data=False)]
     if not records:

@@ -45,6 +45,7 @@ from data_tools.convert.common import (
     one_line,
     rows,
     segment_meta,
+    start,
 )
 from data_tools.shards import Episode
 from dit_policy.data import codecs
@@ -126,13 +127,7 @@ def open_source(src: Path, opts: ConvertOptions) -> Source:
     """Check the arrays' shapes and the episode ends (nothing else is read yet); return the lazy source."""
     import zarr
 
-    src = Path(src)
-    if not src.exists():
-        raise ConvertError(src, None, "does not exist")
-    keys = opts.key_map(DEFAULT_KEYS)
-    state_keys = camera_list(keys["state"])
-    if not state_keys:
-        raise ValueError("--key state= needs at least one data key")
+    src, keys, state_keys = start(src, opts, DEFAULT_KEYS)
     cameras = list(dict.fromkeys(camera_list(keys["cameras"])))  # each camera once
     store = _Store(src)
     try:
