@@ -317,8 +317,8 @@ def test_trunk_of_another_size_names_the_key_and_tensor(setup, tmp_path):
         build_finetune_policy(cfg, *_data(cfg), cfg.run_dir)
     assert "\n" not in str(err.value)
     # a checkpoint whose weights do not fit its own config: the tensor and both shapes are named
-    bad = tmp_path / "bad_ckpt"
-    shutil.copytree(setup["ckpt"], bad, ignore=shutil.ignore_patterns("train_state"))
+    bad = tmp_path / "bad_ckpt"  # an export edited by hand (no manifest: its hashes would refuse the edit)
+    shutil.copytree(setup["ckpt"], bad, ignore=shutil.ignore_patterns("train_state", "manifest.json"))
     sd = load_file(str(bad / "model.safetensors"))
     sd["trunk.pos"] = torch.zeros(1, 8, 48)
     save_file(sd, str(bad / "model.safetensors"))
@@ -343,6 +343,11 @@ def test_missing_or_corrupt_init_from_is_one_line(setup, tmp_path):
     corrupt = tmp_path / "corrupt"
     shutil.copytree(setup["ckpt"], corrupt, ignore=shutil.ignore_patterns("train_state"))
     (corrupt / "model.safetensors").write_bytes(b"\0garbage" * 10)
+    # a training checkpoint's manifest catches it first (its sha256 / size) ...
+    with pytest.raises(ValueError, match=f"init_from: checkpoint file {corrupt}/model.safetensors is torn") as err:
+        train(_cfg(setup, tmp_path, "corrupt", f"init_from={corrupt}"))
+    assert "\n" not in str(err.value)
+    (corrupt / "manifest.json").unlink()  # ... and an export (no manifest) is caught by the reader
     with pytest.raises(ValueError, match=f"init_from: corrupt checkpoint file {corrupt}") as err:
         train(_cfg(setup, tmp_path, "corrupt", f"init_from={corrupt}"))
     assert "\n" not in str(err.value)

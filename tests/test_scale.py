@@ -212,7 +212,9 @@ def test_two_machines_on_one_host_run_the_slurm_launch(tmp_path, scale_root, ddp
     assert cmd.returncode == 0, cmd.stderr
     args = shlex.split(cmd.stdout)
     assert args[:2] == ["accelerate", "launch"] and args[-1] == "train.py"
-    entry = [*PROBE, f"run_root={root}", "name=two_machines", *data]  # train.py, wrapped to record the ranks
+    # train.py, wrapped to record the ranks; multi_node.yaml says bf16, which now sticks: the config's fp32
+    # beats it here, so that the run compares with the fp32 one-machine run below to the bit
+    entry = [*PROBE, f"run_root={root}", "name=two_machines", "train.mixed_precision=no", *data]
     procs = []
     for node in ("0", "1"):
         argv = [sys.executable, "-m", "accelerate.commands.launch",
