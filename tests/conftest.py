@@ -50,7 +50,9 @@ def busy_core():
     import subprocess
     import sys
 
-    proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    # it spins until its parent is gone, so a killed pytest does not leave it eating a core
+    spin = "import os\nparent = os.getppid()\nwhile os.getppid() == parent:\n    pass\n"
+    proc = subprocess.Popen([sys.executable, "-c", spin])
     try:
         yield proc
     finally:
