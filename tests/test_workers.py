@@ -42,14 +42,15 @@ def test_death_inside_the_step_code_is_one_line():
     assert not batches._workers[0].is_alive()
 
 
-def test_death_seen_by_next_is_one_line():
+def test_death_while_drawing_batches_is_one_line():
+    """The worker dies while the loop draws batches: next() or torch's handler, whichever sees it first (a
+    race: both must end the same way, and nothing outside the guard may wait on the dead worker)."""
     batches = _loader()
     next(batches)
-    os.kill(batches._workers[0].pid, signal.SIGKILL)
-    batches._workers[0].join(timeout=10)
     with pytest.raises(WorkerDied, match="died at step 3"):
         with guard(batches, lambda: 3):
-            for _ in range(10_000):  # buffered batches first, then the loader notices
+            os.kill(batches._workers[0].pid, signal.SIGKILL)
+            for _ in range(100_000):  # buffered batches first, then the loader notices
                 next(batches)
 
 
