@@ -179,10 +179,12 @@ def open_source(src: Path, opts: ConvertOptions) -> Source:
 
     src, keys, state_keys = start(src, opts, DEFAULT_KEYS, "step key")
     files = _files(src)
-    records = [(path, index) for path in files for index, _, _ in _records(path, check_data=False)]
-    if not records:
+    per_file = [sum(1 for _ in _records(path, check_data=False)) for path in files]  # framing checked
+    total = sum(per_file)
+    if not total:
         raise ConvertError(src, None, "holds no records")
-    path0, (index0, _, data0) = files[0], next(_records(files[0]))
+    path0 = files[next(i for i, n in enumerate(per_file) if n)]  # the first file with a record
+    index0, _, data0 = next(_records(path0))
     first = _features(path0, index0, data0)
     length0 = _length(path0, index0, first, keys)
     cameras = list(dict.fromkeys(camera_list(keys["cameras"])))
@@ -214,12 +216,12 @@ def open_source(src: Path, opts: ConvertOptions) -> Source:
         "cameras": [camera_spec(n, np.empty((0, *sizes[c], 3), np.uint8), opts.codec)
                     for n, c in zip(cam_names, cameras)],
     }
-    count = min(len(records), opts.limit) if opts.limit else len(records)
+    count = min(total, opts.limit) if opts.limit else total
     tasks: list[str] = []  # filled while the episodes stream: write_dataset reads them at the end
     instructions: dict[str, dict[str, list[str]]] = {}
     provenance = {"tfrecord_version": getattr(tfrecord, "__version__", "?"),
                   "key_map": {**keys, "cameras": ",".join(cameras)}, "source_files": len(files),
-                  "source_episodes": len(records)}
+                  "source_episodes": total}
 
     def episodes() -> Iterator[Episode]:
         done = 0
