@@ -1,8 +1,9 @@
 # LIBERO libero-object on states (needs the extra: pip install -e ".[libero]"):
 #   accelerate launch train.py --config configs/libero_object.yaml
 # Generates 30 successful scripted-expert demos per task into data/libero_object if absent (fresh layouts from
-# LIBERO's placement sampler, never one of the 50 init states the evaluation uses), with the named object's and
-# the basket's poses in the state (22-D "panda_libero_objects"), trains a language-conditioned state-only DiT,
+# LIBERO's placement sampler, never one of the 50 init states the evaluation uses), with every object of the
+# scene in the state in a task-independent order (264-D "panda_libero_scene": only the instruction says which
+# object to pick), trains a language-conditioned state-only DiT,
 # then evaluates the EMA weights on LIBERO's own init states 0..19 of each task (280-step limit, LIBERO's
 # success check) with LIBERO's instructions and held-out paraphrases.
 name: libero_object
@@ -16,7 +17,7 @@ data:
     source: libero
     suite: libero-object
     episodes_per_task: 30
-    with_objects: true
+    state_layout: scene
     workers: 2
 policy:
   type: dit

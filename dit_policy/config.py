@@ -51,8 +51,9 @@ class GenerateConfig:
         codec: frame codec of the cameras (h264 | jpeg | png).
         episodes: ogbench: play episodes (chains of `subtasks_per_episode` subtasks) to write.
         subtasks_per_episode: ogbench: subtasks chained per episode.
-        with_objects: libero: add the named object's and the basket's poses to the state (22-D
-            "panda_libero_objects", what a state-only policy needs) instead of the 8-D proprio state.
+        state_layout: libero: proprio (8-D, as LIBERO's own datasets) | scene (+ every object and fixture of
+            the scene in a task-independent order, "panda_libero_scene": what a state-only policy needs) |
+            privileged (+ the task's goal objects, "panda_libero_privileged"; for comparison only).
     """
 
     enabled: bool = False
@@ -67,10 +68,12 @@ class GenerateConfig:
     codec: str = "h264"
     episodes: int = 100
     subtasks_per_episode: int = 4
-    with_objects: bool = False
+    state_layout: str = "proprio"
 
     def __post_init__(self) -> None:
-        _check(not self.with_objects or self.source == "libero", "data.generate.with_objects",
+        _check(self.state_layout in ("proprio", "scene", "privileged"), "data.generate.state_layout",
+               "must be proprio, scene or privileged")
+        _check(self.state_layout == "proprio" or self.source == "libero", "data.generate.state_layout",
                "is a libero option (source: libero)")
         _check(self.source in GENERATORS, "data.generate.source", f"must be one of {GENERATORS.names()}")
         _check(self.episodes >= 1, "data.generate.episodes", "must be >= 1")

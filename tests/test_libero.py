@@ -1,7 +1,8 @@
 """LIBERO: the libero-object suite's protocol (init states for evaluation, sampled layouts for demos, disjoint),
 its paraphrases, the embodiment spec shared by `dit-data convert hdf5` of LIBERO's datasets and by generated
-demos, and (with the `libero` extra) the env backend: reset to an init state, state layout, stepping, LIBERO's
-success check, upright cameras, and one generated demo."""
+demos, and (with the `libero` extra) the env backend: reset to an init state, the state layouts (the
+task-independent scene layout gives two tasks of one scene the same state), stepping, LIBERO's success check,
+upright cameras, and one generated demo."""
 
 from __future__ import annotations
 
@@ -85,11 +86,17 @@ def test_converted_libero_hdf5_gets_the_env_spec_upright_cameras(tmp_path: Path)
     assert other["embodiment"]["name"] == "mine" and "agentview_rgb" in [c["name"] for c in other["embodiment"]["cameras"]]
 
 
-def test_object_state_spec_extends_the_proprio_spec() -> None:
-    plain, objects = le.embodiment(False), le.embodiment(True)
+def test_state_layouts_extend_the_proprio_spec_each_under_its_own_name() -> None:
+    plain, scene, privileged = (le.embodiment(lay) for lay in ("proprio", "scene", "privileged"))
     assert plain["state_dim"] == 8 and plain["action_dim"] == 7 and plain["name"] == "panda_libero"
-    assert objects["state_names"][:8] == plain["state_names"] and objects["state_dim"] == 8 + 7 * 2
-    assert objects["name"] != plain["name"]  # a policy cannot mix the two layouts by accident
+    assert scene["state_names"][:8] == privileged["state_names"][:8] == plain["state_names"]
+    n_slots = len(le.SCENE_OBJECTS) + len(le.SCENE_FIXTURES)
+    assert scene["state_dim"] == 8 + 8 * n_slots + len(le.SCENE_JOINTS) and privileged["state_dim"] == 8 + 7 * 2
+    assert len({plain["name"], scene["name"], privileged["name"]}) == 3  # a policy cannot mix layouts by accident
+    assert "privileged" in privileged["name"] and le.layout_of(scene["name"]) == "scene"
+    assert list(le.SCENE_OBJECTS) == sorted(le.SCENE_OBJECTS) and list(le.SCENE_JOINTS) == sorted(le.SCENE_JOINTS)
+    with pytest.raises(ValueError, match="state layout 'objects'"):
+        le.embodiment("objects")
 
 
 def test_generate_by_suite_name_fixes_the_suite() -> None:
@@ -105,7 +112,7 @@ def test_generate_by_suite_name_fixes_the_suite() -> None:
 @pytest.fixture(scope="module")
 def lenv():
     _libero()
-    env = le.make_env(SUITE, TASK, with_objects=True, raw_cameras=True, image_size=64)
+    env = le.make_env(SUITE, TASK, "privileged", raw_cameras=True, image_size=64)
     yield env
     env.env.close()
 
@@ -120,7 +127,7 @@ def test_reset_to_an_init_state_layout_step_and_success(lenv) -> None:
     state = le.reset(lenv, 3)
     assert state.shape == (22,) and state.dtype == np.float32
     np.testing.assert_allclose(state[:3], lenv.obs["robot0_eef_pos"], atol=1e-6)
-    obj, basket = lenv.objects
+    obj, basket = lenv.objects_of_interest
     assert (obj, basket) == ("alphabet_soup_1", "basket_1")
     np.testing.assert_allclose(state[8:11], lenv.obs[f"{obj}_pos"], atol=1e-6)
     np.testing.assert_allclose(state[15:18], lenv.obs[f"{basket}_pos"], atol=1e-6)
@@ -171,12 +178,14 @@ def test_generate_keeps_successful_expert_demos(tmp_path: Path) -> None:
     from data_tools.libero_gen import generate_libero
 
     manifest = generate_libero(tmp_path / "d", SUITE, episodes_per_task=1, tasks=[TASK], extra_steps=0,
-                               progress=False)
+                               state="scene", progress=False)
     _, episodes = read_dataset(tmp_path / "d")
-    assert manifest["embodiment"]["name"] == "panda_libero" and manifest["num_episodes"] == 1
+    assert manifest["embodiment"]["name"] == "panda_libero_scene" and manifest["num_episodes"] == 1
     ep = next(iter(episodes.values()))
     assert ep["meta"]["seed"] >= le.TRAIN_SEED_BASE and ep["meta"]["success_step"] == len(ep["action"]) - 1
-    assert ep["state"].shape[1] == 8 and ep["action"].shape[1] == 7 and np.abs(ep["action"]).max() <= 1.0
+    assert ep["state"].shape[1] == le.embodiment("scene")["state_dim"] and ep["action"].shape[1] == 7
+    can, basket = (le.scene_pose(ep["state"][-1], n)[0] for n in ("alphabet_soup_1", "basket_1"))
+    assert np.linalg.norm(can[:2] - basket[:2]) < 0.1  # the scene state saw the can end up in the basket and np.abs(ep["action"]).max() <= 1.0
     assert json.loads(json.dumps(manifest["instructions"]))[TASK]["heldout"] == list(
         get_suite(SUITE).instructions(TASK)[1])
 
@@ -189,9 +198,12 @@ def test_the_suite_evaluates_a_policy_on_the_state_layout_it_serves() -> None:
             self.embodiment_names = list(names)
 
     assert suite.policy_embodiment(Serves("panda_libero"))["state_dim"] == 8
-    assert suite.policy_embodiment(Serves("panda_libero_objects"))["state_dim"] == 22
-    assert suite.policy_embodiment(Serves("panda_libero", "panda_libero_objects"))["name"] == "panda_libero"
-    assert suite.policy_embodiment(suite.expert())["name"] == "panda_libero_objects"
+    assert suite.policy_embodiment(Serves("panda_libero_privileged"))["state_dim"] == 22
+    assert suite.policy_embodiment(Serves("panda_libero_scene"))["name"] == "panda_libero_scene"
+    assert suite.policy_embodiment(Serves("panda_libero", "panda_libero_scene"))["name"] == "panda_libero"
+    assert suite.policy_embodiment(Serves("panda_libero_privileged", "panda_libero_scene"))["name"] == (
+        "panda_libero_scene")  # the privileged layout only when nothing else is served
+    assert suite.policy_embodiment(suite.expert())["name"] == "panda_libero_scene"
     assert get_suite("metaworld-mt10").policy_embodiment(Serves("x")) is get_suite("metaworld-mt10").embodiment
 
 
@@ -207,9 +219,69 @@ def test_a_worker_env_is_re_aimed_at_another_task_and_its_renderer_follows() -> 
         before = renderer.render()["agentview"]
         backend.retarget(lenv, other)
         state = backend.reset(lenv, 0)
-        assert lenv.task == other and lenv.objects[0] == "cream_cheese_1" and state.shape == (8,)
+        assert lenv.task == other and lenv.objects_of_interest[0] == "cream_cheese_1" and state.shape == (8,)
         after = renderer.render()["agentview"]  # rebuilt on the new scene
         assert after.shape == (32, 32, 3) and np.abs(after.astype(float) - before).mean() > 1.0
         renderer.close()
     finally:
         lenv.env.close()
+
+
+def test_the_scene_vocabulary_covers_every_object_and_fixture_of_the_four_suites() -> None:
+    _libero()
+    import os
+
+    from libero.libero import get_libero_path
+    from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+    seen: set[str] = set()
+    for suite in le.SUITES:
+        bench = le._benchmark(suite)
+        for i in range(bench.n_tasks):
+            info = bench.get_task(i)
+            problem = robosuite_parse_problem(os.path.join(get_libero_path("bddl_files"), info.problem_folder,
+                                                           info.bddl_file))
+            for group in ("objects", "fixtures"):
+                seen |= {n for names in problem[group].values() for n in names}
+    seen.discard("main_table")  # the arena's table, the same in every scene
+    seen -= {"kitchen_table", "living_room_table", "study_table", "floor"}
+    assert seen == set(le.SCENE_OBJECTS) | set(le.SCENE_FIXTURES)
+
+
+def test_two_tasks_of_one_scene_give_the_same_scene_state_for_the_same_layout() -> None:
+    """libero-goal's tasks share one scene: the scene state of one layout must not say which task is asked."""
+    _libero()
+    tasks = [t for t, _ in le.suite_tasks("libero-goal")]
+    drawer, stove = tasks[0], tasks[7]  # open the middle drawer; turn on the stove: other goal objects
+    a, b = le.make_env("libero-goal", drawer, "scene"), le.make_env("libero-goal", stove, "scene")
+    try:
+        assert a.objects_of_interest != b.objects_of_interest and a.unperceived == b.unperceived == []
+        # LIBERO's init states hold the free objects and joints; the fixtures are re-placed at every reset
+        # (~1 cm apart between two resets), so B's fixtures are moved to A's for the same layout
+        a.env.reset()
+        b.env.reset()
+        model_a, model_b = a.env.sim.model, b.env.sim.model
+        for name in a.env.env.fixtures_dict:
+            ida, idb = (m.body_name2id(a.env.env.fixtures_dict[name].root_body) for m in (model_a, model_b))
+            model_b.body_pos[idb], model_b.body_quat[idb] = model_a.body_pos[ida], model_a.body_quat[ida]
+        states = []
+        for lenv in (a, b):
+            lenv.obs = lenv.env.set_init_state(a.init_states[5])  # task A's layout in both envs
+            states.append(le.state_of(lenv))
+        np.testing.assert_allclose(states[0], states[1], atol=1e-6)
+        bowl, q = le.scene_pose(states[0], "akita_black_bowl_1")
+        np.testing.assert_allclose(bowl, a.obs["akita_black_bowl_1_pos"], atol=1e-6)
+        np.testing.assert_allclose(np.abs(q @ a.obs["akita_black_bowl_1_quat"]), 1.0, atol=1e-6)
+        with pytest.raises(ValueError, match="'basket_1' is not in this scene"):
+            le.scene_pose(states[0], "basket_1")
+        a.obs = a.env.set_init_state(a.init_states[6])  # another layout, another state
+        assert np.abs(le.state_of(a) - states[0]).max() > 1e-3
+        # the middle drawer's joint is in the state: open it by hand and the state follows
+        sim = a.env.sim
+        sim.data.set_joint_qpos("wooden_cabinet_1_middle_level", -0.1)
+        sim.forward()
+        k = le.SCENE_STATE_NAMES.index("wooden_cabinet_1_middle_level_qpos")
+        assert abs(le.scene_state(a)[k] + 0.1) < 1e-6
+    finally:
+        a.env.close()
+        b.env.close()

@@ -16,11 +16,19 @@ Reset seeds (the runner's `Episode.seed`, the backend's `reset(env, seed)`):
 After either, SETTLE_STEPS no-op steps (zero motion, gripper open; openpi waits 10) let the objects settle; they
 do not count against the step limit (`MAX_STEPS`: openpi's 220 / 280 / 300 / 520).
 
-Observations (`state_of`): the flat state of `embodiment(with_objects)`, float32:
-  eef pos (3), eef orientation as axis-angle (3), gripper finger qpos (2)   = LIBERO's hdf5 obs ee_pos, ee_ori,
-                                                                              gripper_states (and openpi's)
-  with_objects: + pos (3) and quat (4, x y z w) of each of the task's objects of interest (LIBERO's
-  `obj_of_interest`, e.g. the named object then the basket), OBJECTS_OF_INTEREST of them (zero-padded).
+Observations (`state_of`): the flat float32 state of `embodiment(layout)`, one of STATE_LAYOUTS:
+  proprio     eef pos (3), eef orientation as axis-angle (3), gripper finger qpos (2)   = LIBERO's hdf5 obs
+              ee_pos, ee_ori, gripper_states (and openpi's); embodiment "panda_libero"
+  scene       proprio + the scene, task-independent: one slot per name of SCENE_OBJECTS and SCENE_FIXTURES
+              (every movable object and fixture of the four suites, sorted by LIBERO instance name), each
+              [present, x, y, z, qx, qy, qz, qw] (zeros when the scene lacks it), then the qpos of every
+              articulated fixture joint of SCENE_JOINTS (drawers, stove knob, microwave door; 0 when absent).
+              Two tasks of one scene give the same state for the same layout: only the instruction says which
+              task it is. Embodiment "panda_libero_scene" (8 + 8 * 31 + 8 = 264-D), the same in all suites.
+  privileged  proprio + pos (3) and quat (4) of the task's objects of interest (LIBERO's `obj_of_interest`,
+              derived from the bddl goal: the named object, then the basket), OBJECTS_OF_INTEREST of them,
+              zero-padded. It tells the policy which object to handle, which no real robot is told; kept only
+              for comparison, under the name "panda_libero_privileged".
 Success is LIBERO's own check (`env.check_success()`, the bddl goal).
 
 Cameras: "agentview" and "robot0_eye_in_hand", rendered only on request (`make_renderer`) through one robosuite
@@ -51,15 +59,38 @@ TRAIN_SEED_BASE = 1_000_000
 CAMERAS: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
 RAW_FIX = "flip"  # what turns a raw LIBERO frame upright: reverse the rows
 OBJECTS_OF_INTEREST = 2
+STATE_LAYOUTS: tuple[str, ...] = ("proprio", "scene", "privileged")
+# The scene vocabulary of the "scene" layout: every movable object, fixture and articulated fixture joint of
+# libero-object, -spatial, -goal and -10, by LIBERO instance name (tests check it covers the four suites).
+# Objects outside it (e.g. a LIBERO-PRO distractor) are not perceived: `LiberoEnv.unperceived` lists them.
+SCENE_OBJECTS: tuple[str, ...] = (
+    "akita_black_bowl_1", "akita_black_bowl_2", "alphabet_soup_1", "basket_1", "bbq_sauce_1", "black_book_1",
+    "butter_1", "chefmate_8_frypan_1", "chocolate_pudding_1", "cookies_1", "cream_cheese_1",
+    "glazed_rim_porcelain_ramekin_1", "ketchup_1", "milk_1", "moka_pot_1", "moka_pot_2", "orange_juice_1",
+    "plate_1", "plate_2", "porcelain_mug_1", "red_coffee_mug_1", "salad_dressing_1", "tomato_sauce_1",
+    "white_yellow_mug_1", "wine_bottle_1",
+)
+SCENE_FIXTURES: tuple[str, ...] = (
+    "desk_caddy_1", "flat_stove_1", "microwave_1", "white_cabinet_1", "wine_rack_1", "wooden_cabinet_1",
+)
+SCENE_JOINTS: tuple[str, ...] = (
+    "flat_stove_1_button", "microwave_1_microjoint", "white_cabinet_1_bottom_level",
+    "white_cabinet_1_middle_level", "white_cabinet_1_top_level", "wooden_cabinet_1_bottom_level",
+    "wooden_cabinet_1_middle_level", "wooden_cabinet_1_top_level",
+)
+SLOT = ("present", "x", "y", "z", "qx", "qy", "qz", "qw")
 NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], np.float32)  # no motion, gripper open
 
 STATE_NAMES: list[str] = (
     [f"ee_{a}" for a in "xyz"] + [f"ee_aa_{a}" for a in "xyz"] + ["gripper_left", "gripper_right"]
 )
-OBJECT_STATE_NAMES: list[str] = [
-    f"obj{k}_{p}" for k in range(OBJECTS_OF_INTEREST)
+PRIVILEGED_STATE_NAMES: list[str] = [
+    f"goal_obj{k}_{p}" for k in range(OBJECTS_OF_INTEREST)
     for p in ("x", "y", "z", "qx", "qy", "qz", "qw")
 ]
+SCENE_STATE_NAMES: list[str] = (
+    [f"{name}_{p}" for name in SCENE_OBJECTS + SCENE_FIXTURES for p in SLOT] + [f"{j}_qpos" for j in SCENE_JOINTS]
+)
 ACTION_NAMES: list[str] = ["delta_x", "delta_y", "delta_z", "delta_rx", "delta_ry", "delta_rz", "gripper"]
 EMBODIMENT_NAME = "panda_libero"
 
@@ -77,13 +108,24 @@ EMBODIMENT: dict = {
 }
 
 
-def embodiment(with_objects: bool = False) -> dict:
-    """The Panda/LIBERO embodiment spec; `with_objects` appends the objects of interest to the state (its own
-    name, since a policy must not mix the two state layouts)."""
-    if not with_objects:
-        return {**EMBODIMENT, "state_names": list(STATE_NAMES)}
-    names = STATE_NAMES + OBJECT_STATE_NAMES
-    return {**EMBODIMENT, "name": f"{EMBODIMENT_NAME}_objects", "state_dim": len(names), "state_names": names}
+def check_layout(layout: str) -> str:
+    if layout not in STATE_LAYOUTS:
+        raise ValueError(f"unknown LIBERO state layout '{layout}', expected one of {list(STATE_LAYOUTS)}")
+    return layout
+
+
+def embodiment(layout: str = "proprio") -> dict:
+    """The Panda/LIBERO embodiment spec of state `layout` (each its own name, since a policy must not mix
+    state layouts)."""
+    extra = {"proprio": [], "scene": SCENE_STATE_NAMES, "privileged": PRIVILEGED_STATE_NAMES}[check_layout(layout)]
+    names = STATE_NAMES + extra
+    name = EMBODIMENT_NAME if layout == "proprio" else f"{EMBODIMENT_NAME}_{layout}"
+    return {**EMBODIMENT, "name": name, "state_dim": len(names), "state_names": names}
+
+
+def layout_of(embodiment_name: str) -> str | None:
+    """The state layout whose embodiment is named `embodiment_name` (None for another robot)."""
+    return next((lay for lay in STATE_LAYOUTS if embodiment(lay)["name"] == embodiment_name), None)
 
 
 def check_suite(suite: str) -> str:
@@ -128,16 +170,25 @@ class LiberoEnv:
     instruction: str
     env: Any
     init_states: np.ndarray  # (50, n_sim)
-    with_objects: bool
+    layout: str = "proprio"
     obs: dict | None = None
+    scene_index: Any = None  # the "scene" layout's sim addresses, built on first use (`_scene_index`)
 
     @property
-    def objects(self) -> list[str]:
-        """The task's objects of interest, LIBERO's `obj_of_interest` (e.g. [named object, basket])."""
+    def objects_of_interest(self) -> list[str]:
+        """The task's objects of interest, LIBERO's `obj_of_interest` (e.g. [named object, basket]): derived
+        from the task's goal, so only experts and the privileged layout read it."""
         return list(self.env.env.obj_of_interest)[:OBJECTS_OF_INTEREST]
 
+    @property
+    def unperceived(self) -> list[str]:
+        """Objects and fixtures of this scene outside the scene vocabulary (absent from "scene" states)."""
+        e = self.env.env
+        known = set(SCENE_OBJECTS) | set(SCENE_FIXTURES)
+        return sorted(n for n in (*e.objects_dict, *e.fixtures_dict) if n not in known)
 
-def make_env(suite: str, task: str, with_objects: bool = False, raw_cameras: bool = False,
+
+def make_env(suite: str, task: str, layout: str = "proprio", raw_cameras: bool = False,
              image_size: int = 128) -> LiberoEnv:
     """Build `task` (a LIBERO task name) of `suite`. `raw_cameras` also puts robosuite's own (upside-down)
     camera frames in the observations, as LIBERO's evaluation scripts see them (tests compare against it)."""
@@ -160,7 +211,36 @@ def make_env(suite: str, task: str, with_objects: bool = False, raw_cameras: boo
         camera_widths=image_size,
         hard_reset=False,  # keep one MjSim (and its render context) across resets; init states set it fully
     )
-    return LiberoEnv(suite, task, info.language, env, np.asarray(bench.get_task_init_states(k)), with_objects)
+    return LiberoEnv(suite, task, info.language, env, np.asarray(bench.get_task_init_states(k)),
+                     check_layout(layout))
+
+
+def _scene_index(lenv: LiberoEnv) -> tuple[list, list]:
+    """([(slot, root body id)] of the scene's known objects and fixtures, [(joint slot, qpos address)])."""
+    e, model = lenv.env.env, lenv.env.sim.model
+    bodies = {**e.objects_dict, **e.fixtures_dict}
+    slots = [(k, model.body_name2id(bodies[n].root_body))
+             for k, n in enumerate(SCENE_OBJECTS + SCENE_FIXTURES) if n in bodies]
+    present = set(model.joint_names)
+    joints = [(k, model.get_joint_qpos_addr(j)) for k, j in enumerate(SCENE_JOINTS) if j in present]
+    return slots, joints
+
+
+def scene_state(lenv: LiberoEnv) -> np.ndarray:
+    """The scene part of the "scene" layout (see the module doc), float64, from the simulator's current state."""
+    if lenv.scene_index is None:
+        lenv.scene_index = _scene_index(lenv)
+    slots, joints = lenv.scene_index
+    data = lenv.env.sim.data
+    n_slots = len(SCENE_OBJECTS) + len(SCENE_FIXTURES)
+    out = np.zeros((n_slots, len(SLOT)))  # (31, 8)
+    for k, bid in slots:
+        w, x, y, z = data.body_xquat[bid]  # MuJoCo's w x y z -> robosuite's x y z w
+        out[k] = (1.0, *data.body_xpos[bid], x, y, z, w)
+    q = np.zeros(len(SCENE_JOINTS))  # (8,)
+    for k, addr in joints:
+        q[k] = data.qpos[addr]
+    return np.concatenate([out.reshape(-1), q])  # (256,)
 
 
 def state_of(lenv: LiberoEnv, obs: dict | None = None) -> np.ndarray:
@@ -170,12 +250,23 @@ def state_of(lenv: LiberoEnv, obs: dict | None = None) -> np.ndarray:
     o = lenv.obs if obs is None else obs
     parts = [o["robot0_eef_pos"], quat2axisangle(np.array(o["robot0_eef_quat"], np.float64)),
              o["robot0_gripper_qpos"]]
-    if lenv.with_objects:
-        objs = lenv.objects
+    if lenv.layout == "scene":
+        parts.append(scene_state(lenv))
+    elif lenv.layout == "privileged":
+        objs = lenv.objects_of_interest
         for name in objs:
             parts += [o[f"{name}_pos"], o[f"{name}_quat"]]
         parts.append(np.zeros(7 * (OBJECTS_OF_INTEREST - len(objs))))
     return np.concatenate(parts).astype(np.float32)
+
+
+def scene_pose(state: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(pos [3], quat [4] x y z w) of object or fixture `name` in a "scene" state; ValueError if absent."""
+    k = (SCENE_OBJECTS + SCENE_FIXTURES).index(name)
+    slot = np.asarray(state, np.float64)[len(STATE_NAMES) + len(SLOT) * k:][:len(SLOT)]
+    if slot[0] < 0.5:
+        raise ValueError(f"'{name}' is not in this scene")
+    return slot[1:4], slot[4:8]
 
 
 def object_pose(lenv: LiberoEnv, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -277,21 +368,22 @@ class LiberoBackend:
 
     Args:
         suite: a key of SUITES.
-        with_objects: states carry the objects of interest (`embodiment(True)`).
+        layout: the state layout, one of STATE_LAYOUTS (`embodiment(layout)`).
     """
 
     suite: str = "libero-object"
-    with_objects: bool = False
+    layout: str = "proprio"
 
     def __post_init__(self) -> None:
         check_suite(self.suite)
+        check_layout(self.layout)
 
     @property
     def max_steps(self) -> int:
         return MAX_STEPS[self.suite]
 
     def make_env(self, task: str) -> LiberoEnv:
-        return make_env(self.suite, task, self.with_objects)
+        return make_env(self.suite, task, self.layout)
 
     @staticmethod
     def env_kind(task: str) -> str:
@@ -301,9 +393,9 @@ class LiberoBackend:
 
     def retarget(self, lenv: LiberoEnv, task: str) -> None:
         if lenv.task != task:
-            new = make_env(self.suite, task, self.with_objects)
+            new = make_env(self.suite, task, self.layout)
             lenv.env.close()
-            for f in ("task", "instruction", "env", "init_states", "obs"):
+            for f in ("task", "instruction", "env", "init_states", "obs", "scene_index"):
                 setattr(lenv, f, getattr(new, f))
 
     @staticmethod

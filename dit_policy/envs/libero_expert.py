@@ -12,8 +12,8 @@ end effector. Phases, each left when its waypoint is reached (or after a step bu
 The gripper keeps its reset orientation (a proportional correction on the axis-angle error), except for its yaw,
 which turns to grasp the object across its narrower side. It acts on a `View` (end effector, object and basket poses, the object's
 shape as corner points in its own frame): `view_of_env` reads one from an env's observation (demo generation),
-`view_of_state` from a `with_objects` state (`dit-eval --policy expert`, `LiberoExpertPolicy` in
-`dit_policy.eval.suites.libero`).
+`view_of_state` from a task-independent "scene" state and the task's object names (`dit-eval --policy expert`,
+`LiberoExpertPolicy` in `dit_policy.eval.suites.libero_object`).
 """
 
 from __future__ import annotations
@@ -117,17 +117,21 @@ def view_of_env(lenv, obj_points: np.ndarray) -> View:
     """The expert's view of a LIBERO env's latest observation."""
     from dit_policy.envs.libero_env import object_pose
 
-    obj, basket = lenv.objects
+    obj, basket = lenv.objects_of_interest
     o = lenv.obs
     p, q = object_pose(lenv, obj)
     return View(np.asarray(o["robot0_eef_pos"], np.float64), np.asarray(o["robot0_eef_quat"], np.float64),
                 p, q, object_pose(lenv, basket)[0], obj_points)
 
 
-def view_of_state(state: np.ndarray, obj_points: np.ndarray) -> View:
-    """The expert's view of a `with_objects` state (`libero_env.embodiment(True)` layout)."""
+def view_of_state(state: np.ndarray, obj_points: np.ndarray, obj: str, basket: str) -> View:
+    """The expert's view of a "scene" state (`libero_env.embodiment("scene")`) for a task on object `obj` and
+    receptacle `basket` (LIBERO instance names: the expert knows its task, the state does not say it)."""
+    from dit_policy.envs.libero_env import scene_pose
+
     s = np.asarray(state, np.float64)
-    return View(s[0:3], _quat_of_axis_angle(s[3:6]), s[8:11], s[11:15], s[15:18], obj_points)
+    p, q = scene_pose(s, obj)
+    return View(s[0:3], _quat_of_axis_angle(s[3:6]), p, q, scene_pose(s, basket)[0], obj_points)
 
 
 class LiberoObjectExpert:

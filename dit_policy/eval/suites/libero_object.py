@@ -11,9 +11,11 @@ Demos (`dit-data generate libero-object`) start from fresh layouts of LIBERO's p
 >= TRAIN_SEED_BASE), never from one of the 50 init states the evaluations use.
 
 States: the suite's embodiment is "panda_libero" (8-D proprio, the spec `dit-data convert hdf5` gives LIBERO's
-own datasets and `dit-data generate` writes by default); a policy that serves "panda_libero_objects" (demos made
-with `--with-objects`) gets the objects of interest in its states instead. The expert (`LiberoExpertPolicy`,
-`dit-eval --policy expert`) is `libero_expert.LiberoObjectExpert` on those `with_objects` states.
+own datasets and `dit-data generate` writes by default). A policy that serves "panda_libero_scene" (demos made
+with `--state scene`) gets every object and fixture of the scene in a task-independent order instead, and one
+that serves "panda_libero_privileged" (`--state privileged`, comparison only) the task's goal objects. The
+expert (`LiberoExpertPolicy`, `dit-eval --policy expert`) is `libero_expert.LiberoObjectExpert` on "scene"
+states, told its task by the instruction.
 """
 
 from __future__ import annotations
@@ -72,8 +74,8 @@ class LiberoSuite(MetaWorldSuite):
         self.generate_name = name
         self.generate_defaults = {"suite": name}
         self.max_steps = le.MAX_STEPS[name]
-        self.embodiment = le.embodiment(with_objects=False)
-        self.with_objects = False
+        self.embodiment = le.embodiment("proprio")
+        self.layout = "proprio"
 
     def instructions(self, task: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
         return self._instructions[task]
@@ -89,7 +91,7 @@ class LiberoSuite(MetaWorldSuite):
         return [le.demo_seed(seed, k, i) for i in range(episodes)]
 
     def make_backend(self) -> le.LiberoBackend:
-        return le.LiberoBackend(self.name, with_objects=self.with_objects)
+        return le.LiberoBackend(self.name, layout=self.layout)
 
     def expert(self) -> LiberoExpertPolicy:
         return LiberoExpertPolicy(self)
@@ -105,10 +107,12 @@ class LiberoSuite(MetaWorldSuite):
         self.eval_seeds(self._tasks[0], options.episodes_per_task)
 
     def policy_embodiment(self, policy: Any) -> dict[str, Any]:
-        """"panda_libero_objects" for a policy that serves it and not "panda_libero", else "panda_libero"."""
-        objects = le.embodiment(with_objects=True)
+        """The spec of the first state layout (proprio, scene, privileged) that `policy` serves, else proprio."""
         names = getattr(policy, "embodiment_names", None) or [getattr(policy, "embodiment", {}).get("name")]
-        return objects if objects["name"] in names and self.embodiment["name"] not in names else self.embodiment
+        for layout in le.STATE_LAYOUTS:
+            if le.embodiment(layout)["name"] in names:
+                return le.embodiment(layout)
+        return self.embodiment
 
     def evaluate(self, policy: Any, options) -> dict[str, Any]:
         """MetaWorldSuite's evaluation on the state layout of `policy_embodiment(policy)`."""
@@ -116,7 +120,7 @@ class LiberoSuite(MetaWorldSuite):
         if spec["name"] == self.embodiment["name"]:
             return super().evaluate(policy, options)
         view = copy.copy(self)
-        view.embodiment, view.with_objects = spec, True
+        view.embodiment, view.layout = spec, le.layout_of(spec["name"])
         return MetaWorldSuite.evaluate(view, policy, options)
 
     def build_episodes(self, tasks: Sequence[str], episodes_per_task: int, seed: int, kind: str = "main"):
@@ -131,10 +135,11 @@ class LiberoSuite(MetaWorldSuite):
 
 
 class LiberoExpertPolicy:
-    """The libero-object expert behind the policy interface (To = H = Ta = 1), from `with_objects` states.
+    """The libero-object expert behind the policy interface (To = H = Ta = 1), from "scene" states.
 
-    Maps each instruction (train or held-out) to its task; the object's shape (`libero_expert.object_points`)
-    comes from one private env per task, built on first use. An episode's waypoint state lives with the
+    Maps each instruction (train or held-out) to its task, and the task to its object and basket (LIBERO's
+    `obj_of_interest`: an expert knows its task); the object's shape (`libero_expert.object_points`) comes from
+    one private env per task, built on first use. An episode's waypoint state lives with the
     episode's generator (the runner passes one per episode), so episodes may share a batch in any order.
     """
 
@@ -144,29 +149,30 @@ class LiberoExpertPolicy:
 
     def __init__(self, suite: LiberoSuite) -> None:
         self.suite = suite
-        self.embodiment = le.embodiment(with_objects=True)
+        self.embodiment = le.embodiment("scene")
         self.embodiment_names = [self.embodiment["name"]]
         self._task_of = {t: task for task in suite.tasks() for split in suite.instructions(task) for t in split}
-        self._points: dict[str, np.ndarray] = {}
+        self._points: dict[str, tuple[np.ndarray, list[str]]] = {}  # task -> (object points, [obj, basket])
         self._experts: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
-    def _object_points(self, task: str) -> np.ndarray:
+    def _task_objects(self, task: str) -> tuple[np.ndarray, list[str]]:
         if task not in self._points:
             from dit_policy.envs import libero_expert as lx
 
             lenv = le.make_env(self.suite.name, task)
             le.reset(lenv, 0)
-            self._points[task] = lx.object_points(lenv, lenv.objects[0])
+            names = lenv.objects_of_interest
+            self._points[task] = lx.object_points(lenv, names[0]), names
             lenv.env.close()
         return self._points[task]
 
     def predict_action_chunk(self, obs: dict[str, Any], instruction: list[str], generator: Any = None):
-        """obs["state"] [B, To, 22] -> actions [B, 1, 7]; `generator`: one per episode (its expert's key)."""
+        """obs["state"] [B, To, 264] -> actions [B, 1, 7]; `generator`: one per episode (its expert's key)."""
         import torch
 
         from dit_policy.envs import libero_expert as lx
 
-        state = obs["state"][:, -1].detach().cpu().numpy()  # (B, 22)
+        state = obs["state"][:, -1].detach().cpu().numpy()  # (B, 264)
         if generator is None or len(generator) != len(instruction) or state.shape[0] != len(instruction):
             raise ValueError("LiberoExpertPolicy needs one generator per episode and [B, To, S] states")
         out = np.zeros((len(instruction), 7), np.float32)  # (B, 7)
@@ -174,7 +180,8 @@ class LiberoExpertPolicy:
             if text not in self._task_of:
                 raise ValueError(f"LiberoExpertPolicy does not know the instruction '{text}'")
             expert = self._experts.setdefault(generator[b], lx.LiberoObjectExpert())
-            out[b] = expert.act(lx.view_of_state(state[b], self._object_points(self._task_of[text])))
+            points, (obj, basket) = self._task_objects(self._task_of[text])
+            out[b] = expert.act(lx.view_of_state(state[b], points, obj, basket))
         return torch.from_numpy(out)[:, None]  # (B, 1, 7)
 
 
