@@ -1,11 +1,11 @@
-"""Scripted-expert LIBERO demonstrations (libero-object), written as episode shards (`data_tools.shards`).
+"""Scripted-expert LIBERO demonstrations (libero-object, libero-spatial), written as episode shards (`data_tools.shards`).
 
     dit-data generate libero --suite libero-object --episodes-per-task 20 --out data/libero_object
     dit-data generate libero-object --episodes-per-task 20 --out data/libero_object [--cameras agentview]
 
 Per task, demo attempts 0, 1, 2, ... start from `libero_env.demo_seed(seed, task_index, attempt)`: fresh layouts
 of LIBERO's own placement sampler, never one of the 50 init states the evaluation uses (`reset` refuses seeds
-between them). Each attempt runs `libero_expert.LiberoObjectExpert` until `extra_steps` steps after LIBERO's
+between them). Each attempt runs the suite's expert (`libero_expert.EXPERTS`) until `extra_steps` steps after LIBERO's
 success check first holds, or the suite's step limit; failed attempts are dropped and counted, and the first
 `episodes_per_task` successful ones are kept. A rollout depends only on its seed, so the output is the same for
 any number of workers (one task per work item).
@@ -48,7 +48,7 @@ from dit_policy.errors import GenerationError  # also <module>.GenerationError
 
 NAME = "libero"
 HELP = "LIBERO scripted experts (Panda; libero-object pick-and-place; state, optional cameras)"
-SUITES_WITH_EXPERT = ("libero-object",)
+SUITES_WITH_EXPERT = ("libero-object", "libero-spatial")
 
 
 
@@ -72,13 +72,14 @@ def rollout(lenv: le.LiberoEnv, seed: int, extra_steps: int = 5, renderer: Any =
     from dit_policy.envs import libero_expert as lx
 
     state = le.reset(lenv, seed)
-    points = lx.object_points(lenv, lenv.objects_of_interest[0])
-    expert = lx.LiberoObjectExpert()
+    obj, target = lenv.objects_of_interest
+    points, target_points = lx.object_points(lenv, obj), lx.object_points(lenv, target)
+    expert = lx.EXPERTS[lenv.suite]()
     states, actions = [], []
     images: dict[str, list[np.ndarray]] = {c: [] for c in (renderer.cameras if renderer else ())}
     success_step = None
     for t in range(max_steps or le.MAX_STEPS[lenv.suite]):
-        action = expert.act(lx.view_of_env(lenv, points))
+        action = expert.act(lx.view_of_env(lenv, points, target_points))
         states.append(state)
         actions.append(action)
         if renderer is not None:

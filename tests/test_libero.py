@@ -45,8 +45,9 @@ def test_eval_uses_init_states_and_demos_sampled_layouts_disjoint() -> None:
         le.reset(None, 50)  # neither an init state nor a demo seed: refused before any env is touched
 
 
-def test_instructions_are_libero_s_and_heldout_paraphrases_are_new() -> None:
-    suite = get_suite(SUITE)
+@pytest.mark.parametrize("name", ["libero-object", "libero-spatial"])
+def test_instructions_are_libero_s_and_heldout_paraphrases_are_new(name: str) -> None:
+    suite = get_suite(name)
     seen: set[str] = set()
     for task in suite.tasks():
         train, heldout = suite.instructions(task)
@@ -117,10 +118,12 @@ def lenv():
     env.env.close()
 
 
-def test_suite_matches_libero_s_benchmark() -> None:
+@pytest.mark.parametrize("name", ["libero-object", "libero-spatial"])
+def test_suite_matches_libero_s_benchmark(name: str) -> None:
     _libero()
-    suite = get_suite(SUITE)
-    assert le.suite_tasks(SUITE) == tuple((t, suite.instructions(t)[0][0]) for t in suite.tasks())
+    suite = get_suite(name)
+    assert le.suite_tasks(name) == tuple((t, suite.instructions(t)[0][0]) for t in suite.tasks())
+    assert suite.max_steps == le.MAX_STEPS[name] and name in list_suites()
 
 
 def test_reset_to_an_init_state_layout_step_and_success(lenv) -> None:
@@ -285,3 +288,35 @@ def test_two_tasks_of_one_scene_give_the_same_scene_state_for_the_same_layout() 
     finally:
         a.env.close()
         b.env.close()
+
+
+def test_the_spatial_expert_takes_the_bowl_from_the_drawer_in_a_generated_demo(tmp_path: Path) -> None:
+    """libero-spatial: the bowl the instruction locates (here in the cabinet's top drawer) ends on the plate."""
+    _libero()
+    from data_tools.libero_gen import generate_libero
+
+    task = get_suite("libero-spatial").tasks()[4]
+    assert "top_drawer" in task
+    manifest = generate_libero(tmp_path / "d", "libero-spatial", episodes_per_task=1, tasks=[task],
+                               extra_steps=0, state="scene", progress=False)
+    ep = next(iter(read_dataset(tmp_path / "d")[1].values()))
+    assert manifest["provenance"]["failed_episodes"] == {task: 0} and ep["meta"]["instruction"] == (
+        task.replace("_", " "))
+    first, last = ep["state"][0], ep["state"][-1]
+    bowl0, bowl1, plate = (le.scene_pose(s, n)[0] for s, n in ((first, "akita_black_bowl_1"),
+                                                              (last, "akita_black_bowl_1"), (last, "plate_1")))
+    assert np.linalg.norm(bowl1[:2] - plate[:2]) < 0.05 < np.linalg.norm(bowl0[:2] - plate[:2])
+    other = le.scene_pose(last, "akita_black_bowl_2")[0]  # the other bowl stays where it was
+    np.testing.assert_allclose(other, le.scene_pose(first, "akita_black_bowl_2")[0], atol=0.01)
+
+
+def test_dit_eval_runs_the_spatial_expert_on_scene_states(tmp_path: Path, capsys) -> None:
+    _libero()
+    from dit_policy.eval import cli
+
+    task = get_suite("libero-spatial").tasks()[0]
+    argv = ["--policy", "expert", "--suite", "libero-spatial", "--tasks", task, "--episodes-per-task", "2",
+            "--workers", "1", "--no-heldout", "--no-swap", "--no-progress", "--out", str(tmp_path)]
+    assert cli.main(argv) == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["per_task"] == {task: 1.0} and report["embodiment"] == "panda_libero_scene"

@@ -146,6 +146,21 @@ def suite_tasks(suite: str) -> tuple[tuple[str, str], ...]:
     return tuple((bench.get_task(i).name, bench.get_task(i).language) for i in range(bench.n_tasks))
 
 
+def goal_objects(suite: str, task: str) -> list[str]:
+    """LIBERO's `obj_of_interest` of `task` (derived from its goal), read from its bddl file without building an
+    env: for experts and failure analysis, never for a policy's observation."""
+    from libero.libero import get_libero_path
+    from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+    bench = _benchmark(suite)
+    names = [bench.get_task(i).name for i in range(bench.n_tasks)]
+    if task not in names:
+        raise ValueError(f"unknown task '{task}' of LIBERO suite '{suite}', expected one of {names}")
+    info = bench.get_task(names.index(task))
+    problem = robosuite_parse_problem(os.path.join(get_libero_path("bddl_files"), info.problem_folder, info.bddl_file))
+    return list(problem["obj_of_interest"])
+
+
 def demo_seed(seed: int, task_index: int, episode: int) -> int:
     """Reset seed of demo `episode` of task `task_index` for dataset seed `seed`: a sampled layout (>= TRAIN_SEED_BASE),
     disjoint from the init states every evaluation uses."""

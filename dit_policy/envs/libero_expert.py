@@ -1,4 +1,5 @@
-"""Scripted expert for libero-object: pick the named object, place it in the basket.
+"""Scripted experts for LIBERO: libero-object (pick the named object, place it in the basket) and libero-spatial
+(pick the black bowl the instruction locates, set it on the plate; `PlaceOnExpert`); `EXPERTS` maps suites.
 
 A waypoint controller over LIBERO's OSC_POSE delta actions (`libero_env.ACTION_NAMES`), driven by the poses of
 the task's two objects of interest (LIBERO's `obj_of_interest`: the named object, then the basket) and the
@@ -74,8 +75,9 @@ class View(NamedTuple):
     eef_quat: np.ndarray  # (4,)
     obj_pos: np.ndarray  # (3,)
     obj_quat: np.ndarray  # (4,)
-    basket_pos: np.ndarray  # (3,)
+    basket_pos: np.ndarray  # (3,) the receptacle (basket, plate, ...)
     obj_points: np.ndarray  # (n, 3) corners of the object's collision boxes, object frame
+    target_top: float = 0.0  # world height of the receptacle's highest point (PlaceOnExpert)
 
 
 def _quat_of_axis_angle(v: np.ndarray) -> np.ndarray:
@@ -113,25 +115,35 @@ def object_points(lenv, obj: str) -> np.ndarray:
     return np.stack([_rotate(inv, p) for p in world])
 
 
-def view_of_env(lenv, obj_points: np.ndarray) -> View:
-    """The expert's view of a LIBERO env's latest observation."""
+def top_of(pos: np.ndarray, quat: np.ndarray, points: np.ndarray) -> float:
+    """World height of the highest corner of a shape (`object_points`) at pose (pos, quat)."""
+    return float(pos[2] + max(_rotate(quat, p)[2] for p in points)) if len(points) else float(pos[2])
+
+
+def view_of_env(lenv, obj_points: np.ndarray, target_points: np.ndarray | None = None) -> View:
+    """The expert's view of a LIBERO env's latest observation (`target_points`: the receptacle's shape)."""
     from dit_policy.envs.libero_env import object_pose
 
     obj, basket = lenv.objects_of_interest
     o = lenv.obs
     p, q = object_pose(lenv, obj)
+    bp, bq = object_pose(lenv, basket)
+    top = top_of(bp, bq, target_points) if target_points is not None else 0.0
     return View(np.asarray(o["robot0_eef_pos"], np.float64), np.asarray(o["robot0_eef_quat"], np.float64),
-                p, q, object_pose(lenv, basket)[0], obj_points)
+                p, q, bp, obj_points, top)
 
 
-def view_of_state(state: np.ndarray, obj_points: np.ndarray, obj: str, basket: str) -> View:
+def view_of_state(state: np.ndarray, obj_points: np.ndarray, obj: str, basket: str,
+                  target_points: np.ndarray | None = None) -> View:
     """The expert's view of a "scene" state (`libero_env.embodiment("scene")`) for a task on object `obj` and
     receptacle `basket` (LIBERO instance names: the expert knows its task, the state does not say it)."""
     from dit_policy.envs.libero_env import scene_pose
 
     s = np.asarray(state, np.float64)
     p, q = scene_pose(s, obj)
-    return View(s[0:3], _quat_of_axis_angle(s[3:6]), p, q, scene_pose(s, basket)[0], obj_points)
+    bp, bq = scene_pose(s, basket)
+    top = top_of(bp, bq, target_points) if target_points is not None else 0.0
+    return View(s[0:3], _quat_of_axis_angle(s[3:6]), p, q, bp, obj_points, top)
 
 
 class LiberoObjectExpert:
@@ -199,6 +211,61 @@ class LiberoObjectExpert:
         return action.astype(np.float32)
 
 
+RIM_DEPTH = 0.025  # m below a bowl's rim where the fingers pinch its wall
+RIM_INSET = 0.006  # m from the bowl's outer radius to the middle of its wall
+PLACE_GAP = 0.015  # m between the held object's bottom and the receptacle's top when let go
+PLACE_CLEAR = 0.08  # m the held object's bottom clears the receptacle while carried
+LIFT = 0.12  # m the hand rises above where it grasped (out of a drawer) before carrying
+
+
+class PlaceOnExpert(LiberoObjectExpert):
+    """Pick a bowl by its rim and set it on a receptacle (libero-spatial: the black bowl on the plate).
+
+    The fingers straddle the bowl's wall on the side nearest the gripper (the hand turns so its fingers close
+    along world x, towards the robot and the open side of a drawer), so the hollow bowl is pinched, not squeezed
+    across. The bowl's centre
+    keeps its offset from the hand, so carrying puts the hand over the receptacle plus that offset; heights are
+    relative to the bowl and the receptacle (`View.target_top`), not to a fixed table.
+    """
+
+    def _begin(self, v: View) -> None:
+        self.phase, self.t_phase = "above", 0
+        self.grasp = self.last = None
+        # fingers closing along world x: the rim point faces the robot, the open side of a drawer
+        finger0 = _rotate(v.eef_quat, np.array([0.0, 1.0, 0.0]))
+        turn = ((-np.arctan2(finger0[1], finger0[0])) + np.pi / 2) % np.pi - np.pi / 2
+        self.target_quat = _quat_mul(_yaw_quat(turn), v.eef_quat)
+        finger = _rotate(self.target_quat, np.array([0.0, 1.0, 0.0]))
+        finger[2] = 0.0
+        finger /= max(np.linalg.norm(finger), 1e-9)
+        radius = float(np.abs(v.obj_points[:, :2]).max()) if len(v.obj_points) else 0.05
+        side = 1.0 if float(np.dot(v.eef_pos[:2] - v.obj_pos[:2], finger[:2])) >= 0 else -1.0
+        self.offset = side * (radius - RIM_INSET) * finger  # (3,) grasp point minus bowl centre
+        top = max(_rotate(v.obj_quat, p)[2] for p in v.obj_points) if len(v.obj_points) else 0.05
+        self.rim_z = float(v.obj_pos[2] + top)
+
+    def _waypoint(self, v: View) -> tuple[np.ndarray, float]:
+        eef = v.eef_pos
+        ph = self.phase
+        g = v.obj_pos + self.offset
+        if ph == "above":
+            z = max(self.rim_z + ABOVE, eef[2] if self.t_phase == 0 else 0.0)
+            return np.array([g[0], g[1], z]), -1.0
+        if ph == "descend":
+            return np.array([g[0], g[1], self.rim_z - RIM_DEPTH]), -1.0
+        if ph == "close":
+            return self.grasp if self.grasp is not None else eef, 1.0
+        carry_z = max(self.rim_z - RIM_DEPTH + LIFT, v.target_top + PLACE_CLEAR + self.hang)
+        spot = v.basket_pos + self.offset
+        if ph == "lift":
+            return np.array([eef[0], eef[1], carry_z]), 1.0
+        if ph == "carry":
+            return np.array([spot[0], spot[1], carry_z]), 1.0
+        if ph == "lower":
+            return np.array([spot[0], spot[1], v.target_top + PLACE_GAP + self.hang]), 1.0
+        return eef + np.array([0.0, 0.0, 0.02]), -1.0
+
+
 def _bottom_z(v: View) -> float:
     """World height of the object's lowest corner (its body origin when its shape is unknown)."""
     if not len(v.obj_points):
@@ -219,3 +286,7 @@ def grasp_yaw(v: View) -> float:
     finger = _rotate(v.eef_quat, np.array([0.0, 1.0, 0.0]))  # the direction the fingers close along (eef y)
     yaw = np.arctan2(narrow[1], narrow[0]) - np.arctan2(finger[1], finger[0])
     return float((yaw + np.pi / 2) % np.pi - np.pi / 2)
+
+
+# suite -> the expert class of its tasks (every task of a suite shares one skill)
+EXPERTS: dict[str, type[LiberoObjectExpert]] = {"libero-object": LiberoObjectExpert, "libero-spatial": PlaceOnExpert}

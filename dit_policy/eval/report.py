@@ -52,7 +52,7 @@ def format_table(report: dict[str, Any]) -> str:
     from dit_policy.eval.chains import format_calvin
 
     lines = _chain_lines(report, markdown=False) + format_calvin(report.get("calvin"), markdown=False)
-    return "\n".join(out + lines + _route_lines(report, markdown=False))
+    return "\n".join(out + lines + _route_lines(report, markdown=False) + _failure_lines(report, markdown=False))
 
 
 def _chain_lines(report: dict[str, Any], markdown: bool) -> list[str]:
@@ -104,6 +104,24 @@ def _route_lines(report: dict[str, Any], markdown: bool) -> list[str]:
     return ["", header, *("  " + "  ".join(r) for r in rows), f"  mean entropy {modes['mean_entropy']:.2f}"]
 
 
+def _failure_lines(report: dict[str, Any], markdown: bool) -> list[str]:
+    """Failed episodes by class (LIBERO on scene states, `dit_policy.eval.failures`): per task and in all."""
+    out = []
+    for key, what in (("failures", "main"), ("failures_heldout", "held-out paraphrases")):
+        f = report.get(key)
+        if not f:
+            continue
+        classes = f["classes"]
+        rows = [(t, *(str(c[k]) for k in classes)) for t, c in f["per_task"].items() if sum(c.values())]
+        rows.append(("all", *(str(f["total"][k]) for k in classes)))
+        if markdown:
+            out += ["", f"## Failures ({what})", "", f"| task | {' | '.join(classes)} |",
+                    "|---|" + "---:|" * len(classes), *(f"| {' | '.join(r)} |" for r in rows)]
+        else:
+            out += ["", f"failures ({what}): task  {'  '.join(classes)}", *(f"  {'  '.join(r)}" for r in rows)]
+    return out
+
+
 def format_markdown(report: dict[str, Any]) -> str:
     """Markdown report: a title line and the table task | success | held-out | swap-still-does-A."""
     lines = [
@@ -124,6 +142,7 @@ def format_markdown(report: dict[str, Any]) -> str:
 
     lines += format_calvin(report.get("calvin"), markdown=True)
     lines += _route_lines(report, markdown=True)
+    lines += _failure_lines(report, markdown=True)
     if report.get("wall_s"):
         lines += ["", "wall time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in report["wall_s"].items())]
     if report.get("videos"):

@@ -14,7 +14,7 @@ States: the suite's embodiment is "panda_libero" (8-D proprio, the spec `dit-dat
 own datasets and `dit-data generate` writes by default). A policy that serves "panda_libero_scene" (demos made
 with `--state scene`) gets every object and fixture of the scene in a task-independent order instead, and one
 that serves "panda_libero_privileged" (`--state privileged`, comparison only) the task's goal objects. The
-expert (`LiberoExpertPolicy`, `dit-eval --policy expert`) is `libero_expert.LiberoObjectExpert` on "scene"
+expert (`LiberoExpertPolicy`, `dit-eval --policy expert`) is `libero_expert.EXPERTS[suite]` on "scene"
 states, told its task by the instruction.
 """
 
@@ -123,6 +123,24 @@ class LiberoSuite(MetaWorldSuite):
         view.embodiment, view.layout = spec, le.layout_of(spec["name"])
         return MetaWorldSuite.evaluate(view, policy, options)
 
+    def keep_states(self, kind: str) -> bool:
+        """Scene states carry every object's pose: kept for the failure analysis (`report_extras`)."""
+        return self.layout == "scene" and kind in ("main", "heldout")
+
+    def report_extras(self, report: dict[str, Any], runs: dict, tasks: Sequence[str]) -> list[dict[str, Any]]:
+        """With scene states: report["failures"] (the main evaluation's failed episodes by class, per task;
+        `dit_policy.eval.failures`; "failures_heldout" the same for the paraphrases) and each main episode's
+        class."""
+        if self.layout != "scene":
+            return []
+        from dit_policy.eval.failures import failure_report
+
+        objects = {t: tuple(le.goal_objects(self.name, t)[:2]) for t in tasks}
+        report["failures"], labels = failure_report(runs["main"], tasks, objects)
+        if "heldout" in runs:
+            report["failures_heldout"] = failure_report(runs["heldout"], tasks, objects)[0]
+        return [{"failure": label} for label in labels]
+
     def build_episodes(self, tasks: Sequence[str], episodes_per_task: int, seed: int, kind: str = "main"):
         episodes = []
         for k, scene in enumerate(tasks):
@@ -135,7 +153,7 @@ class LiberoSuite(MetaWorldSuite):
 
 
 class LiberoExpertPolicy:
-    """The libero-object expert behind the policy interface (To = H = Ta = 1), from "scene" states.
+    """A LIBERO suite's expert (`libero_expert.EXPERTS`) behind the policy interface (To = H = Ta = 1), from "scene" states.
 
     Maps each instruction (train or held-out) to its task, and the task to its object and basket (LIBERO's
     `obj_of_interest`: an expert knows its task); the object's shape (`libero_expert.object_points`) comes from
@@ -152,17 +170,17 @@ class LiberoExpertPolicy:
         self.embodiment = le.embodiment("scene")
         self.embodiment_names = [self.embodiment["name"]]
         self._task_of = {t: task for task in suite.tasks() for split in suite.instructions(task) for t in split}
-        self._points: dict[str, tuple[np.ndarray, list[str]]] = {}  # task -> (object points, [obj, basket])
+        self._points: dict[str, tuple] = {}  # task -> (object points, receptacle points, [obj, receptacle])
         self._experts: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
-    def _task_objects(self, task: str) -> tuple[np.ndarray, list[str]]:
+    def _task_objects(self, task: str) -> tuple:
         if task not in self._points:
             from dit_policy.envs import libero_expert as lx
 
             lenv = le.make_env(self.suite.name, task)
             le.reset(lenv, 0)
             names = lenv.objects_of_interest
-            self._points[task] = lx.object_points(lenv, names[0]), names
+            self._points[task] = lx.object_points(lenv, names[0]), lx.object_points(lenv, names[1]), names
             lenv.env.close()
         return self._points[task]
 
@@ -179,9 +197,9 @@ class LiberoExpertPolicy:
         for b, text in enumerate(instruction):
             if text not in self._task_of:
                 raise ValueError(f"LiberoExpertPolicy does not know the instruction '{text}'")
-            expert = self._experts.setdefault(generator[b], lx.LiberoObjectExpert())
-            points, (obj, basket) = self._task_objects(self._task_of[text])
-            out[b] = expert.act(lx.view_of_state(state[b], points, obj, basket))
+            expert = self._experts.setdefault(generator[b], lx.EXPERTS[self.suite.name]())
+            points, target_points, (obj, basket) = self._task_objects(self._task_of[text])
+            out[b] = expert.act(lx.view_of_state(state[b], points, obj, basket, target_points))
         return torch.from_numpy(out)[:, None]  # (B, 1, 7)
 
 

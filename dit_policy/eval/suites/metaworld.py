@@ -140,7 +140,7 @@ class MetaWorldSuite(Suite):
 
         Returns:
             {"suite", "tasks", "mean_success", "ci95", "per_task", "episodes_per_task", "num_episodes",
-             "checkpoint", "seed", "max_steps", "heldout": {"mean_success", "per_task"} | None,
+             "checkpoint", "seed", "max_steps", "embodiment", "heldout": {"mean_success", "per_task"} | None,
              "instruction_swap": {"still_does_scene_task", "pairs": {"A<-B": rate}, "per_task"} | None,
              "wall_s": {"main", "heldout", "swap", "total"}, "episodes": [per-episode dicts],
              "videos": {task: [paths relative to out_dir]}} and the suite's `report_extras`.
@@ -187,6 +187,7 @@ class MetaWorldSuite(Suite):
 
         main = runs["main"]
         report = base_report(self.name, task_list, runs, episodes_per_task, o.checkpoint, seed, max_steps)
+        report["embodiment"] = robot  # the state layout evaluated (e.g. LIBERO's scene or privileged)
         if "swap" in runs:
             per_scene = rates(runs["swap"], task_list)
             report["instruction_swap"] = {
