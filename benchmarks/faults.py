@@ -8,7 +8,8 @@ Faults (each a real `train.py` process, driven through DIT_POLICY_FAULT; see dit
                 steps lost per kill, final weights bit-identical to an uninterrupted run
     damaged     the newest checkpoint bit-flipped, the one before torn: never chosen as last, one-line error
                 naming the file, resume=true falls back to the newest intact one and says so
-    corrupt     corrupt samples and truncated shards injected at rate p into a copy of the data: a single pass
+    corrupt     corrupt samples and truncated shards injected at rate p into a copy of the data (the ceiling
+                data.max_corrupt_fraction lifted, then set to 0.05, where the run must stop): a single pass
                 counts exactly the injected ones and yields every other window; training on it continues;
                 a source whose shards are all bad is an error
     worker      a DataLoader worker killed mid-run: the run stops at once with one line; resume=true finishes
@@ -172,13 +173,14 @@ def _rewrite_shard(path: Path, bad_keys: set[str]) -> None:
 
 
 def _single_pass(root: Path, order: str) -> tuple[int, list[str]]:
+    """(corrupt records counted, window keys) of one pass with no corrupt ceiling (this measures skipping)."""
     from data_tools.shards import load_manifest
     from dit_policy.data.mixture import build_stream, embodiments_and_normalizers
 
     m = load_manifest(root)
     specs, norms = embodiments_and_normalizers([m], "mean_std", "min_max")
     stream = build_stream([str(root)], [m], [1.0], "weights", norms, [specs[0]["name"]], 2, 8, 16, 1, seed=0,
-                          resample=False, order=order)
+                          resample=False, order=order, max_corrupt_fraction=1.0)
     keys = [k for b in stream for k in b["key"]]
     return stream.corrupt, keys
 
@@ -221,7 +223,11 @@ def fault_corrupt(run: Runner, data: Path, rate: float, rng: random.Random, work
         expect = [k for k in clean_keys if k.rsplit(":", 1)[0] not in lost]
         passes[order] = {"counted": counted, "windows_kept_exactly": sorted(keys) == sorted(expect),
                          "windows_lost": len(clean_keys) - len(keys)}
-    proc = run("corrupt", [f"data.root={damaged}", "train.steps=2", "train.ckpt_every=2"])
+    proc = run("corrupt", [f"data.root={damaged}", "train.steps=2", "train.ckpt_every=2",
+                           "data.max_corrupt_fraction=1.0"])
+    # the same data under a 5% ceiling: the run must stop with one line naming the shards
+    ceiling = run("corrupt_ceiling", [f"data.root={damaged}", "train.steps=2", "train.ckpt_every=2",
+                                      "data.max_corrupt_fraction=0.05"])
     all_bad = workdir / "all_bad"
     shutil.copytree(data, all_bad)
     for s in shard_urls(all_bad, load_manifest(all_bad)):
@@ -234,6 +240,7 @@ def fault_corrupt(run: Runner, data: Path, rate: float, rng: random.Random, work
             "other_windows_all_kept": all(p["windows_kept_exactly"] for p in passes.values()),
             "steps_lost": [], "windows_lost": passes["part"]["windows_lost"],
             "training_continued": proc.returncode == 0, "survived": injected if proc.returncode == 0 else 0,
+            "ceiling_0.05": {"returncode": ceiling.returncode, "error": (error_lines(ceiling) or [None])[-1]},
             "all_bad_source": {"returncode": bad_run.returncode, "error": (error_lines(bad_run) or [None])[-1]}}
 
 

@@ -135,6 +135,9 @@ class DataConfig:
             order, a function of the seed and the global sample index only, so a resume at another world
             size or worker count sees exactly the samples an uninterrupted run would; every part reads every
             shard's index and decodes the episodes its batches need). Both give one process the same order.
+        max_corrupt_fraction: corrupt records (episodes, or whole unreadable shards) are skipped and counted
+            until they are more than this fraction of the records read (per source and data part, checked after
+            20 records and at the end of every pass); then the run stops with an error naming the shards.
     """
 
     root: str = "data/mt10"
@@ -148,6 +151,7 @@ class DataConfig:
     generate: GenerateConfig = field(default_factory=GenerateConfig)
     features: str | None = None
     order: str = "part"
+    max_corrupt_fraction: float = 0.25
 
     def __post_init__(self) -> None:
         _check(self.order in ("part", "global"), "data.order", "must be 'part' or 'global'")
@@ -156,6 +160,7 @@ class DataConfig:
         _check(self.num_workers >= 0, "data.num_workers", "must be >= 0")
         _check(self.shuffle_buffer >= 1, "data.shuffle_buffer", "must be >= 1")
         _check(self.balance in ("weights", "size"), "data.balance", "must be 'weights' or 'size'")
+        _check(0.0 <= self.max_corrupt_fraction <= 1.0, "data.max_corrupt_fraction", "must be in [0, 1]")
         for i, src in enumerate(self.sources):
             _check(bool(src.path), f"data.sources[{i}].path", "must be a dataset directory")
             _check(src.weight >= 0, f"data.sources[{i}].weight", "must be >= 0")

@@ -18,10 +18,19 @@ class GenerationError(ReportedError):
     """A scripted expert (or oracle) failed too often to yield the requested number of successful episodes."""
 
 
+class CorruptDataError(ReportedError):
+    """More of a dataset's records are corrupt than `data.max_corrupt_fraction` allows."""
+
+
 class RenderError(ReportedError):
     """Offscreen rendering could not start (no EGL / OSMesa)."""
 
 
 def one_line(err: BaseException) -> str:
-    """`err`'s message on one line (an OSError keeps its errno text and file name)."""
-    return " ".join(str(err).split()) or type(err).__name__
+    """`err`'s message on one line (an OSError keeps its errno text and file name; an error a DataLoader
+    worker raised, which torch re-raises with the worker's traceback in its message, keeps its own message)."""
+    text = str(err)
+    if "Original Traceback" in text:
+        last = text.strip().splitlines()[-1]  # "module.ErrorType: message"
+        text = last.split(": ", 1)[1] if ": " in last else last
+    return " ".join(text.split()) or type(err).__name__

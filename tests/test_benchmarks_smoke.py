@@ -249,6 +249,8 @@ def test_faults_benchmark(debug_data, tmp_path):
     assert len(f["kill9"]["kills"]) == 1 and set(f["kill9"]["kills"][0]) >= {"point", "steps_lost", "killed"}
     assert {"never_chosen_as_last", "errors_one_line", "fallback_logged"} <= set(f["damaged"])
     assert set(f["corrupt"]["skipped_counted"]) == {"part", "global"} and "all_bad_source" in f["corrupt"]
+    ceiling = f["corrupt"]["ceiling_0.05"]  # past data.max_corrupt_fraction the run stops, naming the shards
+    assert ceiling["returncode"] != 0 and "max_corrupt_fraction=0.05" in ceiling["error"] and ".tar (" in ceiling["error"]
     for name in ("worker", "nan", "disk"):
         assert {"error", "checkpoints_left", "checkpoints_intact"} <= set(f[name]), name
     assert {"launch_returncode", "launch_ended_s", "error"} <= set(f["ddp_rank"])

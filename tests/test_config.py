@@ -125,6 +125,9 @@ def test_action_exec_beyond_horizon() -> None:
         ("train.min_lr_ratio=1.5", "train.min_lr_ratio"),  # ... or rise
         ("train.keep_checkpoints=-1", "train.keep_checkpoints"),  # kept everything
         ("train.warmup_steps=-1", "train.warmup_steps"),
+        ("data.max_corrupt_fraction=1.5", "data.max_corrupt_fraction"),
+        ("data.max_corrupt_fraction=-0.1", "data.max_corrupt_fraction"),
+        ("data.generate.state_layout=objects", "data.generate.state_layout"),
         ("logger=tensorboard", "logger"),
         ("name=a/b", "name"),
     ],

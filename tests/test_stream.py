@@ -372,7 +372,8 @@ def test_truncated_shard_is_skipped_and_counted(tmp_path: Path, truncate) -> Non
 def test_truncated_shard_is_counted_every_epoch(tmp_path: Path) -> None:
     manifest = _write(tmp_path / "ds", _episodes(4), per_shard=2)
     _truncate_half(tmp_path / "ds" / manifest["shards"][0]["path"])
-    stream = _stream(tmp_path / "ds", batch_size=4, resample=True)
+    # one shard of two lost is 1 corrupt record per 3 read, over the default ceiling: this test counts
+    stream = _stream(tmp_path / "ds", batch_size=4, resample=True, max_corrupt_fraction=1.0)
     batches = _first_batches(stream, n=12)  # the intact shard holds 13 windows: 3 whole epochs and more
     assert {i for b in batches for i in b["instruction"]} == {"do thing 2", "do thing 3"}
     assert int(batches[-1]["corrupt"]) >= 3
@@ -438,3 +439,39 @@ def test_debug_dataset_streams(debug_data: Path) -> None:
     assert batches[0]["obs"]["state"].shape == (32, 2, emb["state_dim"])
     assert batches[0]["action"].shape == (32, 8, emb["action_dim"])
     assert all(int(b["corrupt"]) == 0 for b in batches)
+
+
+@pytest.mark.parametrize("order", ["part", "global"])
+def test_past_max_corrupt_fraction_the_stream_stops_and_names_the_shards(tmp_path: Path, order: str) -> None:
+    """30 episodes in 3 shards; 9 corrupt ones in shards 0 and 2: 30% in all, at most 9/20 of any 20 or more
+    records read, so a 0.25 ceiling stops the stream (where depends on the shard order) and 0.5 never does."""
+    from dit_policy.errors import CorruptDataError
+
+    episodes = _episodes(30)
+    _write(tmp_path / "ds", episodes, per_shard=10)
+    for shard, eps in (("shard-000000.tar", range(0, 5)), ("shard-000002.tar", range(20, 24))):
+        for i in eps:
+            _rewrite_member(tmp_path / "ds" / shard, f"ep{i:03d}.state.npy", b"garbage")
+    with pytest.raises(CorruptDataError, match=r"^\d+ of \d+ records read from .*ds are corrupt, more than "
+                                               r"data.max_corrupt_fraction=0.25; corrupt shards: "
+                                               r"shard-00000[02].tar \([1-5]\)"):
+        list(_stream(tmp_path / "ds", max_corrupt_fraction=0.25, order=order))
+    batches = list(_stream(tmp_path / "ds", max_corrupt_fraction=0.5, order=order))
+    assert len(_episode_counts(batches)) == 21 and int(batches[-1]["corrupt"]) == 9  # 21 intact episodes
+    with pytest.raises(ValueError, match=r"max_corrupt_fraction must be in \[0, 1\]"):
+        _stream(tmp_path / "ds", max_corrupt_fraction=1.5)
+
+
+def test_an_error_raised_in_a_loader_worker_is_reported_by_its_own_message(tmp_path: Path) -> None:
+    from dit_policy.errors import CorruptDataError, one_line
+
+    episodes = _episodes(4)
+    _write(tmp_path / "ds", episodes, per_shard=2)
+    for i in range(3):
+        _rewrite_member(tmp_path / "ds" / f"shard-00000{i // 2}.tar", f"ep{i:03d}.state.npy", b"garbage")
+    loader = make_loader(_stream(tmp_path / "ds"), num_workers=1, seed=0)
+    with pytest.raises(CorruptDataError) as info:  # torch re-raises the worker's error type
+        list(loader)  # the ceiling is checked at the end of the pass at the latest
+    assert "Original Traceback" in str(info.value)
+    line = one_line(info.value)
+    assert line.startswith("3 of 4 records read from") and "Traceback" not in line and "\n" not in line

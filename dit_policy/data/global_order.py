@@ -89,17 +89,20 @@ def build_index(stream) -> list[list[IndexedEpisode]]:
             with tarfile.open(url, "r:") as tar:
                 groups = list(_episode_groups(tar))
         except (OSError, tarfile.TarError) as exn:
-            stream._on_error(ValueError(f"unreadable shard {url}: {exn}"))
+            stream._on_error(ValueError(f"unreadable shard {url}: {exn}"), url)
             continue
         for key, members in groups:
             try:
                 raw = read_members(url, members, ("meta.json", "state.npy", "action.npy"))
                 ep = decode_episode({"__key__": key, **raw}, stream.state_dim, stream.action_dim)
             except Exception as exn:  # noqa: BLE001 - any decode failure means a corrupt sample
-                stream._on_error(exn)
+                stream._on_error(exn, url)
                 continue
             n = sum(max(0, int(s["end"]) - int(s["start"])) for s in ep["meta"]["segments"])
             episodes.append(IndexedEpisode(key, members, n))
+            stream.good += 1
+    if any(index):  # nothing readable at all is its own error (`identities`)
+        stream.check_corrupt(final=True)
     return index
 
 

@@ -7,7 +7,9 @@
 When there are fewer shards than (ranks x workers), the split falls back to the sample level, so every rank
 still sees different episodes. Training streams resample forever, one seeded shuffled epoch after another;
 the stream is deterministic for a seed, rank and worker count. A corrupt shard or sample is skipped,
-counted and logged (its count rides along in every batch as `corrupt`), never fatal.
+counted and logged (its count rides along in every batch as `corrupt`), until more than
+`max_corrupt_fraction` of the records a part has read are corrupt (checked once CHECK_AFTER records are read,
+and at the end of every pass): then `CorruptDataError` stops the run, naming the corrupt shards.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from dit_policy.data.images import Augmenter, decode_cameras, stack_images
 from dit_policy.data.normalize import Normalizer
 from dit_policy.data.shard_format import decode_episode  # noqa: F401 - also re-exported: stream.decode_episode
 from dit_policy.data.windows import cut_windows
+from dit_policy.errors import CorruptDataError
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +39,9 @@ def _rank_world() -> tuple[int, int]:
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         return torch.distributed.get_rank(), torch.distributed.get_world_size()
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+CHECK_AFTER = 20  # records a part reads before its corrupt fraction is checked mid-pass
 
 
 class EpisodeWindowStream(IterableDataset):
@@ -57,6 +63,8 @@ class EpisodeWindowStream(IterableDataset):
             carry obs["features"] {cam: float16 (B, To, P, C)} instead of decoded frames.
         order: "part" (each rank/worker part streams its own shards) or "global" (one global sample order for
             any world size and worker count; see dit_policy/data/global_order.py).
+        max_corrupt_fraction: the most corrupt records (episodes, or whole unreadable shards) per record read
+            that the stream skips before it raises CorruptDataError.
     """
 
     def __init__(
@@ -76,6 +84,7 @@ class EpisodeWindowStream(IterableDataset):
         augment: Augmenter | None = None,
         features=None,
         order: str = "part",
+        max_corrupt_fraction: float = 0.25,
     ):
         if not urls:
             raise ValueError("the stream got an empty shard list")
@@ -91,7 +100,10 @@ class EpisodeWindowStream(IterableDataset):
         self.cameras, self.augment = list(cameras or []), augment
         self.camera_names = [c["name"] for c in self.cameras]
         self.features = features
-        self.corrupt = 0
+        if not 0.0 <= max_corrupt_fraction <= 1.0:
+            raise ValueError(f"max_corrupt_fraction must be in [0, 1], got {max_corrupt_fraction}")
+        self.corrupt, self.good, self.max_corrupt_fraction = 0, 0, float(max_corrupt_fraction)
+        self.bad_shards: dict[str, int] = {}  # shard -> corrupt records in it (where the error names it)
         self.order, self.start_sample = order, 0  # start_sample: global samples already consumed (resume)
         self.index = build_index(self) if order == "global" else None
 
@@ -101,10 +113,26 @@ class EpisodeWindowStream(IterableDataset):
         mean = max(1.0, sum(episodes) / max(1, len(episodes)))
         return int(2 * self.shuffle_buffer / mean) + 8
 
-    def _on_error(self, exn: Exception) -> bool:
+    def _on_error(self, exn: Exception, url: str | None = None) -> bool:
         self.corrupt += 1
+        url = url or next((a for a in getattr(exn, "args", ()) if isinstance(a, str) and a in self.urls), None)
+        if url is not None:
+            self.bad_shards[url] = self.bad_shards.get(url, 0) + 1
         log.warning("skipping corrupt data (%d so far): %s", self.corrupt, exn)
+        self.check_corrupt(final=False)
         return True  # keep going
+
+    def check_corrupt(self, final: bool) -> None:
+        """CorruptDataError when more than `max_corrupt_fraction` of the records read are corrupt (mid-pass only
+        once CHECK_AFTER records are read; `final`: at the end of a pass, whatever the count)."""
+        seen = self.good + self.corrupt
+        if not self.corrupt or (seen < CHECK_AFTER and not final) or self.corrupt <= self.max_corrupt_fraction * seen:
+            return
+        shards = ", ".join(f"{Path(u).name} ({n})" for u, n in sorted(self.bad_shards.items())) or "not named"
+        raise CorruptDataError(
+            f"{self.corrupt} of {seen} records read from {Path(self.urls[0]).parent} are corrupt, more than "
+            f"data.max_corrupt_fraction={self.max_corrupt_fraction:g}; corrupt shards: {shards} "
+            "(dit-data validate lists every bad sample)")
 
     def _intact(self, url: str) -> bool:
         """False (counted as corrupt) for a local tar without its end-of-archive zero blocks: Python's tarfile
@@ -117,7 +145,7 @@ class EpisodeWindowStream(IterableDataset):
             f.seek(max(size - 1024, 0))
             tail = f.read()
         if size % 512 or len(tail) < 1024 or tail.strip(b"\0"):
-            self._on_error(ValueError(f"truncated shard {url} ({size} bytes, no end-of-archive marker)"))
+            self._on_error(ValueError(f"truncated shard {url} ({size} bytes, no end-of-archive marker)"), url)
             return False
         return True
 
@@ -143,11 +171,12 @@ class EpisodeWindowStream(IterableDataset):
                     if self.cameras and self.features is None:
                         ep["images"] = decode_cameras(sample, self.cameras, len(ep["state"]))
                 except Exception as exn:  # noqa: BLE001 - any decode failure means a corrupt sample
-                    self._on_error(exn)
+                    self._on_error(exn, sample.get("__url__"))
                     continue
                 if self.features is not None:  # a cache that lacks an episode is an error, never skipped
                     ep["features"] = self.features.load(sample["__url__"], ep["key"], self.camera_names)
                 good += 1
+                self.good += 1
                 ep["state"] = self.normalizer.state.normalize(ep["state"])
                 ep["action"] = self.normalizer.action.normalize(ep["action"])
                 yield ep
@@ -157,6 +186,7 @@ class EpisodeWindowStream(IterableDataset):
                     raise ValueError(f"no readable episode in {where} ({self.corrupt - errors_before} corrupt)")
                 raise ValueError(f"no episode for data part {part}/{parts} of {where} ({seen} episodes): "
                                  "use fewer DataLoader workers or processes, or more episodes")
+            self.check_corrupt(final=True)
             epoch += 1
             if not self.resample:
                 return

@@ -332,7 +332,8 @@ def train(cfg: Config) -> dict:
     stream = build_stream(roots, manifests, weights, cfg.data.balance, normalizers, policy_names,
                           cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size,
                           cfg.data.shuffle_buffer, seed=cfg.train.seed, cameras=cfg.policy.vision.cameras,
-                          augment=cfg.data.augment, features=features, order=cfg.data.order)
+                          augment=cfg.data.augment, features=features, order=cfg.data.order,
+                          max_corrupt_fraction=cfg.data.max_corrupt_fraction)
     position = resume_position(resumed, stream, accelerator.num_processes, cfg.train.grad_accum, accelerator.print)
     batches = iter(make_loader(stream, cfg.data.num_workers, seed=cfg.train.seed))
     init_logger(cfg, accelerator, run_dir)

@@ -64,6 +64,7 @@ class LiberoSuite(MetaWorldSuite):
     """
 
     generator = "libero"
+    video_camera = "agentview"  # videos of state-only policies
     default_max_concurrent = 4  # episodes in flight: each env holds ~1 GB in its worker
 
     def __init__(self, name: str, tasks: Sequence[str],

@@ -75,6 +75,7 @@ class MetaWorldSuite(Suite):
     """
 
     embodiment = mw.EMBODIMENT
+    video_camera = DEFAULT_VIDEO_CAMERA  # the camera of videos of state-only policies
     generator = "metaworld"
     # demo generation runs the wall tasks' two-route experts (wall3); False: MetaWorld's own single-route ones
     route_experts = True
@@ -154,7 +155,7 @@ class MetaWorldSuite(Suite):
         with use_embodiment(policy, robot):  # a multi-robot policy: the Sawyer's cameras
             views = policy_views(policy)
         video_view = (
-            o.video_camera or (views[0][0] if views else DEFAULT_VIDEO_CAMERA),
+            o.video_camera or (views[0][0] if views else self.video_camera),
             int(o.video_size or (views[0][1] if views else DEFAULT_VIDEO_SIZE)),
         )
         do_swap = o.swap and len(task_list) >= 2
