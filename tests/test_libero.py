@@ -290,13 +290,13 @@ def test_two_tasks_of_one_scene_give_the_same_scene_state_for_the_same_layout() 
         b.env.close()
 
 
-def test_the_spatial_expert_takes_the_bowl_from_the_drawer_in_a_generated_demo(tmp_path: Path) -> None:
-    """libero-spatial: the bowl the instruction locates (here in the cabinet's top drawer) ends on the plate."""
+def test_the_spatial_expert_moves_the_bowl_it_is_told_in_a_generated_demo(tmp_path: Path) -> None:
+    """libero-spatial: the bowl the instruction locates (here on the cookie box) ends on the plate."""
     _libero()
     from data_tools.libero_gen import generate_libero
 
-    task = get_suite("libero-spatial").tasks()[4]
-    assert "top_drawer" in task
+    task = get_suite("libero-spatial").tasks()[3]
+    assert "cookie_box" in task
     manifest = generate_libero(tmp_path / "d", "libero-spatial", episodes_per_task=1, tasks=[task],
                                extra_steps=0, state="scene", progress=False)
     ep = next(iter(read_dataset(tmp_path / "d")[1].values()))
@@ -306,8 +306,25 @@ def test_the_spatial_expert_takes_the_bowl_from_the_drawer_in_a_generated_demo(t
     bowl0, bowl1, plate = (le.scene_pose(s, n)[0] for s, n in ((first, "akita_black_bowl_1"),
                                                               (last, "akita_black_bowl_1"), (last, "plate_1")))
     assert np.linalg.norm(bowl1[:2] - plate[:2]) < 0.05 < np.linalg.norm(bowl0[:2] - plate[:2])
-    other = le.scene_pose(last, "akita_black_bowl_2")[0]  # the other bowl stays where it was
+    other = le.scene_pose(last, "akita_black_bowl_2")[0]  # the other bowl stays where it was (at rest)
     np.testing.assert_allclose(other, le.scene_pose(first, "akita_black_bowl_2")[0], atol=0.01)
+
+
+def test_a_sampled_layout_is_at_rest_after_reset() -> None:
+    """LIBERO's sampler can place an object in the air; a demo start waits until everything has landed."""
+    _libero()
+    task = get_suite("libero-spatial").tasks()[3]
+    lenv = le.make_env("libero-spatial", task, "scene")
+    try:
+        le.reset(lenv, le.demo_seed(0, 3, 0))
+        names = list(lenv.env.env.objects_dict)
+        before = np.stack([lenv.obs[f"{n}_pos"] for n in names])
+        for _ in range(5):
+            le.step(lenv, le.NOOP_ACTION)
+        after = np.stack([lenv.obs[f"{n}_pos"] for n in names])
+        assert np.abs(after - before).max() < 5 * le.AT_REST
+    finally:
+        lenv.env.close()
 
 
 def test_dit_eval_runs_the_spatial_expert_on_scene_states(tmp_path: Path, capsys) -> None:
@@ -317,6 +334,8 @@ def test_dit_eval_runs_the_spatial_expert_on_scene_states(tmp_path: Path, capsys
     task = get_suite("libero-spatial").tasks()[0]
     argv = ["--policy", "expert", "--suite", "libero-spatial", "--tasks", task, "--episodes-per-task", "2",
             "--workers", "1", "--no-heldout", "--no-swap", "--no-progress", "--out", str(tmp_path)]
-    assert cli.main(argv) == 0
+    cli.run(argv)
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["per_task"] == {task: 1.0} and report["embodiment"] == "panda_libero_scene"
+    assert report["failures"]["total"] == dict.fromkeys(report["failures"]["classes"], 0)  # scene states: analysed
+    assert [e["failure"] for e in report["episodes"]] == [None, None]

@@ -13,8 +13,10 @@ Reset seeds (the runner's `Episode.seed`, the backend's `reset(env, seed)`):
   seed >= TRAIN_SEED_BASE   a fresh layout from LIBERO's own placement sampler (the bddl's init regions, the
                      way the 50 init states were drawn), seeded by `seed`: the demonstrations' starts, never one
                      of the 50 (`demo_seed`).
-After either, SETTLE_STEPS no-op steps (zero motion, gripper open; openpi waits 10) let the objects settle; they
-do not count against the step limit (`MAX_STEPS`: openpi's 220 / 280 / 300 / 520).
+After either, SETTLE_STEPS no-op steps (zero motion, gripper open; openpi waits 10) let the objects settle; a
+sampled layout then keeps settling until every free object is at rest (LIBERO's sampler can place an object in
+the air, e.g. a bowl above the cabinet, which then falls), at most MAX_SETTLE_STEPS. They do not count against
+the step limit (`MAX_STEPS`: openpi's 220 / 280 / 300 / 520).
 
 Observations (`state_of`): the flat float32 state of `embodiment(layout)`, one of STATE_LAYOUTS:
   proprio     eef pos (3), eef orientation as axis-angle (3), gripper finger qpos (2)   = LIBERO's hdf5 obs
@@ -54,6 +56,8 @@ SUITES: dict[str, str] = {
 }
 MAX_STEPS: dict[str, int] = {"libero-spatial": 220, "libero-object": 280, "libero-goal": 300, "libero-10": 520}
 SETTLE_STEPS = 10
+MAX_SETTLE_STEPS = 150  # a sampled (demo) layout settles until at rest, at most this many no-op steps
+AT_REST = 2e-4  # m per step: the most any free object moves in a no-op step of a settled layout
 NUM_INIT_STATES = 50
 TRAIN_SEED_BASE = 1_000_000
 CAMERAS: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
@@ -309,6 +313,15 @@ def reset(lenv: LiberoEnv, seed: int) -> np.ndarray:
             np.random.set_state(state)
     for _ in range(SETTLE_STEPS):
         lenv.obs, _, _, _ = env.step(NOOP_ACTION)
+    if seed >= TRAIN_SEED_BASE:
+        names = list(env.env.objects_dict)
+        before = np.stack([lenv.obs[f"{n}_pos"] for n in names])  # (n, 3)
+        for _ in range(MAX_SETTLE_STEPS):
+            lenv.obs, _, _, _ = env.step(NOOP_ACTION)
+            now = np.stack([lenv.obs[f"{n}_pos"] for n in names])
+            if np.abs(now - before).max() < AT_REST:
+                break
+            before = now
     return state_of(lenv)
 
 
