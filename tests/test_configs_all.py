@@ -26,7 +26,8 @@ from tests.conftest import REPO
 pytestmark = pytest.mark.usefixtures("one_thread")
 CONFIGS = sorted((REPO / "configs").glob("*.yaml"))
 LAUNCH = sorted((REPO / "launch").glob("*.yaml"))
-RENDERED = {"metaworld_mt10_image.yaml", "libero_object.yaml", "libero_object_privileged.yaml"}  # generate camera / LIBERO demos first: slow
+RENDERED = {"metaworld_mt10_image.yaml", "libero_object.yaml", "libero_object_privileged.yaml",
+            "libero_spatial.yaml"}  # generate camera / LIBERO demos first: slow
 SAWYER, UR5E = "sawyer_metaworld", "ur5e_ogbench_scene"
 # What every shrunk run changes: one step of 4 samples, a tiny trunk, a small shuffle buffer, no logger/eval.
 SHRINK = ["logger=none", "eval.after_train=false", "train.steps=1", "train.ckpt_every=1", "train.warmup_steps=1",
@@ -78,12 +79,13 @@ def _recipe(name: str, request, tmp_path: Path) -> tuple[list[str], list[str]]:
     if name == "ogbench_scene.yaml":  # its own generate block (source ogbench), 1 episode of 1 subtask
         return [f"data.root={tmp_path / 'scene'}", "data.generate.episodes=1", "data.generate.subtasks_per_episode=1",
                 "data.generate.workers=1"], [UR5E]
-    if name in ("libero_object.yaml", "libero_object_privileged.yaml"):  # its own generate block, 1 demo
+    if name in ("libero_object.yaml", "libero_object_privileged.yaml", "libero_spatial.yaml"):  # 1 demo
         pytest.importorskip("libero", reason="needs pip install -e '.[libero]'")
-        from dit_policy.eval.suites.libero_object import LIBERO_OBJECT_TASKS
+        from dit_policy.eval.suites import get_suite
 
+        first = get_suite("libero-spatial" if "spatial" in name else "libero-object").tasks()[0]
         return [f"data.root={tmp_path / 'libero'}", "data.generate.episodes_per_task=1",
-                f"data.generate.tasks=[{LIBERO_OBJECT_TASKS[0]}]", "data.generate.workers=1"], \
+                f"data.generate.tasks=[{first}]", "data.generate.workers=1"], \
             ["panda_libero_privileged" if "privileged" in name else "panda_libero_scene"]
     if name == "mix_metaworld_ogbench.yaml":
         return [f"data.sources=[{{path: {fx('debug_data')}, weight: 1.0}}, {{path: {fx('scene_data')}, "
