@@ -17,7 +17,7 @@ T = 20
 
 
 def _slot(name: str) -> int:
-    return len(le.STATE_NAMES) + len(le.SLOT) * (le.SCENE_OBJECTS + le.SCENE_FIXTURES).index(name)
+    return le.scene_slot(name).start
 
 
 def _trajectory(obj: np.ndarray, other: np.ndarray | None = None, eef: np.ndarray | None = None) -> np.ndarray:

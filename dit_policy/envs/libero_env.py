@@ -279,10 +279,15 @@ def state_of(lenv: LiberoEnv, obs: dict | None = None) -> np.ndarray:
     return np.concatenate(parts).astype(np.float32)
 
 
+def scene_slot(name: str) -> slice:
+    """The columns of object or fixture `name`'s [present, x, y, z, qx, qy, qz, qw] in a "scene" state."""
+    start = len(STATE_NAMES) + len(SLOT) * (SCENE_OBJECTS + SCENE_FIXTURES).index(name)
+    return slice(start, start + len(SLOT))
+
+
 def scene_pose(state: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray]:
     """(pos [3], quat [4] x y z w) of object or fixture `name` in a "scene" state; ValueError if absent."""
-    k = (SCENE_OBJECTS + SCENE_FIXTURES).index(name)
-    slot = np.asarray(state, np.float64)[len(STATE_NAMES) + len(SLOT) * k:][:len(SLOT)]
+    slot = np.asarray(state, np.float64)[scene_slot(name)]
     if slot[0] < 0.5:
         raise ValueError(f"'{name}' is not in this scene")
     return slot[1:4], slot[4:8]

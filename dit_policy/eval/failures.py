@@ -32,9 +32,7 @@ def _positions(states: np.ndarray, name: str) -> np.ndarray | None:
     """(T + 1, 3) positions of `name` along a scene trajectory, None if the scene lacks it."""
     from dit_policy.envs import libero_env as le
 
-    k = (le.SCENE_OBJECTS + le.SCENE_FIXTURES).index(name)
-    start = len(le.STATE_NAMES) + len(le.SLOT) * k
-    slot = np.asarray(states, np.float64)[:, start:start + len(le.SLOT)]  # (T + 1, 8)
+    slot = np.asarray(states, np.float64)[:, le.scene_slot(name)]  # (T + 1, 8)
     return None if slot[0, 0] < 0.5 else slot[:, 1:4]
 
 
