@@ -192,6 +192,7 @@ class LiberoEnv:
     layout: str = "proprio"
     obs: dict | None = None
     scene_index: Any = None  # the "scene" layout's sim addresses, built on first use (`_scene_index`)
+    fixture_homes: Any = None  # [(body id, xml pos, xml quat)] of the fixtures, built on first use (`_fixture_homes`)
 
     @property
     def objects_of_interest(self) -> list[str]:
@@ -232,6 +233,29 @@ def make_env(suite: str, task: str, layout: str = "proprio", raw_cameras: bool =
     )
     return LiberoEnv(suite, task, info.language, env, np.asarray(bench.get_task_init_states(k)),
                      check_layout(layout))
+
+
+def _fixture_homes(lenv: LiberoEnv) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """[(root body id, pos, quat)] of every fixture as the task's xml places it, before any placement."""
+    import mujoco
+
+    e = lenv.env.env
+    xml = mujoco.MjModel.from_xml_string(e.model.get_xml())  # the model as first loaded, once per env
+    return [(e.sim.model.body_name2id(f.root_body), xml.body(f.root_body).pos.copy(), xml.body(f.root_body).quat.copy())
+            for f in e.fixtures_dict.values()]
+
+
+def _home_fixtures(lenv: LiberoEnv) -> None:
+    """Put the fixtures back where the xml has them, as a hard reset would. LIBERO samples an object placed in
+    or on a fixture (a drawer, the stove) at the new fixture pose plus the fixture site's world position, which
+    it reads from the sim before moving the fixture: with a kept MjSim the previous layout's fixture offset is
+    counted twice and the bowl lands ~1 m up, falls and is ejected from the table."""
+    if lenv.fixture_homes is None:
+        lenv.fixture_homes = _fixture_homes(lenv)
+    model = lenv.env.env.sim.model
+    for bid, pos, quat in lenv.fixture_homes:
+        model.body_pos[bid] = pos
+        model.body_quat[bid] = quat
 
 
 def _scene_index(lenv: LiberoEnv) -> tuple[list, list]:
@@ -311,6 +335,7 @@ def reset(lenv: LiberoEnv, seed: int) -> np.ndarray:
     else:
         state = np.random.get_state()
         np.random.seed(seed % 2**32)  # robosuite's placement samplers draw from numpy's global generator
+        _home_fixtures(lenv)
         try:
             env.seed(seed % 2**32)
             lenv.obs = env.reset()
