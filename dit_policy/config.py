@@ -330,6 +330,7 @@ class EvalConfig:
         max_steps: env step limit per episode (per subtask of a chain); null = the suite's.
         calvin_chains: also run this many CALVIN-protocol chains (dit-eval's --calvin-chains; suites that
             have them); 0 = none.
+        perturb: also evaluate these perturbed variants (dit-eval's --perturb; LIBERO suites: LIBERO-PRO's).
     """
 
     after_train: bool = False
@@ -342,6 +343,7 @@ class EvalConfig:
     tasks: list[str] | None = None
     max_steps: int | None = None
     calvin_chains: int = 0
+    perturb: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         _check(self.episodes_per_task >= 1, "eval.episodes_per_task", "must be >= 1")

@@ -43,10 +43,12 @@ picture the camera sees; `RAW_FIX` names the fix, so `dit-data convert hdf5` giv
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from dit_policy.envs import libero_pro as lp
 
 SUITES: dict[str, str] = {
     "libero-object": "libero_object",
@@ -138,10 +140,14 @@ def check_suite(suite: str) -> str:
     return suite
 
 
-def _benchmark(suite: str):
+def _benchmark(suite: str, variant: str | None = None):
+    """LIBERO's benchmark object of `suite`, or of its LIBERO-PRO `variant` (`libero_pro`)."""
     from libero.libero import benchmark
 
-    return benchmark.get_benchmark_dict()[SUITES[check_suite(suite)]]()
+    name = SUITES[check_suite(suite)]
+    if variant is not None:
+        name = f"{name}_{lp.check_variants(name, [variant])[0]}"
+    return benchmark.get_benchmark_dict()[name]()
 
 
 def suite_tasks(suite: str) -> tuple[tuple[str, str], ...]:
@@ -192,6 +198,7 @@ class LiberoEnv:
     layout: str = "proprio"
     obs: dict | None = None
     scene_index: Any = None  # the "scene" layout's sim addresses, built on first use (`_scene_index`)
+    aliases: dict[str, str] = field(default_factory=dict)  # scene slot name -> a LIBERO-PRO variant's name for it
     fixture_homes: Any = None  # [(body id, xml pos, xml quat)] of the fixtures, built on first use (`_fixture_homes`)
 
     @property
@@ -204,23 +211,26 @@ class LiberoEnv:
     def unperceived(self) -> list[str]:
         """Objects and fixtures of this scene outside the scene vocabulary (absent from "scene" states)."""
         e = self.env.env
-        known = set(SCENE_OBJECTS) | set(SCENE_FIXTURES)
+        known = set(SCENE_OBJECTS) | set(SCENE_FIXTURES) | set(self.aliases.values())
         return sorted(n for n in (*e.objects_dict, *e.fixtures_dict) if n not in known)
 
 
 def make_env(suite: str, task: str, layout: str = "proprio", raw_cameras: bool = False,
              image_size: int = 128) -> LiberoEnv:
-    """Build `task` (a LIBERO task name) of `suite`. `raw_cameras` also puts robosuite's own (upside-down)
-    camera frames in the observations, as LIBERO's evaluation scripts see them (tests compare against it)."""
+    """Build `task` (a LIBERO task name, or a LIBERO-PRO variant's task key "<variant>/<task>") of `suite`.
+    `raw_cameras` also puts robosuite's own (upside-down) camera frames in the observations, as LIBERO's
+    evaluation scripts see them (tests compare against it)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     from libero.libero import get_libero_path
     from libero.libero.envs import OffScreenRenderEnv
 
-    bench = _benchmark(suite)
+    variant, name = lp.split_task_key(task)
+    bench = _benchmark(suite, variant)
     names = [bench.get_task(i).name for i in range(bench.n_tasks)]
-    if task not in names:
-        raise ValueError(f"unknown task '{task}' of LIBERO suite '{suite}', expected one of {names}")
-    k = names.index(task)
+    if name not in names:
+        where = f"LIBERO suite '{suite}'" + (f" perturbation '{variant}'" if variant else "")
+        raise ValueError(f"unknown task '{name}' of {where}, expected one of {names}")
+    k = names.index(name)
     info = bench.get_task(k)
     bddl = os.path.join(get_libero_path("bddl_files"), info.problem_folder, info.bddl_file)
     env = OffScreenRenderEnv(
@@ -231,8 +241,11 @@ def make_env(suite: str, task: str, layout: str = "proprio", raw_cameras: bool =
         camera_widths=image_size,
         hard_reset=False,  # keep one MjSim (and its render context) across resets; init states set it fully
     )
+    vocabulary = set(SCENE_OBJECTS) | set(SCENE_FIXTURES)
+    aliases = ({slot: new for slot, new in lp.aliases(SUITES[suite], variant, name).items() if new not in vocabulary}
+               if variant else {})
     return LiberoEnv(suite, task, info.language, env, np.asarray(bench.get_task_init_states(k)),
-                     check_layout(layout))
+                     check_layout(layout), aliases=aliases)
 
 
 def _fixture_homes(lenv: LiberoEnv) -> list[tuple[int, np.ndarray, np.ndarray]]:
@@ -262,8 +275,9 @@ def _scene_index(lenv: LiberoEnv) -> tuple[list, list]:
     """([(slot, root body id)] of the scene's known objects and fixtures, [(joint slot, qpos address)])."""
     e, model = lenv.env.env, lenv.env.sim.model
     bodies = {**e.objects_dict, **e.fixtures_dict}
-    slots = [(k, model.body_name2id(bodies[n].root_body))
-             for k, n in enumerate(SCENE_OBJECTS + SCENE_FIXTURES) if n in bodies]
+    named = {n: lenv.aliases.get(n, n) for n in SCENE_OBJECTS + SCENE_FIXTURES}  # a variant's renamed objects
+    slots = [(k, model.body_name2id(bodies[named[n]].root_body))
+             for k, n in enumerate(SCENE_OBJECTS + SCENE_FIXTURES) if named[n] in bodies]
     present = set(model.joint_names)
     joints = [(k, model.get_joint_qpos_addr(j)) for k, j in enumerate(SCENE_JOINTS) if j in present]
     return slots, joints
@@ -453,7 +467,7 @@ class LiberoBackend:
         if lenv.task != task:
             new = make_env(self.suite, task, self.layout)
             lenv.env.close()
-            for f in ("task", "instruction", "env", "init_states", "obs", "scene_index"):
+            for f in ("task", "instruction", "env", "init_states", "obs", "scene_index", "aliases", "fixture_homes"):
                 setattr(lenv, f, getattr(new, f))
 
     @staticmethod

@@ -84,6 +84,12 @@ def build_parser() -> argparse.ArgumentParser:
         "policy.vision.compile): faster chunks after a one-time compile of ~1 min on a CPU",
     )
     p.add_argument(
+        "--perturb",
+        default="",
+        help="also evaluate these perturbed variants of the suite, comma-separated, or 'all' (LIBERO suites: "
+        "LIBERO-PRO's lan, object, swap, task, with_<distractor>), on the same init states",
+    )
+    p.add_argument(
         "--video-camera",
         default=None,
         help="camera of the videos (default: the policy's first, else the suite's)",
@@ -172,6 +178,9 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         raise _error(f"unknown --video-camera '{args.video_camera}', expected one of {list(suite.cameras())}")
     if args.out and os.path.exists(args.out) and not os.path.isdir(args.out):
         raise _error(f"--out '{args.out}' exists and is not a directory")
+    perturb = tuple(p for p in args.perturb.split(",") if p)
+    if perturb == ("all",):
+        perturb = suite.perturbations()
     name = "expert" if args.policy == "expert" else str(Path(args.checkpoint).resolve())
     options = EvalOptions(
         episodes_per_task=args.episodes_per_task,
@@ -188,6 +197,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         max_concurrent=args.max_concurrent,
         videos=args.videos,
         video_camera=args.video_camera,
+        perturb=perturb,
     )
     try:
         suite.check_options(options)

@@ -1,5 +1,6 @@
 """Report helpers every suite shares, with no knowledge of any suite: the Wilson interval, success rates per
-task, the common report fields (`base_report`) and the checks of the episode counts and eval seed."""
+task, the common report fields (`base_report`), the robustness table of perturbed variants
+(`perturbation_report`) and the checks of the episode counts and eval seed."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from dit_policy.eval.runner import EpisodeResult
 
-__all__ = ["base_report", "check_counts", "mean", "rates", "wilson_interval"]
+__all__ = ["base_report", "check_counts", "mean", "perturbation_report", "rates", "wilson_interval"]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -75,3 +76,23 @@ def base_report(
             "per_task": rates(runs["heldout"], tasks),
         }
     return report
+
+
+def perturbation_report(report: Mapping[str, Any], runs: Mapping[str, Sequence[EpisodeResult]],
+                        tasks: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Perturbation name -> {"mean_success", "ci95", "per_task" (by `EpisodeResult.task`, the base task),
+    "ratio" (to the unperturbed main success; None when that is 0), "num_episodes", "instructions" (per task,
+    what the policy was told)}."""
+    out = {}
+    for name, results in runs.items():
+        wins = sum(r.success for r in results)
+        rate = wins / len(results)
+        out[name] = {
+            "mean_success": rate,
+            "ci95": list(wilson_interval(wins, len(results))),
+            "per_task": {t: mean([r.success for r in results if r.task == t]) for t in tasks},
+            "ratio": rate / report["mean_success"] if report["mean_success"] > 0 else None,
+            "num_episodes": len(results),
+            "instructions": {r.task: r.instruction for r in results},
+        }
+    return out

@@ -52,7 +52,8 @@ def format_table(report: dict[str, Any]) -> str:
     from dit_policy.eval.chains import format_calvin
 
     lines = _chain_lines(report, markdown=False) + format_calvin(report.get("calvin"), markdown=False)
-    return "\n".join(out + lines + _route_lines(report, markdown=False) + _failure_lines(report, markdown=False))
+    return "\n".join(out + lines + _route_lines(report, markdown=False) + _failure_lines(report, markdown=False)
+                     + _perturbation_lines(report, markdown=False))
 
 
 def _chain_lines(report: dict[str, Any], markdown: bool) -> list[str]:
@@ -122,6 +123,29 @@ def _failure_lines(report: dict[str, Any], markdown: bool) -> list[str]:
     return out
 
 
+def _perturbation_lines(report: dict[str, Any], markdown: bool) -> list[str]:
+    """Robustness (suites with perturbed variants, e.g. LIBERO-PRO): success per perturbation with its CI and
+    ratio to the unperturbed evaluation, then per task."""
+    perturbed = report.get("perturbations")
+    if not perturbed:
+        return []
+    lo, hi = report["ci95"]
+    rows = [("none", _fmt(report["mean_success"]), f"[{lo:.2f}, {hi:.2f}]", "1.00")]
+    for name, p in perturbed.items():
+        rows.append((name, _fmt(p["mean_success"]), f"[{p['ci95'][0]:.2f}, {p['ci95'][1]:.2f}]", _fmt(p["ratio"])))
+    names = list(perturbed)
+    per_task = [(t, _fmt(s), *(_fmt(perturbed[n]["per_task"].get(t)) for n in names))
+                for t, s in report["per_task"].items()]
+    if markdown:
+        return ["", "## Robustness (perturbed variants)", "",
+                "Each perturbation on the same init states as the main evaluation; ratio = its success / the "
+                "unperturbed success.", "", "| perturbation | success | 95% CI | ratio |", "|---|---:|---:|---:|",
+                *(f"| {' | '.join(r)} |" for r in rows), "",
+                f"| task | none | {' | '.join(names)} |", "|---|" + "---:|" * (len(names) + 1),
+                *(f"| {' | '.join(r)} |" for r in per_task)]
+    return ["", "robustness: perturbation  success  95% CI  ratio", *(f"  {'  '.join(r)}" for r in rows)]
+
+
 def format_markdown(report: dict[str, Any]) -> str:
     """Markdown report: a title line and the table task | success | held-out | swap-still-does-A."""
     lines = [
@@ -143,6 +167,7 @@ def format_markdown(report: dict[str, Any]) -> str:
     lines += format_calvin(report.get("calvin"), markdown=True)
     lines += _route_lines(report, markdown=True)
     lines += _failure_lines(report, markdown=True)
+    lines += _perturbation_lines(report, markdown=True)
     if report.get("wall_s"):
         lines += ["", "wall time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in report["wall_s"].items())]
     if report.get("videos"):

@@ -26,6 +26,9 @@ if TYPE_CHECKING:
 __all__ = ["EvalOptions", "Suite"]
 
 
+PERTURB = "perturb:"  # evaluation kind prefix of a perturbation (`EvalOptions.perturb`)
+
+
 @dataclass(frozen=True)
 class EvalOptions:
     """The options of one evaluation, the same for every suite (a suite ignores the ones that do not apply
@@ -50,6 +53,8 @@ class EvalOptions:
         video_camera: camera of the videos (None: the policy's first camera, else the suite's default).
         video_size: video frame size in pixels (None: the policy's image size, else the suite's default).
         video_fps: frame rate of the videos.
+        perturb: also evaluate these perturbations of the suite (`Suite.perturbations`, e.g. LIBERO-PRO's
+            "lan", "swap", "with_mug"), each on the same init states, as evaluation kind PERTURB + name.
     """
 
     episodes_per_task: int = 10
@@ -69,6 +74,7 @@ class EvalOptions:
     video_camera: str | None = None
     video_size: int | None = None
     video_fps: int = 30
+    perturb: Sequence[str] = ()
 
 
 class Suite:
@@ -136,6 +142,16 @@ class Suite:
             raise ValueError(f"calvin_chains must be in [0, 1000000], got {options.calvin_chains}")
         if options.calvin_chains and not self.has_calvin_chains:
             raise ValueError(f"suite '{self.name}' has no CALVIN-protocol chains (calvin_chains must be 0)")
+        if options.perturb:
+            known = self.perturbations()
+            unknown = [p for p in options.perturb if p not in known]
+            if unknown or len(set(options.perturb)) != len(options.perturb):
+                raise ValueError(f"unknown or repeated perturbation(s) {unknown or list(options.perturb)} of suite "
+                                 f"'{self.name}', expected some of {list(known)}")
+
+    def perturbations(self) -> tuple[str, ...]:
+        """The perturbed variants of this suite `EvalOptions.perturb` may name (none by default)."""
+        return ()
 
     def policy_embodiment(self, policy: ChunkPolicy) -> Mapping[str, Any]:
         """The embodiment spec `policy` is evaluated with (a suite whose envs offer several state layouts picks

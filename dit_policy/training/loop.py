@@ -473,7 +473,8 @@ def evaluate_run(cfg: Config, run_dir: Path) -> dict:
     report = evaluate(policy, suite=cfg.eval.suite, episodes_per_task=cfg.eval.episodes_per_task,
                       seed=cfg.eval.seed, out_dir=out, workers=cfg.eval.workers, heldout=cfg.eval.heldout,
                       swap=cfg.eval.swap, checkpoint=str(ckpt), tasks=cfg.eval.tasks,
-                      max_steps=cfg.eval.max_steps, calvin_chains=cfg.eval.calvin_chains)
+                      max_steps=cfg.eval.max_steps, calvin_chains=cfg.eval.calvin_chains,
+                      perturb=tuple(cfg.eval.perturb))
     print(format_table(report), flush=True)
     print(f"Evaluation report: {out / 'report.json'}", flush=True)
     return report

@@ -7,6 +7,9 @@ Evaluations (one pool of env workers, the same init states):
   main     task A's init states 0..N-1, LIBERO's instruction of A          -> per-task success, Wilson 95% CI
   heldout  the same scenes, A's held-out paraphrases (written here, round-robin)
   swap     task A's scene, task B's instruction (B = next task)             -> how often A is done anyway
+  perturb  with `--perturb lan,swap,...`: LIBERO-PRO's variants of each task (`dit_policy.envs.libero_pro`:
+           rephrased, other objects, swapped positions, a new task, a distractor), init states 0..N-1 of each
+           -> success per perturbation and its ratio to the unperturbed main evaluation
 Demos (`dit-data generate libero-object`) start from fresh layouts of LIBERO's placement sampler (`demo_seed`,
 >= TRAIN_SEED_BASE), never from one of the 50 init states the evaluations use.
 
@@ -28,7 +31,10 @@ from typing import Any
 import numpy as np
 
 from dit_policy.envs import libero_env as le
+from dit_policy.envs import libero_pro as lp
+from dit_policy.eval.metrics import perturbation_report
 from dit_policy.eval.runner import Episode
+from dit_policy.eval.suite import PERTURB
 from dit_policy.eval.suites.metaworld import MetaWorldSuite
 
 __all__ = ["LIBERO_OBJECT_TASKS", "LiberoExpertPolicy", "LiberoSuite"]
@@ -103,9 +109,24 @@ class LiberoSuite(MetaWorldSuite):
     def step_limit(self, tasks: Sequence[str]) -> int:
         return le.MAX_STEPS[self.name]
 
+    def perturbations(self) -> tuple[str, ...]:
+        """LIBERO-PRO's installed variants of this suite (`libero_pro.variants`); () without the libero extra."""
+        try:
+            return lp.variants(le.SUITES[self.name])
+        except ImportError:
+            return ()
+
     def check_options(self, options) -> None:
+        if options.perturb and not self.perturbations():
+            raise ValueError(f"perturbations of '{self.name}' need LIBERO-PRO: pip install -e \".[libero]\"")
         super().check_options(options)
         self.eval_seeds(self._tasks[0], options.episodes_per_task)
+        for p in options.perturb:
+            for task in self.resolve_tasks(options.tasks):
+                have = lp.variant_tasks(le.SUITES[self.name], p)[task].init_states
+                if options.episodes_per_task > have:
+                    raise ValueError(f"LIBERO-PRO '{p}' has {have} init states for task '{task}', asked for "
+                                     f"{options.episodes_per_task} episodes per task")
 
     def policy_embodiment(self, policy: Any) -> dict[str, Any]:
         """The spec of the first state layout (proprio, scene, privileged) that `policy` serves, else proprio."""
@@ -132,6 +153,9 @@ class LiberoSuite(MetaWorldSuite):
         """With scene states: report["failures"] (the main evaluation's failed episodes by class, per task;
         `dit_policy.eval.failures`; "failures_heldout" the same for the paraphrases) and each main episode's
         class."""
+        perturbed = {k[len(PERTURB):]: r for k, r in runs.items() if k.startswith(PERTURB)}
+        if perturbed:
+            report["perturbations"] = perturbation_report(report, perturbed, tasks)
         if self.layout != "scene":
             return []
         from dit_policy.eval.failures import failure_report
@@ -143,6 +167,13 @@ class LiberoSuite(MetaWorldSuite):
         return [{"failure": label} for label in labels]
 
     def build_episodes(self, tasks: Sequence[str], episodes_per_task: int, seed: int, kind: str = "main"):
+        """Kinds main, heldout and swap (the module doc), or PERTURB + a LIBERO-PRO variant: each task's variant
+        (its scene, init states and instruction; `Episode.task` is the base task it perturbs)."""
+        if kind.startswith(PERTURB):
+            variant = kind[len(PERTURB):]
+            perturbed = lp.variant_tasks(le.SUITES[self.name], variant)
+            return [Episode(t, s, perturbed[t].instruction, lp.task_key(variant, perturbed[t].task))
+                    for t in tasks for s in self.eval_seeds(t, episodes_per_task, seed)]
         episodes = []
         for k, scene in enumerate(tasks):
             asked = tasks[(k + 1) % len(tasks)] if kind == "swap" else scene
@@ -174,6 +205,12 @@ class LiberoExpertPolicy:
         self._points: dict[str, tuple] = {}  # task -> (object points, receptacle points, [obj, receptacle])
         self._experts: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
+    def _perturbed_instructions(self) -> dict[str, str]:
+        """LIBERO-PRO's instructions -> the base task whose goal they ask for (those with one)."""
+        bench = le.SUITES[self.suite.name]
+        return {v.instruction: v.asks for p in self.suite.perturbations()
+                for v in lp.variant_tasks(bench, p).values() if v.asks is not None}
+
     def _task_objects(self, task: str) -> tuple:
         if task not in self._points:
             from dit_policy.envs import libero_expert as lx
@@ -196,6 +233,8 @@ class LiberoExpertPolicy:
             raise ValueError("LiberoExpertPolicy needs one generator per episode and [B, To, S] states")
         out = np.zeros((len(instruction), 7), np.float32)  # (B, 7)
         for b, text in enumerate(instruction):
+            if text not in self._task_of:
+                self._task_of.update(self._perturbed_instructions())
             if text not in self._task_of:
                 raise ValueError(f"LiberoExpertPolicy does not know the instruction '{text}'")
             expert = self._experts.setdefault(generator[b], lx.EXPERTS[self.suite.name]())

@@ -30,7 +30,7 @@ from dit_policy.eval.runner import (
     policy_views,
     run_episodes,
 )
-from dit_policy.eval.suite import EvalOptions, Suite
+from dit_policy.eval.suite import PERTURB, EvalOptions, Suite
 from dit_policy.eval.video import video_name, write_video
 
 __all__ = ["MetaWorldSuite", "build_episodes"]
@@ -162,7 +162,8 @@ class MetaWorldSuite(Suite):
         t_start = time.perf_counter()
         wall: dict[str, float] = {}
         runs: dict[str, list[EpisodeResult]] = {}
-        kinds = ["main"] + (["heldout"] if o.heldout else []) + (["swap"] if do_swap else [])
+        kinds = ["main"] + (["heldout"] if o.heldout else []) + (["swap"] if do_swap else []) + [
+            f"{PERTURB}{p}" for p in o.perturb]
         with use_embodiment(policy, robot), EnvPool(o.workers, backend=self.make_backend()) as pool:
             for kind in kinds:
                 t0 = time.perf_counter()
