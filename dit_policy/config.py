@@ -138,6 +138,9 @@ class DataConfig:
         max_corrupt_fraction: corrupt records (episodes, or whole unreadable shards) are skipped and counted
             until they are more than this fraction of the records read (per source and data part, checked after
             20 records and at the end of every pass); then the run stops with an error naming the shards.
+        rephrase: training-time rephrasings per instruction (`dit_policy.data.rephrase`): each window's
+            instruction is drawn from itself and this many rewrites, none of them (or one word from) any
+            evaluation phrasing; 0 = the demos' instructions only.
     """
 
     root: str = "data/mt10"
@@ -152,8 +155,10 @@ class DataConfig:
     features: str | None = None
     order: str = "part"
     max_corrupt_fraction: float = 0.25
+    rephrase: int = 0
 
     def __post_init__(self) -> None:
+        _check(0 <= self.rephrase <= 1000, "data.rephrase", "must be in [0, 1000]")
         _check(self.order in ("part", "global"), "data.order", "must be 'part' or 'global'")
         _check(self.state_norm in NORM_MODES, "data.state_norm", f"must be one of {NORM_MODES}")
         _check(self.action_norm in NORM_MODES, "data.action_norm", f"must be one of {NORM_MODES}")

@@ -149,6 +149,11 @@ class Suite:
                 raise ValueError(f"unknown or repeated perturbation(s) {unknown or list(options.perturb)} of suite "
                                  f"'{self.name}', expected some of {list(known)}")
 
+    def evaluation_phrasings(self) -> set[str]:
+        """Every instruction an evaluation gives that no demo does: the held-out paraphrases of every task (and
+        a suite's perturbed instructions); training-time rephrasing never produces one (`data.rephrase`)."""
+        return {text for task in self.tasks() for text in self.instructions(task)[1]}
+
     def perturbations(self) -> tuple[str, ...]:
         """The perturbed variants of this suite `EvalOptions.perturb` may name (none by default)."""
         return ()

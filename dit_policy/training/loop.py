@@ -11,6 +11,7 @@ import json
 import logging
 import math
 import os
+import random
 import shutil
 import time
 from pathlib import Path
@@ -334,6 +335,7 @@ def train(cfg: Config) -> dict:
                           cfg.data.shuffle_buffer, seed=cfg.train.seed, cameras=cfg.policy.vision.cameras,
                           augment=cfg.data.augment, features=features, order=cfg.data.order,
                           max_corrupt_fraction=cfg.data.max_corrupt_fraction)
+    rephrase = make_rephraser(cfg, accelerator.print)
     position = resume_position(resumed, stream, accelerator.num_processes, cfg.train.grad_accum, accelerator.print)
     batches = iter(make_loader(stream, cfg.data.num_workers, seed=cfg.train.seed))
     init_logger(cfg, accelerator, run_dir)
@@ -366,7 +368,8 @@ def train(cfg: Config) -> dict:
             next(batches)
         t_loop, last_log, metrics = time.time(), time.time(), {}
         for step in range(start_step, end_step):
-            micro = [to_device(next_batch(batches, step), accelerator.device) for _ in range(cfg.train.grad_accum)]
+            micro = [to_device(rephrased(next_batch(batches, step), rephrase, cfg.train.seed, step, k, rank),
+                               accelerator.device) for k in range(cfg.train.grad_accum)]
             norm = step_loss_norm(raw, micro, accelerator)  # the whole step's count: one big batch's mean
             for batch in micro:
                 batch["loss_norm"] = norm
@@ -453,6 +456,26 @@ def resume_position(resumed: dict | None, stream, world_size: int, grad_accum: i
         f"the per-rank streams cannot continue exactly, so they restart at their beginning ({consumed} "
         "samples were already consumed; some samples repeat). Use data.order=global to resume exactly.")
     return 0
+
+
+def make_rephraser(cfg: Config, say):
+    """The training-time rephraser of `data.rephrase` (None when 0), never producing an evaluation phrasing."""
+    if not cfg.data.rephrase:
+        return None
+    from dit_policy.data.rephrase import Rephraser
+    from dit_policy.eval.suites import evaluation_phrasings
+
+    excluded = evaluation_phrasings()
+    say(f"rephrasing: up to {cfg.data.rephrase} rewrites per instruction, none near the {len(excluded)} "
+        "evaluation phrasings of the registered suites")
+    return Rephraser(cfg.data.rephrase, excluded)
+
+
+def rephrased(batch: dict, rephrase, seed: int, step: int, micro: int, rank: int) -> dict:
+    """`batch` with its instructions redrawn by `rephrase` (a function of seed, step, micro-batch and rank)."""
+    if rephrase is not None:
+        batch["instruction"] = rephrase(batch["instruction"], random.Random(hash((seed, step, micro, rank))))
+    return batch
 
 
 def next_batch(batches, step: int) -> dict:

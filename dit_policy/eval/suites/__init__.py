@@ -28,6 +28,7 @@ __all__ = [
     "Suite",
     "available_suites",
     "evaluate",
+    "evaluation_phrasings",
     "format_table",
     "get_suite",
     "list_suites",
@@ -78,6 +79,11 @@ def get_suite(name: str) -> Suite:
             raise ValueError(f"suite module {target} defines SUITE named '{suite.name}', registered as '{name}'")
     _LOADED[name] = suite
     return suite
+
+
+def evaluation_phrasings() -> set[str]:
+    """Every evaluation phrasing of every registered suite (`Suite.evaluation_phrasings`)."""
+    return {text for name in list_suites() for text in get_suite(name).evaluation_phrasings()}
 
 
 def resolve_tasks(suite: str, tasks: Any = None) -> tuple[str, ...]:

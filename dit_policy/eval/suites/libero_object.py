@@ -116,6 +116,13 @@ class LiberoSuite(MetaWorldSuite):
         except ImportError:
             return ()
 
+    def evaluation_phrasings(self) -> set[str]:
+        """The held-out paraphrases and LIBERO-PRO's instructions (those of its lan and task variants)."""
+        canonical = {text for task in self._tasks for text in self.instructions(task)[0]}
+        perturbed = {v.instruction for p in self.perturbations()
+                     for v in lp.variant_tasks(le.SUITES[self.name], p).values()}
+        return super().evaluation_phrasings() | (perturbed - canonical)
+
     def check_options(self, options) -> None:
         if options.perturb and not self.perturbations():
             raise ValueError(f"perturbations of '{self.name}' need LIBERO-PRO: pip install -e \".[libero]\"")
