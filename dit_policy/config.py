@@ -120,7 +120,8 @@ class DataConfig:
     """The training data stream.
 
     Args:
-        root: dataset directory holding manifest.json and WebDataset shards.
+        root: dataset directory holding manifest.json and WebDataset shards, or a URL of one (http(s)://,
+            s3://, gs://, pipe:CMD; `dit_policy.data.remote`), as is every `sources[*].path`.
         num_workers: DataLoader worker processes (0 decodes in the training process).
         shuffle_buffer: windows held in the shuffle buffer.
         state_norm: normalization of states: mean_std | min_max | quantile | identity.
@@ -141,6 +142,7 @@ class DataConfig:
         rephrase: training-time rephrasings per instruction (`dit_policy.data.rephrase`): each window's
             instruction is drawn from itself and this many rewrites, none of them (or one word from) any
             evaluation phrasing; 0 = the demos' instructions only.
+        cache_dir: a local directory keeping a copy of every remote shard read (null: stream them).
     """
 
     root: str = "data/mt10"
@@ -156,6 +158,7 @@ class DataConfig:
     order: str = "part"
     max_corrupt_fraction: float = 0.25
     rephrase: int = 0
+    cache_dir: str | None = None
 
     def __post_init__(self) -> None:
         _check(0 <= self.rephrase <= 1000, "data.rephrase", "must be in [0, 1000]")

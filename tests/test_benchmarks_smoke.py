@@ -254,3 +254,9 @@ def test_faults_benchmark(debug_data, tmp_path):
     for name in ("worker", "nan", "disk"):
         assert {"error", "checkpoints_left", "checkpoints_intact"} <= set(f[name]), name
     assert {"launch_returncode", "launch_ended_s", "error"} <= set(f["ddp_rank"])
+
+
+def test_remote_stream_benchmark(debug_data):
+    out = _bench("remote_stream.py", "--data", str(debug_data), "--passes", "1")
+    assert {"local", "http", "http_cached", "http_vs_local"} <= set(out)
+    assert out["http"][0]["windows_per_s"] > 0 and out["episodes"] == 6

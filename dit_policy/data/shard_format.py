@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dit_policy.data.remote import ShardReadError, is_remote, join, read_bytes
+
 FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
 SHARD_PATTERN = "shard-{:06d}.tar"
@@ -37,21 +39,31 @@ GENERATE_HINT = "dit-data generate metaworld --suite mt10 --episodes-per-task 50
 
 
 def load_manifest(dataset_dir: str | Path) -> dict:
-    """Read and check `<dataset_dir>/manifest.json` (a path to the file itself works too).
+    """Read and check `<dataset_dir>/manifest.json` (a path to the file itself works too; a URL root is read
+    through `dit_policy.data.remote`).
 
     Raises FileNotFoundError (saying how to generate data) if there is none, and ValueError naming the
     file if it is not valid JSON, lacks required keys, or has an unsupported format version.
     """
-    path = Path(dataset_dir)
-    if path.name != MANIFEST_NAME or path.is_dir():
-        path = path / MANIFEST_NAME
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"no dataset at {path.parent} ({MANIFEST_NAME} missing); generate one with: "
-            + GENERATE_HINT.format(path=path.parent)
-        )
+    if is_remote(dataset_dir):  # a URL root (dit_policy.data.remote)
+        url = str(dataset_dir)
+        path = url if url.endswith("/" + MANIFEST_NAME) else join(url, MANIFEST_NAME)
+        try:
+            raw = read_bytes(path)
+        except ShardReadError as e:
+            raise FileNotFoundError(f"no dataset at {url}: {e}") from None
+    else:
+        path = Path(dataset_dir)
+        if path.name != MANIFEST_NAME or path.is_dir():
+            path = path / MANIFEST_NAME
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"no dataset at {path.parent} ({MANIFEST_NAME} missing); generate one with: "
+                + GENERATE_HINT.format(path=path.parent)
+            )
+        raw = path.read_bytes()
     try:
-        manifest = json.loads(path.read_text())
+        manifest = json.loads(raw.decode())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{path} is not valid JSON ({e})") from None
     if not isinstance(manifest, dict):

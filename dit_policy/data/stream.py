@@ -28,6 +28,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from dit_policy.data.global_order import build_index, global_part, part_batches
 from dit_policy.data.images import Augmenter, decode_cameras, stack_images
 from dit_policy.data.normalize import Normalizer
+from dit_policy.data.remote import ShardReadError, is_remote, join, local_copy, open_shard
 from dit_policy.data.shard_format import decode_episode  # noqa: F401 - also re-exported: stream.decode_episode
 from dit_policy.data.windows import cut_windows
 from dit_policy.errors import CorruptDataError
@@ -58,6 +59,7 @@ class EpisodeWindowStream(IterableDataset):
         resample: repeat forever (training) instead of a single pass.
         embodiments: embodiment names in id order, for `embodiment_id`.
         cameras: manifest camera entries to decode ({"name", "file", ...}); empty = state only.
+        cache_dir: where remote shards (`dit_policy.data.remote`) are kept once read; None streams them.
         augment: training augmentation per camera (None = none, e.g. evaluation).
         features: a FeatureStore (dit_policy.data.features) of the cameras' cached backbone tokens: batches
             carry obs["features"] {cam: float16 (B, To, P, C)} instead of decoded frames.
@@ -85,11 +87,18 @@ class EpisodeWindowStream(IterableDataset):
         features=None,
         order: str = "part",
         max_corrupt_fraction: float = 0.25,
+        cache_dir: str | None = None,
     ):
         if not urls:
             raise ValueError("the stream got an empty shard list")
         if order not in ("part", "global"):
             raise ValueError(f"data.order must be 'part' or 'global', got '{order}'")
+        self.cache_dir = cache_dir
+        if order == "global" and cache_dir is None and any(is_remote(u) for u in urls):
+            raise ValueError("data.order=global reads shards at random offsets: remote shards need "
+                             "data.cache_dir (a local copy of each shard)")
+        if cache_dir is not None and order == "global":
+            urls = [str(local_copy(u, cache_dir)) if is_remote(u) else u for u in urls]  # fetched once, up front
         self.urls = list(urls)
         self.normalizer = normalizer
         self.state_dim, self.action_dim = state_dim, action_dim
@@ -114,6 +123,8 @@ class EpisodeWindowStream(IterableDataset):
         return int(2 * self.shuffle_buffer / mean) + 8
 
     def _on_error(self, exn: Exception, url: str | None = None) -> bool:
+        if isinstance(exn, ShardReadError):  # unreachable after retries: stop, naming it (never skipped)
+            raise exn
         self.corrupt += 1
         url = url or next((a for a in getattr(exn, "args", ()) if isinstance(a, str) and a in self.urls), None)
         if url is not None:
@@ -130,7 +141,7 @@ class EpisodeWindowStream(IterableDataset):
             return
         shards = ", ".join(f"{Path(u).name} ({n})" for u, n in sorted(self.bad_shards.items())) or "not named"
         raise CorruptDataError(
-            f"{self.corrupt} of {seen} records read from {Path(self.urls[0]).parent} are corrupt, more than "
+            f"{self.corrupt} of {seen} records read from {self.urls[0].rsplit('/', 1)[0]} are corrupt, more than "
             f"data.max_corrupt_fraction={self.max_corrupt_fraction:g}; corrupt shards: {shards} "
             "(dit-data validate lists every bad sample)")
 
@@ -149,6 +160,23 @@ class EpisodeWindowStream(IterableDataset):
             return False
         return True
 
+    def _opened(self, shards: Iterator[dict]) -> Iterator[dict]:
+        """Each shard {"url"} with its open "stream" (local, or remote through `remote.open_shard`), closed once
+        the next is asked for. A local shard that cannot be opened is corrupt; a remote one past its retries
+        stops the stream (ShardReadError)."""
+        for shard in shards:
+            try:
+                stream = open_shard(shard["url"], self.cache_dir)
+            except ShardReadError:
+                raise
+            except OSError as exn:
+                self._on_error(exn, shard["url"])
+                continue
+            try:
+                yield {**shard, "stream": stream}
+            finally:
+                stream.close()
+
     def _epoch_shards(self, epoch: int, part: int, parts: int) -> Iterator[dict]:
         order = list(self.urls)
         random.Random(self.seed * 100_003 + epoch).shuffle(order)
@@ -161,7 +189,9 @@ class EpisodeWindowStream(IterableDataset):
         epoch = 0
         while True:
             good, seen, errors_before = 0, 0, self.corrupt
-            samples = wds.tarfile_to_samples(handler=self._on_error)(self._epoch_shards(epoch, part, parts))
+            opened = self._opened(self._epoch_shards(epoch, part, parts))
+            samples = wds.tariterators.group_by_keys(wds.tariterators.tar_file_expander(opened, self._on_error),
+                                                     handler=self._on_error)
             for i, sample in enumerate(samples):
                 seen += 1
                 if split_samples and i % parts != part:
@@ -286,7 +316,10 @@ def collate_windows(items: list[dict], embodiments: list[str], state_dim: int, a
 
 
 def shard_urls(root: str | Path, manifest: dict) -> list[str]:
-    """Absolute shard paths listed by a manifest; a missing shard file is an error naming it."""
+    """Absolute shard paths listed by a manifest (URLs under a URL root, `remote.join`); a missing local shard
+    file is an error naming it (a remote one fails when it is read, naming it)."""
+    if is_remote(root):
+        return [join(root, shard["path"]) for shard in manifest["shards"]]
     root = Path(root)
     urls = []
     for shard in manifest["shards"]:

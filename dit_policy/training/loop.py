@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 
 from dit_policy.config import Config, ConfigError, to_yaml
 from dit_policy.data.mixture import build_stream, embodiments_and_normalizers, served_cameras
+from dit_policy.data.remote import is_remote
 from dit_policy.data.shard_format import load_manifest
 from dit_policy.data.stream import make_loader
 from dit_policy.errors import one_line
@@ -60,12 +61,13 @@ def ensure_datasets(cfg: Config, accelerator: Accelerator) -> tuple[list[str], l
     """Roots, manifests and weights of the training data: `data.sources`, else `data.root`. `data.root` is
     generated first (MetaWorld demos, or OGBench scene play data) when absent and `data.generate.enabled`,
     also when it is one of the sources (e.g. a new robot's data co-trained with an old robot's)."""
-    root = Path(cfg.data.root)
+    remote = is_remote(cfg.data.root)  # a URL root is read, never generated
+    root = cfg.data.root if remote else Path(cfg.data.root)
     gen = cfg.data.generate
-    in_use = not cfg.data.sources or any(Path(s.path) == root for s in cfg.data.sources)
+    in_use = not cfg.data.sources or any(s.path == cfg.data.root or Path(s.path) == root for s in cfg.data.sources)
 
     def generate() -> None:
-        if not in_use or (root / "manifest.json").is_file() or not gen.enabled:
+        if remote or not in_use or (root / "manifest.json").is_file() or not gen.enabled:
             return
         t0 = time.time()
         from dit_policy.data.generators import GENERATORS
@@ -334,7 +336,7 @@ def train(cfg: Config) -> dict:
                           cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size,
                           cfg.data.shuffle_buffer, seed=cfg.train.seed, cameras=cfg.policy.vision.cameras,
                           augment=cfg.data.augment, features=features, order=cfg.data.order,
-                          max_corrupt_fraction=cfg.data.max_corrupt_fraction)
+                          max_corrupt_fraction=cfg.data.max_corrupt_fraction, cache_dir=cfg.data.cache_dir)
     rephrase = make_rephraser(cfg, accelerator.print)
     position = resume_position(resumed, stream, accelerator.num_processes, cfg.train.grad_accum, accelerator.print)
     batches = iter(make_loader(stream, cfg.data.num_workers, seed=cfg.train.seed))
