@@ -260,3 +260,12 @@ def test_remote_stream_benchmark(debug_data):
     out = _bench("remote_stream.py", "--data", str(debug_data), "--passes", "1")
     assert {"local", "http", "http_cached", "http_vs_local"} <= set(out)
     assert out["http"][0]["windows_per_s"] > 0 and out["episodes"] == 6
+
+
+def test_gpu_check_benchmark():
+    out = _bench("gpu_check.py", "--cpu-smoke")
+    assert out["smoke"] and out["fsdp1"] == {"skipped": "needs CUDA (FSDP2 on one GPU)"}
+    for part in ("train_default", "train_wide"):
+        assert out[part]["samples_per_s"] > 0 and 0 < out[part]["mfu"], out[part]
+    assert out["train_wide"]["trunk_params"] > out["train_default"]["trunk_params"]
+    assert out["latency"]["eager_ms"] > 0
