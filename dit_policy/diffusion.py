@@ -22,6 +22,7 @@ from typing import Protocol
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 
+from dit_policy.registry import Registry
 from dit_policy.schema import check as _check
 
 ModelFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -97,24 +98,17 @@ class Objective(abc.ABC):
         """From noise of `shape` [B, H, A] to x0, calling `fn(x_t, t_model)` once per step."""
 
 
-OBJECTIVES: dict[str, Callable[[ObjectiveSettings], Objective]] = {}
+OBJECTIVES = Registry("objective")  # name -> factory(ObjectiveSettings) -> Objective
 
 
 def register_objective(name: str):
-    def deco(fn: Callable[[ObjectiveSettings], Objective]) -> Callable[[ObjectiveSettings], Objective]:
-        if name in OBJECTIVES:
-            raise ValueError(f"objective '{name}' is registered twice")
-        OBJECTIVES[name] = fn
-        return fn
-
-    return deco
+    """Decorator: register an objective factory under `name` (a second one of that name is an error)."""
+    return OBJECTIVES.register(name)
 
 
 def build_objective(cfg: ObjectiveSettings) -> Objective:
     """The objective `cfg.objective` names, with its settings from the policy config."""
-    if cfg.objective not in OBJECTIVES:
-        raise ValueError(f"unknown objective '{cfg.objective}', expected one of {sorted(OBJECTIVES)}")
-    return OBJECTIVES[cfg.objective](cfg)
+    return OBJECTIVES.build(cfg.objective, cfg)
 
 
 class DDPM(Objective):

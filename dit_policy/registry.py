@@ -60,6 +60,15 @@ class Registry:
         hint = "" if known or self.group is None else f" (none registered: `pip install -e .` registers {self.group})"
         raise ValueError(f"unknown {self.kind} '{name}', expected one of {known}{hint}")
 
+    def __getitem__(self, name: str) -> Any:
+        return self.get(name)
+
+    def copy(self) -> Registry:
+        """A registry with the same entries (tests register into a copy and leave the real one clean)."""
+        out = Registry(self.kind, self.group)
+        out._items = dict(self._items)
+        return out
+
     def build(self, name: str, *args, **kwargs) -> Any:
         """get(name)(*args, **kwargs): for registries of factories."""
         factory: Callable[..., Any] = self.get(name)

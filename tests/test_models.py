@@ -157,7 +157,7 @@ def test_registry_rejects_duplicates_and_unknown_sizes(monkeypatch) -> None:
         register_dit("tiny")(lambda: {"width": 8, "depth": 1, "heads": 1})
     assert DIT_PRESETS["tiny"]() == {"width": 32, "depth": 2, "heads": 2}  # untouched by the failed attempt
 
-    monkeypatch.setattr(dit_mod, "DIT_PRESETS", dict(DIT_PRESETS))  # keep the real registry clean
+    monkeypatch.setattr(dit_mod, "DIT_PRESETS", DIT_PRESETS.copy())  # keep the real registry clean
     register_dit("unit-test")(lambda: {"width": 16, "depth": 1, "heads": 4})
     assert dit_dims("unit-test") == {"width": 16, "depth": 1, "heads": 4}
     with pytest.raises(ValueError, match="unit-test"):

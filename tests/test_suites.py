@@ -59,7 +59,7 @@ class _TinySuite(Suite):
 
 
 def test_duplicate_names_are_refused_and_a_suite_object_registers(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
+    monkeypatch.setattr(registry, "_REGISTRY", registry._REGISTRY.copy())
     monkeypatch.setattr(registry, "_LOADED", dict(registry._LOADED))
     for name in list_suites():
         with pytest.raises(ValueError, match=f"suite '{name}' is already registered"):

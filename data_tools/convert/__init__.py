@@ -33,25 +33,24 @@ import dit_policy
 from data_tools.convert.common import ConvertError, ConvertOptions, Source
 from data_tools.shards import Episode, check_output_dir, write_dataset
 from dit_policy.data import codecs
+from dit_policy.registry import Registry
 
-FORMATS = ("lerobot", "hdf5", "zarr", "calvin", "rlds")
-_MODULES = {
-    "lerobot": "data_tools.convert.lerobot",
-    "hdf5": "data_tools.convert.hdf5",
-    "zarr": "data_tools.convert.zarr_replay",
-    "calvin": "data_tools.convert.calvin",
-    "rlds": "data_tools.convert.rlds",
-}
+CONVERTERS = Registry("format")  # format name -> its converter module's dotted path, imported on first use
+CONVERTERS.register("lerobot", "data_tools.convert.lerobot")
+CONVERTERS.register("hdf5", "data_tools.convert.hdf5")
+CONVERTERS.register("zarr", "data_tools.convert.zarr_replay")
+CONVERTERS.register("calvin", "data_tools.convert.calvin")
+CONVERTERS.register("rlds", "data_tools.convert.rlds")
+FORMATS = tuple(CONVERTERS.names())
 
-__all__ = ["FORMATS", "ConvertError", "ConvertOptions", "Source", "convert", "converter"]
+__all__ = ["CONVERTERS", "FORMATS", "ConvertError", "ConvertOptions", "Source", "convert", "converter"]
 
 
 def converter(fmt: str) -> ModuleType:
     """The converter module of `fmt`, imported on first use; ValueError for an unknown or unloadable one."""
-    if fmt not in _MODULES:
-        raise ValueError(f"unknown format {fmt!r}, expected one of {list(FORMATS)}")
+    module = CONVERTERS.get(fmt)  # ValueError naming the known formats
     try:
-        return importlib.import_module(_MODULES[fmt])
+        return importlib.import_module(module)
     except ImportError as e:  # the module itself, or a reader it needs (h5py, zarr, ...), is missing
         raise ValueError(f"the {fmt} converter cannot be loaded ({type(e).__name__}: {e})") from None
 

@@ -63,7 +63,7 @@ def _is_kind(name: str) -> bool:
     return name in KINDS or (name.startswith("with_") and len(name) > 5)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def variants(base_bench: str) -> tuple[str, ...]:
     """The installed LIBERO-PRO variants of LIBERO benchmark `base_bench` (e.g. "libero_object"), sorted: those
     registered as benchmarks, with bddl files and init states for every task, each task mapped to one base
@@ -78,7 +78,7 @@ def variants(base_bench: str) -> tuple[str, ...]:
     return tuple(out)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _installed(base_bench: str) -> tuple[str, ...]:
     from libero.libero import benchmark, get_libero_path
 
@@ -153,7 +153,7 @@ def _words(task: str) -> list[str]:
     return re.sub(r"^[A-Z_]*SCENE\d+_", "", task).split("_")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _tasks(base_bench: str, variant: str) -> tuple[tuple[VariantTask, dict[str, str]], ...]:
     from libero.libero import benchmark
 

@@ -7,7 +7,6 @@ config schema (`policy.dit`).
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -18,19 +17,15 @@ from timm.layers import Mlp
 from torch import nn
 
 from dit_policy.models.moe import MoEConfig, MoEFFN, MoEStats, RoutingCache, expert_hidden
+from dit_policy.registry import Registry
 from dit_policy.schema import check as _check
 
-DIT_PRESETS: dict[str, Callable[[], dict]] = {}
+DIT_PRESETS = Registry("DiT size")  # name -> () -> {"width", "depth", "heads"}
 
 
 def register_dit(name: str):
-    def deco(fn: Callable[[], dict]) -> Callable[[], dict]:
-        if name in DIT_PRESETS:
-            raise ValueError(f"DiT preset '{name}' is registered twice")
-        DIT_PRESETS[name] = fn
-        return fn
-
-    return deco
+    """Decorator: register a DiT size preset under `name` (a second one of that name is an error)."""
+    return DIT_PRESETS.register(name)
 
 
 @register_dit("tiny")
@@ -55,9 +50,7 @@ def dit_l() -> dict:
 
 def dit_dims(size: str, width: int | None = None, depth: int | None = None, heads: int | None = None) -> dict:
     """Preset dims for `size`, with non-None overrides applied."""
-    if size not in DIT_PRESETS:
-        raise ValueError(f"unknown DiT size '{size}', expected one of {sorted(DIT_PRESETS)}")
-    dims = DIT_PRESETS[size]()
+    dims = DIT_PRESETS.build(size)
     dims.update({k: v for k, v in {"width": width, "depth": depth, "heads": heads}.items() if v is not None})
     if dims["width"] % dims["heads"]:
         raise ValueError(f"DiT width {dims['width']} is not divisible by heads {dims['heads']}")

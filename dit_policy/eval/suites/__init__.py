@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 from dit_policy.eval.metrics import wilson_interval
 from dit_policy.eval.report import format_table
 from dit_policy.eval.suite import EvalOptions, Suite
+from dit_policy.registry import Registry
 
 if TYPE_CHECKING:
     from dit_policy.eval.runner import ChunkPolicy
@@ -37,7 +38,7 @@ __all__ = [
     "wilson_interval",
 ]
 
-_REGISTRY: dict[str, str | Suite] = {}  # name -> module path defining SUITE, or the Suite itself
+_REGISTRY = Registry("suite")  # name -> module path defining SUITE, or the Suite itself
 _LOADED: dict[str, Suite] = {}
 
 
@@ -47,15 +48,15 @@ def register_suite(name: str, target: str | Suite) -> None:
     if not isinstance(name, str) or not name:
         raise ValueError(f"a suite name must be a non-empty string, got {name!r}")
     if name in _REGISTRY:
-        raise ValueError(f"suite '{name}' is already registered (by {_REGISTRY[name]!r})")
+        raise ValueError(f"suite '{name}' is already registered (by {_REGISTRY.get(name)!r})")
     if isinstance(target, Suite) and target.name != name:
         raise ValueError(f"suite object {target!r} is named '{target.name}', not '{name}'")
-    _REGISTRY[name] = target
+    _REGISTRY.register(name, target)
 
 
 def list_suites() -> list[str]:
     """The registered suite names, in registration order (nothing is imported)."""
-    return list(_REGISTRY)
+    return _REGISTRY.names()
 
 
 available_suites = list_suites  # the older name
@@ -66,9 +67,7 @@ def get_suite(name: str) -> Suite:
     message lists the known ones) or a module whose `SUITE` is missing or named otherwise."""
     if name in _LOADED:
         return _LOADED[name]
-    if name not in _REGISTRY:
-        raise ValueError(f"unknown suite '{name}', expected one of {list_suites()}")
-    target = _REGISTRY[name]
+    target = _REGISTRY.get(name)  # ValueError naming the known suites
     if isinstance(target, Suite):
         suite = target
     else:
