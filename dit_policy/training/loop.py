@@ -28,6 +28,7 @@ from dit_policy.data.remote import is_remote
 from dit_policy.data.shard_format import load_manifest
 from dit_policy.data.stream import make_loader
 from dit_policy.errors import one_line
+from dit_policy.models.moe import accumulate_moe, moe_logs, reduce_moe
 from dit_policy.models.policy import Policy
 from dit_policy.training import faults
 from dit_policy.training.checkpoint import (
@@ -165,51 +166,6 @@ def step_loss_norm(raw: Policy, micro: list[dict], accelerator: Accelerator) -> 
     total = accelerator.reduce(local.to(accelerator.device), reduction="sum") if accelerator.num_processes > 1 \
         else local
     return total.clamp(min=1.0) / (len(micro) * accelerator.num_processes)
-
-
-def accumulate_moe(acc: dict[str, torch.Tensor], metrics: dict) -> None:
-    """Add one micro-batch's MoE sums (moe/block<i>/counts, entropy_sum, tokens) and losses into `acc`."""
-    for key, value in metrics.items():
-        if key.startswith("moe/"):
-            value = value.detach().float()
-            acc[key] = acc[key] + value if key in acc else value.clone()
-    if acc:
-        acc["micro_batches"] = acc.get("micro_batches", 0) + 1
-
-
-def reduce_moe(acc: dict[str, torch.Tensor], accelerator: Accelerator) -> dict:
-    """The MoE usage of a logging window, summed over all ranks (one all-reduce; every rank must call it).
-
-    Returns {"aux_loss", "z_loss" (means over micro-batches and ranks), "blocks": {"block<i>": {"load" (share
-    of the routed assignments per expert), "entropy" (mean router entropy per token, nats), "dead" (experts
-    that got no token in the window), "assignments"}}}.
-    """
-    keys = sorted(k for k in acc if k != "micro_batches")
-    sizes = [acc[k].numel() for k in keys]
-    flat = torch.cat([acc[k].reshape(-1) for k in keys] + [torch.tensor([float(acc["micro_batches"])])
-                                                           .to(acc[keys[0]].device)])
-    flat = accelerator.reduce(flat.to(accelerator.device), reduction="sum").cpu()
-    total = dict(zip(keys, flat[:-1].split(sizes)))
-    n = float(flat[-1])
-    out = {"aux_loss": float(total["moe/aux_loss"]) / n, "z_loss": float(total["moe/z_loss"]) / n, "blocks": {}}
-    for key in keys:
-        if key.endswith("/counts"):
-            block = key.split("/")[1]
-            counts = total[key]
-            out["blocks"][block] = {
-                "load": [round(float(c), 6) for c in counts / counts.sum().clamp(min=1.0)],
-                "entropy": float(total[f"moe/{block}/entropy_sum"]) / max(float(total[f"moe/{block}/tokens"]), 1.0),
-                "dead": int((counts == 0).sum()), "assignments": int(counts.sum())}
-    return out
-
-
-def moe_logs(moe: dict) -> dict:
-    """reduce_moe's figures as flat tracker keys (moe/aux_loss, moe/block<i>/load_e<j>, .../entropy, .../dead)."""
-    logs = {"moe/aux_loss": moe["aux_loss"], "moe/z_loss": moe["z_loss"]}
-    for block, fig in moe["blocks"].items():
-        logs |= {f"moe/{block}/load_e{j}": v for j, v in enumerate(fig["load"])}
-        logs |= {f"moe/{block}/entropy": fig["entropy"], f"moe/{block}/dead_experts": fig["dead"]}
-    return logs
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
