@@ -191,3 +191,12 @@ def test_image_policy_sees_its_ur5e_cameras(tmp_path: Path) -> None:
     policy.embodiment_cameras[og.EMBODIMENT["name"]] = ["corner2"]
     with pytest.raises(ValueError, match=r"UR5e camera\(s\) \['corner2'\] are not OGBench scene cameras"):
         evaluate_ogbench(policy, tasks=["open_drawer"], episodes_per_task=1, workers=1, progress=False)
+
+
+def test_videos_record_the_first_episodes_of_each_subtask_and_chain(tmp_path: Path) -> None:
+    report = evaluate_ogbench(OGBenchOraclePolicy(), tasks=["open_drawer"], chain_tasks=[1], episodes_per_task=2,
+                              workers=1, heldout=False, videos=1, video_size=64, out_dir=tmp_path, progress=False)
+    assert sorted(report["videos"]) == ["open_drawer", "task1"]
+    for task, paths in report["videos"].items():
+        assert len(paths) == 1 and (tmp_path / paths[0]).stat().st_size > 1000, (task, paths)
+    assert "## Videos" in (tmp_path / "report.md").read_text()

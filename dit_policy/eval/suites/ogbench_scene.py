@@ -22,6 +22,7 @@ rebuilds the scene from it), the suite's upper bound.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -34,8 +35,9 @@ from dit_policy.envs.ogbench_backend import HOLD_STEPS, SceneBackend, chain_env_
 from dit_policy.eval.embodiment import use_embodiment
 from dit_policy.eval.metrics import base_report, check_counts, mean
 from dit_policy.eval.report import write_report
-from dit_policy.eval.runner import EnvPool, Episode, run_episodes
+from dit_policy.eval.runner import EnvPool, Episode, policy_views, run_episodes
 from dit_policy.eval.suite import EvalOptions, Suite
+from dit_policy.eval.video import video_name, write_video
 
 NAME = "ogbench-scene"
 EMBODIMENT_NAME: str = og.EMBODIMENT["name"]  # "ur5e_ogbench_scene"
@@ -186,6 +188,21 @@ def build_chain_episodes(task_ids: Sequence[int], episodes_per_task: int, seed: 
     return episodes
 
 
+VIDEO_CAMERA = "front"  # videos of state-only policies
+DEFAULT_VIDEO_SIZE = 224
+
+
+def _first_of_each(episodes: Sequence[Episode], n: int) -> list[bool]:
+    """Record flags: the first `n` episodes of each scene task (subtask or chain task)."""
+    seen: dict[str, int] = {}
+    flags = []
+    for e in episodes:
+        key = e.env_task or e.task
+        seen[key] = seen.get(key, 0) + 1
+        flags.append(seen[key] <= n)
+    return flags
+
+
 class OGBenchSceneSuite(Suite):
     """The ogbench-scene suite (see the module doc)."""
 
@@ -223,8 +240,6 @@ class OGBenchSceneSuite(Suite):
         return og.CAMERAS
 
     def check_options(self, options: EvalOptions) -> None:
-        if options.videos:
-            raise ValueError(f"videos are not supported on '{self.name}' yet")
         check_counts(options.episodes_per_task, options.seed)
         super().check_options(options)
 
@@ -252,6 +267,10 @@ class OGBenchSceneSuite(Suite):
             raise ValueError(
                 f"the policy's UR5e camera(s) {unknown} are not OGBench scene cameras {list(og.CAMERAS)}"
             )
+        with use_embodiment(policy, EMBODIMENT_NAME):
+            views = policy_views(policy)
+        video_view = (o.video_camera or (views[0][0] if views else VIDEO_CAMERA),
+                      int(o.video_size or (views[0][1] if views else DEFAULT_VIDEO_SIZE)))
         kinds = ["main"] + (["heldout"] if o.heldout else []) + (["chains"] if o.chains and task_ids else [])
         kinds += ["calvin"] if o.calvin_chains else []
         calvin = None
@@ -273,6 +292,7 @@ class OGBenchSceneSuite(Suite):
                 else:
                     split = "heldout" if kind == "heldout" else "train"
                     episodes = build_subtask_episodes(subtasks, episodes_per_task, seed, split)
+                record = _first_of_each(episodes, o.videos) if o.videos and kind in ("main", "chains") else None
                 runs[kind] = run_episodes(
                     policy,
                     episodes,
@@ -281,6 +301,8 @@ class OGBenchSceneSuite(Suite):
                     max_steps=max_steps,
                     progress=o.progress,
                     desc=f"{self.name} {kind}",
+                    record=record,
+                    video_view=video_view if record else None,
                 )
                 wall[kind] = time.perf_counter() - t0
         wall["total"] = time.perf_counter() - t_start
@@ -308,6 +330,16 @@ class OGBenchSceneSuite(Suite):
         report["calvin"] = calvin
         report["wall_s"] = wall
         report["videos"] = {}
+        if o.videos and o.out_dir is not None:  # the first `videos` episodes of each subtask and chain task
+            for kind in ("main", "chains"):
+                seen: dict[str, int] = {}
+                for r in runs.get(kind, []):
+                    if r.frames is None:
+                        continue
+                    i = seen[r.env_task] = seen.get(r.env_task, -1) + 1
+                    rel = f"videos/{video_name(r.env_task, i, r.instruction, r.success)}"
+                    write_video(os.path.join(o.out_dir, rel), r.frames, o.video_fps)
+                    report["videos"].setdefault(r.env_task, []).append(rel)
         report["episodes"] = [
             {
                 "eval": kind,
