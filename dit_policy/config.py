@@ -339,6 +339,7 @@ class EvalConfig:
         calvin_chains: also run this many CALVIN-protocol chains (dit-eval's --calvin-chains; suites that
             have them); 0 = none.
         perturb: also evaluate these perturbed variants (dit-eval's --perturb; LIBERO suites: LIBERO-PRO's).
+        failure_videos: also record the first failed main episode of each task (dit-eval's --failure-videos).
     """
 
     after_train: bool = False
@@ -352,6 +353,7 @@ class EvalConfig:
     max_steps: int | None = None
     calvin_chains: int = 0
     perturb: list[str] = field(default_factory=list)
+    failure_videos: bool = False
 
     def __post_init__(self) -> None:
         _check(self.episodes_per_task >= 1, "eval.episodes_per_task", "must be >= 1")

@@ -123,3 +123,25 @@ def test_state_only_replies_have_no_images() -> None:
         # the same env reassigned without views stops rendering
         _, frames = pool._request("reset", [[(0, "reach-v3", 1_000_000, ())]])[0]
         assert frames is None
+
+
+def test_failure_videos_replay_the_first_failed_episode_of_each_task(tmp_path: Path) -> None:
+    class Still:  # holds still: every episode fails
+        obs_horizon = action_horizon = action_exec = 1
+
+        def predict_action_chunk(self, obs, instruction):
+            return torch.zeros(obs["state"].shape[0], 1, 4)
+
+    report = evaluate(Still(), tasks=["reach-v3", "drawer-open-v3"], episodes_per_task=2, workers=1,
+                      out_dir=tmp_path, heldout=False, swap=False, progress=False, failure_videos=True,
+                      video_size=64, max_steps=12)
+    assert set(report["failure_videos"]) == {"reach-v3", "drawer-open-v3"} and report["mean_success"] == 0.0
+    for task, path in report["failure_videos"].items():
+        assert path.startswith(f"videos/failures/{task}__ep0__") and path.endswith("__failure.mp4")
+        import av
+
+        with av.open(str(tmp_path / path)) as container:
+            assert sum(1 for _ in container.decode(video=0)) == 13  # the reset frame and 12 steps
+    assert "## Failure videos" in (tmp_path / "report.md").read_text()
+    with pytest.raises(ValueError, match="failure_videos needs out_dir"):
+        evaluate(Still(), tasks=["reach-v3"], episodes_per_task=1, failure_videos=True, progress=False)

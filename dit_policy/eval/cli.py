@@ -84,6 +84,11 @@ def build_parser() -> argparse.ArgumentParser:
         "policy.vision.compile): faster chunks after a one-time compile of ~1 min on a CPU",
     )
     p.add_argument(
+        "--failure-videos",
+        action="store_true",
+        help="also record the first failed main episode of each task (run again) into OUT/videos/failures/",
+    )
+    p.add_argument(
         "--perturb",
         default="",
         help="also evaluate these perturbed variants of the suite, comma-separated, or 'all' (LIBERO suites: "
@@ -172,6 +177,8 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         )
     if not 0 <= args.calvin_chains <= 1_000_000:
         raise _error(f"--calvin-chains must be in [0, 1000000], got {args.calvin_chains}")
+    if args.failure_videos and not args.out:
+        raise _error("--failure-videos needs --out (videos are written to OUT/videos/failures/)")
     if args.videos and not args.out:
         raise _error("--videos needs --out (videos are written to OUT/videos/)")
     if args.video_camera is not None and args.video_camera not in suite.cameras():
@@ -198,6 +205,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         videos=args.videos,
         video_camera=args.video_camera,
         perturb=perturb,
+        failure_videos=args.failure_videos,
     )
     try:
         suite.check_options(options)

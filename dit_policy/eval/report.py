@@ -170,6 +170,10 @@ def format_markdown(report: dict[str, Any]) -> str:
     lines += _perturbation_lines(report, markdown=True)
     if report.get("wall_s"):
         lines += ["", "wall time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in report["wall_s"].items())]
+    if report.get("failure_videos"):
+        lines += ["", "## Failure videos", "", "The first failed main episode of each task, run again and recorded "
+                  "(each file is named with the replay's own outcome).", ""]
+        lines += [f"- {task}: [{Path(p).stem.rsplit('__', 1)[-1]}]({p})" for task, p in report["failure_videos"].items()]
     if report.get("videos"):
         lines += ["", "## Videos", ""]
         for task, paths in report["videos"].items():

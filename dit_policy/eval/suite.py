@@ -53,6 +53,8 @@ class EvalOptions:
         video_camera: camera of the videos (None: the policy's first camera, else the suite's default).
         video_size: video frame size in pixels (None: the policy's image size, else the suite's default).
         video_fps: frame rate of the videos.
+        failure_videos: also record a video of the first failed main episode of each task (MetaWorld-style
+            suites: the episode is run again, recorded; each video is named with the replay's own outcome).
         perturb: also evaluate these perturbations of the suite (`Suite.perturbations`, e.g. LIBERO-PRO's
             "lan", "swap", "with_mug"), each on the same init states, as evaluation kind PERTURB + name.
     """
@@ -75,6 +77,7 @@ class EvalOptions:
     video_size: int | None = None
     video_fps: int = 30
     perturb: Sequence[str] = ()
+    failure_videos: bool = False
 
 
 class Suite:
@@ -138,6 +141,8 @@ class Suite:
             raise ValueError(f"videos must be >= 0, got {options.videos}")
         if options.videos and options.out_dir is None:
             raise ValueError("videos > 0 needs out_dir (the videos are written to out_dir/videos/)")
+        if options.failure_videos and options.out_dir is None:
+            raise ValueError("failure_videos needs out_dir (the videos are written to out_dir/videos/failures/)")
         if not 0 <= options.calvin_chains <= 1_000_000:
             raise ValueError(f"calvin_chains must be in [0, 1000000], got {options.calvin_chains}")
         if options.calvin_chains and not self.has_calvin_chains:

@@ -455,7 +455,7 @@ def evaluate_run(cfg: Config, run_dir: Path) -> dict:
                       seed=cfg.eval.seed, out_dir=out, workers=cfg.eval.workers, heldout=cfg.eval.heldout,
                       swap=cfg.eval.swap, checkpoint=str(ckpt), tasks=cfg.eval.tasks,
                       max_steps=cfg.eval.max_steps, calvin_chains=cfg.eval.calvin_chains,
-                      perturb=tuple(cfg.eval.perturb))
+                      perturb=tuple(cfg.eval.perturb), failure_videos=cfg.eval.failure_videos)
     print(format_table(report), flush=True)
     print(f"Evaluation report: {out / 'report.json'}", flush=True)
     return report

@@ -63,6 +63,25 @@ def build_episodes(
     return episodes
 
 
+def failure_replays(suite, policy, pool, tasks, episodes_per_task: int, seed: int, main: list[EpisodeResult],
+                    o: EvalOptions, max_steps: int, view) -> list[tuple[EpisodeResult, int]]:
+    """The first failed main episode of each task run again with its frames recorded: [(result, its index among
+    the task's episodes)]. A replay repeats the episode's reset and sampling noise; batched floating point may
+    still make it differ, so each video is named with the replay's own outcome."""
+    episodes = suite.build_episodes(tasks, episodes_per_task, seed, "main")  # task-major, as `main` is
+    picked = {}
+    for j, (ep, r) in enumerate(zip(episodes, main)):
+        if not r.success and r.env_task not in picked:
+            picked[r.env_task] = (ep, j % episodes_per_task)
+    if not picked:
+        return []
+    eps = [ep for ep, _ in picked.values()]
+    results = run_episodes(policy, eps, pool=pool, max_concurrent=o.max_concurrent or suite.default_max_concurrent,
+                           max_steps=max_steps, progress=o.progress, desc=f"{suite.name} failure videos",
+                           record=[True] * len(eps), video_view=view)
+    return [(r, j) for r, (_, j) in zip(results, picked.values())]
+
+
 class MetaWorldSuite(Suite):
     """A suite of MetaWorld v3 tasks (see the module doc).
 
@@ -185,6 +204,11 @@ class MetaWorldSuite(Suite):
                     keep_states=self.keep_states(kind),
                 )
                 wall[kind] = time.perf_counter() - t0
+            if o.failure_videos and out_dir is not None:
+                t0 = time.perf_counter()
+                replays = failure_replays(self, policy, pool, task_list, episodes_per_task, seed, runs["main"], o,
+                                          max_steps, video_view)
+                wall["failure_videos"] = time.perf_counter() - t0
         wall["total"] = time.perf_counter() - t_start
 
         main = runs["main"]
@@ -208,6 +232,12 @@ class MetaWorldSuite(Suite):
                 rel = f"videos/{video_name(r.env_task, j % episodes_per_task, r.instruction, r.success)}"
                 write_video(os.path.join(out_dir, rel), r.frames, o.video_fps)
                 report["videos"].setdefault(r.env_task, []).append(rel)
+        if o.failure_videos and out_dir is not None:
+            report["failure_videos"] = {}
+            for r, j in replays:
+                rel = f"videos/failures/{video_name(r.env_task, j, r.instruction, r.success)}"
+                write_video(os.path.join(out_dir, rel), r.frames, o.video_fps)
+                report["failure_videos"][r.env_task] = rel
         per_episode = self.report_extras(report, runs, task_list)
         report["episodes"] = [
             {
