@@ -190,6 +190,9 @@ class PolicyConfig:
         dit: denoiser trunk.
         text_encoder: transformers model name or path; "minilm" = the packaged all-MiniLM-L6-v2.
         max_tokens: language tokens kept per instruction.
+        text_pooling: what the trunk cross-attends to: tokens (the encoder's token embeddings) | sentence (its
+            one pooled, normalized sentence embedding, as sentence-transformers computes it: close for
+            paraphrases by the encoder's training).
         lang_dropout: probability of dropping the instruction in training (enables guidance).
         guidance_scale: classifier-free guidance at inference (1.0 = off).
         objective: ddpm (epsilon prediction, DDIM sampling) | flow (rectified flow, velocity, Euler sampling).
@@ -216,6 +219,7 @@ class PolicyConfig:
     dit: DiTConfig = field(default_factory=DiTConfig)
     text_encoder: str = "minilm"
     max_tokens: int = 16
+    text_pooling: str = "tokens"
     lang_dropout: float = 0.0
     guidance_scale: float = 1.0
     objective: str = "ddpm"
@@ -239,6 +243,7 @@ class PolicyConfig:
             f"must be in [1, action_horizon={self.action_horizon}]",
         )
         _check(0.0 <= self.lang_dropout < 1.0, "policy.lang_dropout", "must be in [0, 1)")
+        _check(self.text_pooling in ("tokens", "sentence"), "policy.text_pooling", "must be 'tokens' or 'sentence'")
         _check(self.guidance_scale == 1.0 or self.lang_dropout > 0, "policy.guidance_scale",
                "classifier-free guidance needs policy.lang_dropout > 0 in training")
         _check(self.objective in OBJECTIVES, "policy.objective", f"must be one of {sorted(OBJECTIVES)}")

@@ -623,3 +623,26 @@ def test_checkpoint_for_other_horizon_does_not_fit(tmp_path: Path) -> None:
     (ckpt / "config.yaml").write_text(yaml.safe_dump(meta))
     with pytest.raises(ValueError, match=r"trunk\.pos"):
         Policy.from_pretrained(ckpt)
+
+
+def test_sentence_pooling_gives_sentence_transformers_embedding_as_one_context_token() -> None:
+    from sentence_transformers import SentenceTransformer
+
+    from dit_policy.models.encoders import TextEncoder, resolve_text_encoder
+
+    texts = ["pick up the ketchup and place it in the basket", "put the ketchup bottle into the basket",
+             "open the top drawer"]
+    enc = TextEncoder("minilm", max_tokens=16, pooling="sentence")
+    tokens, mask = enc.encode(texts)
+    assert tokens.shape == (3, 1, enc.dim) and mask.all()
+    reference = SentenceTransformer(resolve_text_encoder("minilm"), device="cpu").encode(texts, convert_to_tensor=True)
+    torch.testing.assert_close(tokens[:, 0], reference.float(), rtol=1e-4, atol=1e-5)
+    sim = tokens[:, 0] @ tokens[:, 0].T  # unit vectors: cosine similarity
+    assert sim[0, 1] > sim[0, 2] + 0.2  # a paraphrase sits nearer than another task
+    policy = _policy("dit", 4, text_pooling="sentence")
+    assert policy.text.pooling == "sentence"
+    loss, _ = policy(_batch(4))
+    assert torch.isfinite(loss)
+    assert policy.predict_action_chunk(_obs(), ["reach the goal"] * 3).shape == (3, 4, A)
+    with pytest.raises(ValueError, match="text pooling"):
+        TextEncoder("minilm", pooling="cls")

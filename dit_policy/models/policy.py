@@ -36,9 +36,9 @@ from dit_policy.models.vision import VisionEncoder, camera_presence, embodiment_
 
 
 @functools.lru_cache(maxsize=4)
-def get_text_encoder(name: str, max_tokens: int) -> TextEncoder:
-    """One frozen text encoder (and its instruction cache) per process and name."""
-    return TextEncoder(name, max_tokens)
+def get_text_encoder(name: str, max_tokens: int, pooling: str = "tokens") -> TextEncoder:
+    """One frozen text encoder (and its instruction cache) per process, name and pooling."""
+    return TextEncoder(name, max_tokens, pooling)
 
 
 class EmbodimentAdapter(nn.Module):
@@ -96,7 +96,7 @@ class Policy(nn.Module):
         self.active = self.embodiment_names[0]
         dims = dit_dims(cfg.dit.size, cfg.dit.width, cfg.dit.depth, cfg.dit.heads)
         d = dims["width"]
-        self.text = get_text_encoder(cfg.text_encoder, cfg.max_tokens)
+        self.text = get_text_encoder(cfg.text_encoder, cfg.max_tokens, cfg.text_pooling)
         is_dit = cfg.type == "dit"
         # only parameters that reach the loss exist (DDP requires it): language tokens feed the DiT's
         # cross-attention, the null instruction only exists when instructions are dropped in training
