@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -39,6 +38,8 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+
+from benchmarks.scaling import _free_port  # noqa: E402 - the same free loopback port as its launches
 
 STATE, ACTION, TO, H = 39, 4, 1, 16
 PEAK_BF16_TFLOPS = {"H100": 989.0, "H200": 989.0, "H800": 989.0, "A100": 312.0, "L40S": 362.0, "A10G": 125.0}
@@ -165,7 +166,7 @@ def part_latency(calls: int, warmup: int, compiled: bool) -> dict:
     return {"ddim_steps": policy.cfg.num_inference_steps, **out}
 
 
-def _run_part(args, name: str, extra: list[str], launch: list[str] | None = None) -> dict:
+def _run_part(name: str, extra: list[str], launch: list[str] | None = None) -> dict:
     entry = [str(Path(__file__).resolve()), "part", name, *extra]
     cmd = [sys.executable, *entry] if launch is None else [sys.executable, "-m", "accelerate.commands.launch",
                                                            *launch, *entry]
@@ -177,12 +178,6 @@ def _run_part(args, name: str, extra: list[str], launch: list[str] | None = None
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     print(f"{name}: {result} ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
     return result
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def main(argv: list[str]) -> int:
@@ -218,13 +213,13 @@ def main(argv: list[str]) -> int:
               "torch": torch.__version__, "smoke": smoke, "peak_tflops": round(peak, 1), "peak_source": peak_source}
     common = ["--batch", str(batch), "--peak", str(peak), *steps]
     for trunk in TRUNKS:
-        result[f"train_{trunk}"] = _run_part(args, "train", ["--trunk", trunk, *common])
+        result[f"train_{trunk}"] = _run_part("train", ["--trunk", trunk, *common])
     lat = ["--steps", "3", "--warmup", "1"] if smoke else ["--steps", "50", "--warmup", "10", "--compiled"]
-    result["latency"] = _run_part(args, "latency", lat)
+    result["latency"] = _run_part("latency", lat)
     if cuda and not args.cpu_smoke:
         launch = ["--config_file", str(ROOT / "launch" / "fsdp.yaml"), "--num_processes", "1",
                   "--main_process_port", str(_free_port())]
-        result["fsdp1"] = _run_part(args, "train", ["--trunk", "default", *common], launch)
+        result["fsdp1"] = _run_part("train", ["--trunk", "default", *common], launch)
     else:
         result["fsdp1"] = {"skipped": "needs CUDA (FSDP2 on one GPU)"}
     result["wall_s"] = round(time.time() - t0, 1)
