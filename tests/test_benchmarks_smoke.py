@@ -269,3 +269,41 @@ def test_gpu_check_benchmark():
         assert out[part]["samples_per_s"] > 0 and 0 < out[part]["mfu"], out[part]
     assert out["train_wide"]["trunk_params"] > out["train_default"]["trunk_params"]
     assert out["latency"]["eager_ms"] > 0
+
+
+def test_scene_diagnosis_benchmark(tmp_path):
+    """Coverage, open-loop error and segment-start heading on a 2-episode scene dataset, with a tiny untrained
+    policy (saved and loaded as a checkpoint), and the closed-loop figures copied from an eval report."""
+    import torch
+
+    from data_tools.ogbench_gen import generate_ogbench
+    from dit_policy.config import DiTConfig, PolicyConfig
+    from dit_policy.data.normalize import Normalizer
+    from dit_policy.envs import ogbench_env as og
+    from dit_policy.models.policy import Policy
+
+    data = tmp_path / "scene"
+    generate_ogbench(data, episodes=2, workers=1, seed=0, subtasks_per_episode=3, progress=False)
+    dim = {"state": og.EMBODIMENT["state_dim"], "action": og.EMBODIMENT["action_dim"]}
+    stats = {k: {"mean": [0.0] * d, "std": [1.0] * d, "min": [-1.0] * d, "max": [1.0] * d,
+                 "q01": [-1.0] * d, "q99": [1.0] * d} for k, d in dim.items()}
+    torch.manual_seed(0)
+    cfg = PolicyConfig(dit=DiTConfig(size="tiny"), obs_horizon=1, action_horizon=4, action_exec=2,
+                       num_inference_steps=2)
+    Policy(cfg, og.EMBODIMENT, Normalizer(og.EMBODIMENT["name"], stats, "mean_std", "min_max")).save_pretrained(
+        tmp_path / "ckpt")
+    report = {"per_task": {"open_drawer": 0.5}, "heldout": {"per_task": {"open_drawer": 0.25}},
+              "calvin": {"num_chains": 2, "avg_len": 1.5, "avg_len_ci95": [0.0, 3.0], "success_at": {"1": 1.0},
+                         "per_subtask": {"open_drawer": {"attempts": 2, "successes": 1, "rate": 0.5}}}}
+    (tmp_path / "report.json").write_text(json.dumps(report))
+    out = _bench("scene_diagnosis.py", "--data", str(data), "--heldout", str(data), "--checkpoint",
+                 str(tmp_path / "ckpt"), "--stride", "16", "--threads", "1", "--eval", str(tmp_path / "report.json"))
+    segments = sum(v["segments"] for v in out["coverage"].values())
+    assert out["episodes"] == 2 and segments >= 2 and set(out["coverage"]) == set(og.SUBTASKS)
+    ckpt = out["checkpoints"][str(tmp_path / "ckpt")]
+    for t, v in ckpt["open_loop"].items():
+        assert v["windows"] >= 1 and v["policy"] >= 0 and set(v["policy_per_dim"]) == set(og.ACTION_NAMES), t
+        assert {"wrong_instruction", "mean_action"} <= set(v)
+    assert out["closed_loop"]["open_drawer"] == {"isolation": 0.5, "isolation_heldout": 0.25,
+                                                 "in_chains": {"rate": 0.5, "successes": 1, "attempts": 2}}
+    assert out["closed_loop"]["_calvin"]["avg_len"] == 1.5

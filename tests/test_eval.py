@@ -212,6 +212,8 @@ def test_cli_missing_checkpoint_one_line_error() -> None:
         (["--policy", "expert", "--tasks", "reach-v3,fly-v3"], "fly-v3"),
         (["--suite", "metaworld-mt10"], "--checkpoint"),
         (["--policy", "expert", "--seed", "200"], "--seed"),
+        (["--policy", "expert", "--action-exec", "2"], "--action-exec needs a checkpoint"),
+        (["--policy", "expert", "--action-exec", "0"], "--action-exec must be >= 1"),
     ],
 )
 def test_cli_bad_input(argv: list[str], match: str) -> None:

@@ -209,6 +209,29 @@ def test_select_action_state_only_batch() -> None:
         policy.select_action({"state": states[:, :, None]}, "go")
 
 
+def test_action_exec_set_at_test_time_changes_how_often_select_action_replans() -> None:
+    """`dit-eval --action-exec K` sets policy.action_exec: the next rollout replans every K steps."""
+    policy = _policy(action_exec=2)  # action_horizon 4
+    policy.action_exec = 3
+    g = torch.Generator().manual_seed(2)
+    states = torch.randn(7, 1, S, generator=g) * 2 + 1
+    policy.reset(generator=torch.Generator().manual_seed(5))
+    calls = []
+    real = policy.predict_action_chunk
+    policy.predict_action_chunk = lambda *a, **k: calls.append(1) or real(*a, **k)
+    got = [policy.select_action({"state": states[t]}, "go") for t in range(7)]
+    del policy.predict_action_chunk
+    assert len(calls) == 3  # steps 0, 3 and 6
+    want = _manual_rollout(policy, states, None, 5)
+    norm = policy.normalizer.action
+    for t, (a, b) in enumerate(zip(got, want)):
+        torch.testing.assert_close(norm.normalize(a), norm.normalize(b), rtol=0, atol=1e-4, msg=f"step {t}")
+    for bad in (0, 5):
+        with pytest.raises(ValueError, match="action_exec must be in \\[1, action_horizon=4\\]"):
+            policy.action_exec = bad
+    assert policy.action_exec == 3
+
+
 @pytest.mark.slow  # torch.compile of the whole chunk: tens of seconds on a CPU
 def test_compiled_fast_path_equals_plain_path_and_compiles_once_for_any_instruction() -> None:
     """policy.compile_inference: the K steps of a chunk as one compiled graph, equal to the plain path; the

@@ -69,6 +69,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="denoising steps (sets policy.num_inference_steps when the policy has it)",
     )
+    p.add_argument(
+        "--action-exec",
+        type=int,
+        default=None,
+        help="actions executed per predicted chunk before replanning (sets policy.action_exec; "
+        "1..policy.action_horizon; default: the checkpoint's)",
+    )
     p.add_argument("--device", default=None, help="torch device for the policy (default: cuda if available)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.add_argument(
@@ -171,6 +178,10 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         raise _error(f"--max-concurrent must be >= 1, got {args.max_concurrent}")
     if args.inference_steps is not None and args.inference_steps < 1:
         raise _error(f"--inference-steps must be >= 1, got {args.inference_steps}")
+    if args.action_exec is not None and args.action_exec < 1:
+        raise _error(f"--action-exec must be >= 1, got {args.action_exec}")
+    if args.action_exec is not None and args.policy == "expert":
+        raise _error("--action-exec needs a checkpoint policy (the scripted experts act step by step)")
     if not 0 <= args.videos <= args.episodes_per_task:
         raise _error(
             f"--videos must be in [0, --episodes-per-task={args.episodes_per_task}], got {args.videos}"
@@ -222,6 +233,11 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
                 f"--inference-steps {args.inference_steps} ignored",
                 file=sys.stderr,
             )
+    if args.action_exec is not None:
+        try:
+            policy.action_exec = args.action_exec
+        except ValueError as e:
+            raise _error(f"--action-exec: {e}") from None
     from dit_policy.eval.embodiment import use_embodiment
 
     try:

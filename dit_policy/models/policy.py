@@ -168,6 +168,13 @@ class Policy(nn.Module):
     def action_exec(self) -> int:
         return self.cfg.action_exec
 
+    @action_exec.setter
+    def action_exec(self, k: int) -> None:
+        """Actions executed per chunk before replanning (test-time; 1 <= k <= action_horizon)."""
+        if not 1 <= int(k) <= self.action_horizon:
+            raise ValueError(f"action_exec must be in [1, action_horizon={self.action_horizon}], got {k}")
+        self.cfg.action_exec = int(k)
+
     @property
     def cameras(self) -> list[str]:
         """The cameras of the active embodiment (what the eval runner renders for it)."""
