@@ -41,7 +41,7 @@ def read_episodes(root: str | Path) -> list[dict]:
     from dit_policy.data.shard_format import decode_episode, iter_tar_samples, load_manifest, shard_paths
 
     manifest = load_manifest(root)
-    emb = manifest["embodiments"][0] if "embodiments" in manifest else manifest["embodiment"]
+    emb = manifest["embodiment"]
     episodes = []
     for path in shard_paths(root, manifest):
         for key, files in iter_tar_samples(path, ("meta.json", "state.npy", "action.npy")):
@@ -131,7 +131,7 @@ def segment_start(policy, episodes: list[dict], seed: int) -> dict:
     for ep in episodes:
         for seg in ep["meta"]["segments"]:
             start, end = int(seg["start"]), int(seg["end"])
-            obs_idx, _, act_idx, act_pad = window_indices(start, start + 1, to, h)
+            obs_idx = window_indices(start, start + 1, to, h)[0]  # (1, To)
             demo = ep["action"][start:min(end, start + h), :2].sum(0)  # (2,)
             rows[seg["subtask"]].append((ep["state"][obs_idx[0]], demo, seg["instruction"]))
     out = {}

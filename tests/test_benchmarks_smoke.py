@@ -281,12 +281,11 @@ def test_scene_diagnosis_benchmark(tmp_path):
     from dit_policy.data.normalize import Normalizer
     from dit_policy.envs import ogbench_env as og
     from dit_policy.models.policy import Policy
+    from tests.test_eval_ogbench import _stats
 
     data = tmp_path / "scene"
     generate_ogbench(data, episodes=2, workers=1, seed=0, subtasks_per_episode=3, progress=False)
-    dim = {"state": og.EMBODIMENT["state_dim"], "action": og.EMBODIMENT["action_dim"]}
-    stats = {k: {"mean": [0.0] * d, "std": [1.0] * d, "min": [-1.0] * d, "max": [1.0] * d,
-                 "q01": [-1.0] * d, "q99": [1.0] * d} for k, d in dim.items()}
+    stats = {"state": _stats(og.EMBODIMENT["state_dim"]), "action": _stats(og.EMBODIMENT["action_dim"])}
     torch.manual_seed(0)
     cfg = PolicyConfig(dit=DiTConfig(size="tiny"), obs_horizon=1, action_horizon=4, action_exec=2,
                        num_inference_steps=2)
