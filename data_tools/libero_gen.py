@@ -257,4 +257,4 @@ def from_config(root: str | Path, gen: Any) -> dict:
           flush=True)
     return generate_libero(root, suite=suite, episodes_per_task=gen.episodes_per_task, workers=gen.workers,
                            seed=gen.seed, tasks=gen.tasks, cameras=gen.cameras or None, image_size=gen.image_size,
-                           codec=gen.codec, state=gen.state_layout)
+                           codec=gen.codec, state=gen.state_layout or "proprio")

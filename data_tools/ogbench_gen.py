@@ -263,12 +263,13 @@ def collect_chains(
     return keep, [r for r in ordered if r.episode <= last]
 
 
-def _episodes(kept: list[ChainRollout], dataset: str, oracle: str, codec: str = codecs.DEFAULT_CODEC
-              ) -> Iterator[Episode]:
+def _episodes(kept: list[ChainRollout], dataset: str, oracle: str, codec: str = codecs.DEFAULT_CODEC,
+              layout: str = "scene") -> Iterator[Episode]:
+    name = og.embodiment(layout)["name"]
     for r in kept:
         meta = {
             "dataset": dataset,
-            "embodiment": og.EMBODIMENT["name"],
+            "embodiment": name,
             "task": "scene",
             "instruction": r.segments[0]["instruction"],
             "segments": r.segments,
@@ -281,7 +282,8 @@ def _episodes(kept: list[ChainRollout], dataset: str, oracle: str, codec: str = 
             "truncated_at": r.failed,
         }
         extras = {codecs.file_name(cam, codec): data for cam, data in r.frames.items()}
-        yield Episode(key=f"scene__{r.episode:06d}", meta=meta, state=r.state, action=r.action, extras=extras)
+        state = og.layout_state(layout, r.state)
+        yield Episode(key=f"scene__{r.episode:06d}", meta=meta, state=state, action=r.action, extras=extras)
 
 
 def _summary(attempted: list[ChainRollout], kept: list[ChainRollout], wall: float) -> dict:
@@ -327,8 +329,12 @@ def generate_ogbench(
     cameras: Sequence[str] | None = None,
     image_size: int = 128,
     codec: str = codecs.DEFAULT_CODEC,
+    state_layout: str = "scene",
 ) -> dict:
     """Generate `episodes` OGBench play episodes of `env` into `out_dir`; return the written manifest.
+
+    `state_layout` ("scene": OGBench's 40-d observation; "relative": + the cube and handles relative to the
+    gripper, `ogbench_env.relative_state`) sets the states written and the embodiment they are named by.
 
     `cameras` (names from `ogbench_env.CAMERAS`, e.g. ["front"]) adds each step's `image_size` x `image_size`
     RGB frames, one `codec` file per camera per episode (see the module doc). `workers=None` uses up to 8 CPUs.
@@ -337,6 +343,7 @@ def generate_ogbench(
     """
     if env not in og.ENV_NAMES:
         raise ValueError(f"unknown OGBench env '{env}', expected one of {list(og.ENV_NAMES)}")
+    og.embodiment(state_layout)  # validates the layout
     if oracle not in oracle_mod.ORACLE_KINDS:
         raise ValueError(f"oracle must be one of {list(oracle_mod.ORACLE_KINDS)}, got '{oracle}'")
     if episodes < 1 or 3 * episodes + 20 > MAX_EPISODE_INDEX:
@@ -366,6 +373,7 @@ def generate_ogbench(
         "mujoco_version": importlib.metadata.version("mujoco"),
         "env": f"{env}-v0",
         "oracle": oracle,
+        "state_layout": state_layout,
         "seed": seed,
         "episodes": episodes,
         "subtasks_per_episode": subtasks_per_episode,
@@ -375,7 +383,7 @@ def generate_ogbench(
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "command": list(sys.argv),
     }
-    embodiment = dict(og.EMBODIMENT)
+    embodiment = og.embodiment(state_layout)
     if cameras:
         provenance["render"] = render_provenance(
             "ogbench_env.make_renderer (no multisampling, shadows or reflections)", [], codec)
@@ -386,7 +394,7 @@ def generate_ogbench(
     }
     return write_dataset(
         out_dir,
-        _episodes(kept, dataset, oracle, codec),
+        _episodes(kept, dataset, oracle, codec, state_layout),
         embodiment=embodiment,
         dataset_name=dataset,
         tasks=list(og.SUBTASKS),
@@ -416,6 +424,9 @@ def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
     add_option(p, fixed, "--episodes-per-shard", type=positive, default=100, help="episodes per tar shard")
     add_option(p, fixed, "--oracle", choices=["plan", "markov"], default="plan",
                help="OGBench oracles: plan (smooth 'play' data, default) or markov (closed-loop)")
+    add_option(p, fixed, "--state", default="scene", choices=list(og.STATE_LAYOUTS),
+               help="state layout: scene (OGBench's 40-d observation, default) or relative (+ the cube and the "
+                    "drawer/window handles relative to the gripper, 51-d)")
     add_output_options(p, fixed, og.CAMERAS)
 
 
@@ -427,7 +438,7 @@ def run(args: Any) -> int:
             args.out, env=args.env, episodes=args.episodes, workers=args.workers, seed=args.seed,
             subtasks_per_episode=args.subtasks_per_episode, episodes_per_shard=args.episodes_per_shard,
             overwrite=args.overwrite, progress=not args.no_progress, oracle=args.oracle, cameras=args.cameras,
-            image_size=args.image_size, codec=args.codec,
+            image_size=args.image_size, codec=args.codec, state_layout=args.state,
         )
     except GenerationError as e:
         raise SystemExit(f"dit-data: error: {e}") from None
@@ -447,4 +458,5 @@ def from_config(root: str | Path, gen: Any) -> dict:
           f"{gen.subtasks_per_episode} subtasks, {gen.workers} workers) ...", flush=True)
     return generate_ogbench(root, env="scene", episodes=gen.episodes, workers=gen.workers, seed=gen.seed,
                             subtasks_per_episode=gen.subtasks_per_episode, cameras=gen.cameras or None,
-                            image_size=gen.image_size, codec=gen.codec)
+                            image_size=gen.image_size, codec=gen.codec,
+                            state_layout=gen.state_layout or "scene")

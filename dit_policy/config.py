@@ -51,9 +51,11 @@ class GenerateConfig:
         codec: frame codec of the cameras (h264 | jpeg | png).
         episodes: ogbench: play episodes (chains of `subtasks_per_episode` subtasks) to write.
         subtasks_per_episode: ogbench: subtasks chained per episode.
-        state_layout: libero: proprio (8-D, as LIBERO's own datasets) | scene (+ every object and fixture of
-            the scene in a task-independent order, "panda_libero_scene": what a state-only policy needs) |
-            privileged (+ the task's goal objects, "panda_libero_privileged"; for comparison only).
+        state_layout: libero: proprio (8-D, as LIBERO's own datasets; its default) | scene (+ every object and
+            fixture of the scene in a task-independent order, "panda_libero_scene": what a state-only policy
+            needs) | privileged (+ the task's goal objects, "panda_libero_privileged"; for comparison only).
+            ogbench: scene (OGBench's 40-d observation; its default) | relative (+ the cube and the drawer and
+            window handles relative to the gripper, "ur5e_ogbench_scene_relative"). null = the default.
     """
 
     enabled: bool = False
@@ -68,13 +70,14 @@ class GenerateConfig:
     codec: str = "h264"
     episodes: int = 100
     subtasks_per_episode: int = 4
-    state_layout: str = "proprio"
+    state_layout: str | None = None
 
     def __post_init__(self) -> None:
-        _check(self.state_layout in ("proprio", "scene", "privileged"), "data.generate.state_layout",
-               "must be proprio, scene or privileged")
-        _check(self.state_layout == "proprio" or self.source == "libero", "data.generate.state_layout",
-               "is a libero option (source: libero)")
+        layouts = {"libero": ("proprio", "scene", "privileged"), "ogbench": ("scene", "relative")}
+        _check(self.state_layout is None or self.source in layouts, "data.generate.state_layout",
+               "is a libero or ogbench option")
+        _check(self.state_layout is None or self.state_layout in layouts.get(self.source, ()),
+               "data.generate.state_layout", f"must be one of {layouts.get(self.source)} for {self.source}")
         _check(self.source in GENERATORS, "data.generate.source", f"must be one of {GENERATORS.names()}")
         _check(self.episodes >= 1, "data.generate.episodes", "must be >= 1")
         _check(self.subtasks_per_episode >= 1, "data.generate.subtasks_per_episode", "must be >= 1")

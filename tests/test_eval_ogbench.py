@@ -14,7 +14,7 @@ pytest.importorskip("ogbench")
 from dit_policy.eval import cli  # noqa: E402
 from dit_policy.eval.expert import ExpertPolicy  # noqa: E402
 from dit_policy.eval.suites import available_suites, resolve_tasks  # noqa: E402
-from dit_policy.eval.suites.ogbench_scene import OGBenchOraclePolicy, evaluate_ogbench  # noqa: E402
+from dit_policy.eval.suites.ogbench_scene import SUITE, OGBenchOraclePolicy, evaluate_ogbench  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # not at import: that would change the whole session
 SUBTASKS = ["open_drawer", "lock_window"]
@@ -115,6 +115,32 @@ def test_embodiment_is_selected_and_restored() -> None:
     )
     assert report["per_task"] == {"lock_window": 1.0} and report["chains"] is None
     assert set(policy.seen) == {"ur5e_ogbench_scene"} and policy.active == "sawyer_metaworld"
+
+
+@pytest.mark.slow
+def test_a_policy_of_the_relative_layout_gets_relative_states() -> None:
+    """A policy of "ur5e_ogbench_scene_relative" alone is stepped with 51-d states (the oracle reads the first 40),
+    and the report names that embodiment; the oracle, serving both layouts, is evaluated on OGBench's 40-d one."""
+    from dit_policy.envs import ogbench_env as og
+
+    relative = og.embodiment("relative")["name"]
+
+    class RelativeOracle(OGBenchOraclePolicy):
+        def __init__(self) -> None:
+            super().__init__()
+            self.embodiment_names, self.active = [relative], relative
+            self.dims: set[int] = set()
+
+        def predict_action_chunk(self, obs, instruction, embodiment=None):
+            self.dims.add(int(obs["state"].shape[-1]))
+            return super().predict_action_chunk(obs, instruction, embodiment)
+
+    policy = RelativeOracle()
+    report = evaluate_ogbench(policy, tasks=["lock_window"], episodes_per_task=1, workers=1, heldout=False,
+                              chains=False, progress=False)
+    assert policy.dims == {len(og.embodiment("relative")["state_names"])} == {51}
+    assert report["embodiment"] == relative and report["per_task"] == {"lock_window": 1.0}
+    assert SUITE.policy_embodiment(OGBenchOraclePolicy())["name"] == "ur5e_ogbench_scene"
 
 
 def test_suite_names_and_task_filter() -> None:

@@ -83,6 +83,36 @@ def test_observation_layout_matches_state_names(env) -> None:
     assert "put_cube_in_drawer" not in feasible  # drawer only half open
 
 
+def test_relative_layout_matches_the_simulator(env) -> None:
+    """relative_state's cube and handle offsets equal the simulator's sites minus the pinch site (x10), for
+    random scenes and every drawer/window position; the yaw term is 4 x (cube - gripper yaw)."""
+    u = env.unwrapped
+    spec = og.embodiment("relative")
+    assert spec["name"] == "ur5e_ogbench_scene_relative" and spec["state_dim"] == 51 == len(spec["state_names"])
+    assert og.layout_of(spec["name"]) == "relative" and og.layout_of("ur5e_ogbench_scene") == "scene"
+    for seed, drawer, window in ((0, 0.0, 0.0), (1, -0.16, 0.2), (2, -0.05, 0.13)):
+        og.reset(env, seed)
+        state, _ = og.set_scene(env, drawer_pos=drawer, window_pos=window)
+        rel = og.layout_state("relative", state)
+        assert rel.shape == (51,) and np.array_equal(rel[:40], state)
+        eef = u._data.site_xpos[u._pinch_site_id]
+        for sl, pos in ((slice(40, 43), u._data.joint("object_joint_0").qpos[:3]),
+                        (slice(45, 48), u._data.site_xpos[u._drawer_site_id]),
+                        (slice(48, 51), u._data.site_xpos[u._window_site_id])):
+            np.testing.assert_allclose(rel[sl], (pos - eef) * 10, atol=5e-3)
+        d = np.arctan2(state[26], state[25]) - np.arctan2(state[16], state[15])
+        np.testing.assert_allclose(rel[43:45], [np.cos(4 * d), np.sin(4 * d)], atol=1e-5)
+    batch = np.stack([state, state])[None]  # (1, 2, 40)
+    assert og.relative_state(batch).shape == (1, 2, 51)
+    assert np.array_equal(og.layout_state("scene", state), state)
+    with pytest.raises(ValueError, match="state layout 'objects'"):
+        og.embodiment("objects")
+    with pytest.raises(ValueError, match=r"expected OGBench states \[\.\.\., 40\]"):
+        og.relative_state(rel)
+    with pytest.raises(ValueError, match="not an OGBench scene embodiment"):
+        og.layout_of("panda_libero")
+
+
 @pytest.mark.parametrize("subtask", og.SUBTASKS)
 def test_oracle_reaches_success(env, oracles, subtask: str) -> None:
     for attempt in range(TRIES):
@@ -191,6 +221,22 @@ def test_generated_shards_read_back(dataset: Path) -> None:
             assert 0 <= seg["start"] < seg["end"] <= T
             assert seg["instruction"] in og.instructions(seg["subtask"], "train")
     assert frames == manifest["num_frames"]
+
+
+def test_relative_layout_dataset_extends_the_scene_states(tmp_path: Path, dataset: Path) -> None:
+    """state_layout="relative" writes the same episodes, each state followed by its relative features."""
+    out = generate_ogbench(tmp_path / "rel", episodes=1, workers=1, seed=0, subtasks_per_episode=3,
+                           progress=False, state_layout="relative")
+    assert out["embodiment"]["name"] == "ur5e_ogbench_scene_relative" and out["embodiment"]["state_dim"] == 51
+    assert out["provenance"]["state_layout"] == "relative"
+    first = lambda root: next(iter(wds.WebDataset(shard_paths(root), shardshuffle=False).decode()))  # noqa: E731
+    rel, base = first(tmp_path / "rel"), first(dataset)
+    assert rel["meta.json"]["embodiment"] == "ur5e_ogbench_scene_relative"
+    assert rel["meta.json"]["segments"] == base["meta.json"]["segments"]
+    assert np.array_equal(rel["state.npy"], og.relative_state(base["state.npy"]))
+    assert np.array_equal(rel["action.npy"], base["action.npy"])
+    with pytest.raises(ValueError, match="state layout 'proprio'"):
+        generate_ogbench(tmp_path / "bad", episodes=1, workers=1, progress=False, state_layout="proprio")
 
 
 def test_heldout_instructions_never_in_shards(dataset: Path) -> None:

@@ -84,7 +84,14 @@ class SceneSlot:
 
 
 class SceneBackend:
-    """The OGBench scene backend (see the module doc). Stateless, so it pickles into env workers."""
+    """The OGBench scene backend (see the module doc). Stateless, so it pickles into env workers.
+
+    `layout` (`ogbench_env.STATE_LAYOUTS`) is the state layout it returns: "scene" (40-d) or "relative" (51-d).
+    """
+
+    def __init__(self, layout: str = "scene") -> None:
+        og.embodiment(layout)  # validates it
+        self.layout = layout
 
     def make_env(self, task: str) -> SceneSlot:
         return SceneSlot(task)
@@ -104,12 +111,13 @@ class SceneBackend:
             state, _ = og.set_eval_task_scene(slot.env, slot.task_id)
         elif not slot.from_reset:
             state, _ = og.set_scene(slot.env, **og.PREREQUISITES[slot.goals[0]])
-        return state
+        return og.layout_state(self.layout, state)
 
     def step(self, slot: SceneSlot, action: np.ndarray) -> tuple[np.ndarray, bool]:
         """Success: the current goal's subtask check (the last goal of a chain also needs OGBench's rule);
         on a success the slot moves on to its next goal."""
         state, _ = og.step(slot.env, np.asarray(action, np.float32))
+        state = og.layout_state(self.layout, state)
         if slot.stage >= len(slot.goals):
             return state, False
         ok = og.subtask_success(slot.env, slot.goals[slot.stage])

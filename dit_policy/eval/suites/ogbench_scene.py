@@ -71,7 +71,7 @@ class OGBenchOraclePolicy:
     Maps each instruction to its subtask and computes the oracle's action from the latest 40-d state: a
     private scene env is set to the state's arm, cube, buttons, drawer and window, the oracle targets are
     pointed at the subtask (`set_subtask_target`), and the proprioceptive info is taken from the state.
-    Serves only the embodiment "ur5e_ogbench_scene".
+    Serves both state layouts' embodiments ("ur5e_ogbench_scene", "..._relative": it reads the first 40 dims).
     """
 
     obs_horizon: int = 1
@@ -79,7 +79,7 @@ class OGBenchOraclePolicy:
     action_exec: int = 1
 
     def __init__(self) -> None:
-        self.embodiment_names = [EMBODIMENT_NAME]
+        self.embodiment_names = [og.embodiment(layout)["name"] for layout in og.STATE_LAYOUTS]
         self.active = EMBODIMENT_NAME
         self.action_dim = int(og.EMBODIMENT["action_dim"])
         self._subtask_of = instruction_to_subtask()
@@ -140,7 +140,7 @@ class OGBenchOraclePolicy:
                 f"obs['state'] must be [B, To, S] with B = len(instruction) = {len(instruction)}, "
                 f"got {tuple(state.shape)}"
             )
-        last = state[:, -1].detach().cpu().numpy()  # (B, 40)
+        last = state[:, -1, :40].detach().cpu().numpy()  # (B, 40)
         actions = np.zeros((len(instruction), self.action_dim), np.float32)  # (B, 5)
         for b, text in enumerate(instruction):
             actions[b] = self._action(last[b], self.subtask_of(text))
@@ -230,8 +230,16 @@ class OGBenchSceneSuite(Suite):
         """Reset seeds of the first `episodes` chain episodes of OGBench eval task `task_id`."""
         return [chain_seed(task_id, i, seed) for i in range(episodes)]
 
-    def make_backend(self) -> SceneBackend:
-        return SceneBackend()
+    def make_backend(self, layout: str = "scene") -> SceneBackend:
+        return SceneBackend(layout)
+
+    def policy_embodiment(self, policy: Any) -> dict[str, Any]:
+        """The spec of the first state layout (scene, relative) that `policy` serves, else the scene one."""
+        names = getattr(policy, "embodiment_names", None) or [getattr(policy, "embodiment", {}).get("name")]
+        for layout in og.STATE_LAYOUTS:
+            if og.embodiment(layout)["name"] in names:
+                return og.embodiment(layout)
+        return dict(self.embodiment)
 
     def expert(self) -> OGBenchOraclePolicy:
         return OGBenchOraclePolicy()
@@ -261,13 +269,14 @@ class OGBenchSceneSuite(Suite):
         bad = [t for t in task_ids if t not in og.EVAL_TASKS]
         if bad:
             raise ValueError(f"unknown OGBench eval task id(s) {bad}, expected some of {list(CHAIN_TASK_IDS)}")
-        with use_embodiment(policy, EMBODIMENT_NAME):  # a multi-robot policy: the UR5e's cameras
+        robot = self.policy_embodiment(policy)["name"]  # the state layout the policy was trained on
+        with use_embodiment(policy, robot):  # a multi-robot policy: the UR5e's cameras
             unknown = [c for c in getattr(policy, "cameras", None) or [] if c not in og.CAMERAS]
         if unknown:
             raise ValueError(
                 f"the policy's UR5e camera(s) {unknown} are not OGBench scene cameras {list(og.CAMERAS)}"
             )
-        with use_embodiment(policy, EMBODIMENT_NAME):
+        with use_embodiment(policy, robot):
             views = policy_views(policy)
         video_view = (o.video_camera or (views[0][0] if views else VIDEO_CAMERA),
                       int(o.video_size or (views[0][1] if views else DEFAULT_VIDEO_SIZE)))
@@ -277,7 +286,8 @@ class OGBenchSceneSuite(Suite):
         t_start = time.perf_counter()
         wall: dict[str, float] = {}
         runs: dict[str, list] = {}
-        with use_embodiment(policy, EMBODIMENT_NAME), EnvPool(o.workers, backend=self.make_backend()) as pool:
+        backend = self.make_backend(og.layout_of(robot))
+        with use_embodiment(policy, robot), EnvPool(o.workers, backend=backend) as pool:
             for kind in kinds:
                 t0 = time.perf_counter()
                 if kind == "calvin":
@@ -308,7 +318,7 @@ class OGBenchSceneSuite(Suite):
         wall["total"] = time.perf_counter() - t_start
 
         report = base_report(self.name, subtasks, runs, episodes_per_task, o.checkpoint, seed, max_steps)
-        report["embodiment"] = EMBODIMENT_NAME
+        report["embodiment"] = robot
         report["chains"] = None
         if "chains" in runs:
             per_task: dict[str, Any] = {}
