@@ -99,7 +99,7 @@ class ChainRollout:
 
 
 def rollout_chain(env, oracles: dict, episode: int, seed: int, subtasks_per_episode: int, renderer=None,
-                  codec: str = codecs.DEFAULT_CODEC) -> ChainRollout:
+                  codec: str = codecs.DEFAULT_CODEC, action_noise: float = 0.0) -> ChainRollout:
     """Roll out the chain of episode index `episode` (see the module docstring).
 
     With a `renderer`, its cameras are rendered before every action and the kept prefix is encoded with `codec`.
@@ -122,7 +122,8 @@ def rollout_chain(env, oracles: dict, episode: int, seed: int, subtasks_per_epis
             train = og.instructions(subtask, "train")
             instruction = train[int(rng.integers(len(train)))]
             attempted.append(subtask)
-            result, state = oracle_mod.run_subtask(env, oracles, subtask, state, rng, renderer=renderer)
+            result, state = oracle_mod.run_subtask(env, oracles, subtask, state, rng, renderer=renderer,
+                                                   action_noise=action_noise)
             steps += len(result.actions)
             if not result.success:
                 failed, unhealthy = subtask, not result.healthy
@@ -188,10 +189,10 @@ def _clear_caches() -> None:
 
 def _run_chunk(work: tuple) -> list[ChainRollout]:
     """Worker entry point: roll out episode indices [start, stop) (rendering `cameras`, if any)."""
-    env_name, oracle, start, stop, seed, k, cameras, size, codec = work
+    env_name, oracle, start, stop, seed, k, cameras, size, codec, noise = work
     env, oracles = _env_and_oracles(env_name, oracle)
     renderer = _renderer(env_name, oracle, cameras, size)
-    return [rollout_chain(env, oracles, ep, seed, k, renderer, codec) for ep in range(start, stop)]
+    return [rollout_chain(env, oracles, ep, seed, k, renderer, codec, noise) for ep in range(start, stop)]
 
 
 def collect_chains(
@@ -205,6 +206,7 @@ def collect_chains(
     cameras: tuple[str, ...] = (),
     image_size: int = 128,
     codec: str = codecs.DEFAULT_CODEC,
+    action_noise: float = 0.0,
 ) -> tuple[list[ChainRollout], list[ChainRollout]]:
     """The first `episodes` kept chains (index order), and every attempted chain below the last kept index.
 
@@ -237,7 +239,7 @@ def collect_chains(
             stop = min(attempts_cap, next_index + math.ceil(1.05 * missing / max(rate, 0.25)))
             work = [
                 (env, oracle, s, min(s + CHUNK_EPISODES, stop), seed, subtasks_per_episode, tuple(cameras),
-                 image_size, codec)
+                 image_size, codec, action_noise)
                 for s in range(next_index, stop, CHUNK_EPISODES)
             ]
             next_index = stop
@@ -330,11 +332,14 @@ def generate_ogbench(
     image_size: int = 128,
     codec: str = codecs.DEFAULT_CODEC,
     state_layout: str = "scene",
+    action_noise: float = 0.0,
 ) -> dict:
     """Generate `episodes` OGBench play episodes of `env` into `out_dir`; return the written manifest.
 
     `state_layout` ("scene": OGBench's 40-d observation; "relative": + the cube and handles relative to the
     gripper, `ogbench_env.relative_state`) sets the states written and the embodiment they are named by.
+    `action_noise` > 0: the env executes each oracle action plus Gaussian noise of that std, and the demos
+    record the oracle's own action (DART-style, `ogbench_oracle.run_subtask`).
 
     `cameras` (names from `ogbench_env.CAMERAS`, e.g. ["front"]) adds each step's `image_size` x `image_size`
     RGB frames, one `codec` file per camera per episode (see the module doc). `workers=None` uses up to 8 CPUs.
@@ -344,6 +349,8 @@ def generate_ogbench(
     if env not in og.ENV_NAMES:
         raise ValueError(f"unknown OGBench env '{env}', expected one of {list(og.ENV_NAMES)}")
     og.embodiment(state_layout)  # validates the layout
+    if not 0.0 <= action_noise <= 1.0:
+        raise ValueError(f"action_noise must be in [0, 1], got {action_noise}")
     if oracle not in oracle_mod.ORACLE_KINDS:
         raise ValueError(f"oracle must be one of {list(oracle_mod.ORACLE_KINDS)}, got '{oracle}'")
     if episodes < 1 or 3 * episodes + 20 > MAX_EPISODE_INDEX:
@@ -365,7 +372,7 @@ def generate_ogbench(
     dataset = f"ogbench_{env}"
     start = time.perf_counter()
     kept, attempted = collect_chains(episodes, env, seed, subtasks_per_episode, workers, oracle, progress,
-                                     tuple(cameras), image_size, codec)
+                                     tuple(cameras), image_size, codec, action_noise)
     provenance = {
         "generator": "data_tools.ogbench_gen",
         "dit_policy_version": dit_policy.__version__,
@@ -374,6 +381,7 @@ def generate_ogbench(
         "env": f"{env}-v0",
         "oracle": oracle,
         "state_layout": state_layout,
+        "action_noise": action_noise,
         "seed": seed,
         "episodes": episodes,
         "subtasks_per_episode": subtasks_per_episode,
@@ -424,6 +432,9 @@ def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
     add_option(p, fixed, "--episodes-per-shard", type=positive, default=100, help="episodes per tar shard")
     add_option(p, fixed, "--oracle", choices=["plan", "markov"], default="plan",
                help="OGBench oracles: plan (smooth 'play' data, default) or markov (closed-loop)")
+    add_option(p, fixed, "--action-noise", type=float, default=0.0,
+               help="std of Gaussian noise added to the executed actions; the demos record the oracle's own "
+                    "action, so they show its corrections (DART-style; default: 0)")
     add_option(p, fixed, "--state", default="scene", choices=list(og.STATE_LAYOUTS),
                help="state layout: scene (OGBench's 40-d observation, default) or relative (+ the cube and the "
                     "drawer/window handles relative to the gripper, 51-d)")
@@ -438,7 +449,7 @@ def run(args: Any) -> int:
             args.out, env=args.env, episodes=args.episodes, workers=args.workers, seed=args.seed,
             subtasks_per_episode=args.subtasks_per_episode, episodes_per_shard=args.episodes_per_shard,
             overwrite=args.overwrite, progress=not args.no_progress, oracle=args.oracle, cameras=args.cameras,
-            image_size=args.image_size, codec=args.codec, state_layout=args.state,
+            image_size=args.image_size, codec=args.codec, state_layout=args.state, action_noise=args.action_noise,
         )
     except GenerationError as e:
         raise SystemExit(f"dit-data: error: {e}") from None
@@ -459,4 +470,5 @@ def from_config(root: str | Path, gen: Any) -> dict:
     return generate_ogbench(root, env="scene", episodes=gen.episodes, workers=gen.workers, seed=gen.seed,
                             subtasks_per_episode=gen.subtasks_per_episode, cameras=gen.cameras or None,
                             image_size=gen.image_size, codec=gen.codec,
-                            state_layout=gen.state_layout or "scene")
+                            state_layout=gen.state_layout or "scene", oracle=gen.oracle,
+                            action_noise=gen.action_noise)

@@ -56,6 +56,9 @@ class GenerateConfig:
             needs) | privileged (+ the task's goal objects, "panda_libero_privileged"; for comparison only).
             ogbench: scene (OGBench's 40-d observation; its default) | relative (+ the cube and the drawer and
             window handles relative to the gripper, "ur5e_ogbench_scene_relative"). null = the default.
+        oracle: ogbench: plan (OGBench's "play" keyframe plans, default) | markov (closed-loop, state-driven).
+        action_noise: ogbench: std of Gaussian noise on the executed actions; the demos record the oracle's own
+            action, so they show its corrections (DART-style). 0 = off.
     """
 
     enabled: bool = False
@@ -71,6 +74,8 @@ class GenerateConfig:
     episodes: int = 100
     subtasks_per_episode: int = 4
     state_layout: str | None = None
+    oracle: str = "plan"
+    action_noise: float = 0.0
 
     def __post_init__(self) -> None:
         layouts = {"libero": ("proprio", "scene", "privileged"), "ogbench": ("scene", "relative")}
@@ -78,6 +83,11 @@ class GenerateConfig:
                "is a libero or ogbench option")
         _check(self.state_layout is None or self.state_layout in layouts.get(self.source, ()),
                "data.generate.state_layout", f"must be one of {layouts.get(self.source)} for {self.source}")
+        _check(self.oracle in ("plan", "markov"), "data.generate.oracle", "must be plan or markov")
+        _check(self.oracle == "plan" or self.source == "ogbench", "data.generate.oracle", "is an ogbench option")
+        _check(0.0 <= self.action_noise <= 1.0, "data.generate.action_noise", "must be in [0, 1]")
+        _check(self.action_noise == 0.0 or self.source == "ogbench", "data.generate.action_noise",
+               "is an ogbench option")
         _check(self.source in GENERATORS, "data.generate.source", f"must be one of {GENERATORS.names()}")
         _check(self.episodes >= 1, "data.generate.episodes", "must be >= 1")
         _check(self.subtasks_per_episode >= 1, "data.generate.subtasks_per_episode", "must be >= 1")
@@ -146,6 +156,8 @@ class DataConfig:
             instruction is drawn from itself and this many rewrites, none of them (or one word from) any
             evaluation phrasing; 0 = the demos' instructions only.
         cache_dir: a local directory keeping a copy of every remote shard read (null: stream them).
+        segment_start_weight: each language segment's first `policy.action_horizon` windows (the chunks that
+            start a subtask: where the arm heads first) are cut this many times; 1 = every window once.
     """
 
     root: str = "data/mt10"
@@ -162,8 +174,10 @@ class DataConfig:
     max_corrupt_fraction: float = 0.25
     rephrase: int = 0
     cache_dir: str | None = None
+    segment_start_weight: int = 1
 
     def __post_init__(self) -> None:
+        _check(1 <= self.segment_start_weight <= 100, "data.segment_start_weight", "must be in [1, 100]")
         _check(0 <= self.rephrase <= 1000, "data.rephrase", "must be in [0, 1000]")
         _check(self.order in ("part", "global"), "data.order", "must be 'part' or 'global'")
         _check(self.state_norm in NORM_MODES, "data.state_norm", f"must be one of {NORM_MODES}")

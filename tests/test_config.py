@@ -128,6 +128,10 @@ def test_action_exec_beyond_horizon() -> None:
         ("data.max_corrupt_fraction=1.5", "data.max_corrupt_fraction"),
         ("data.max_corrupt_fraction=-0.1", "data.max_corrupt_fraction"),
         ("data.generate.state_layout=objects", "data.generate.state_layout"),
+        ("data.generate.state_layout=relative", "data.generate.state_layout"),  # an ogbench layout, not metaworld
+        ("data.segment_start_weight=0", "data.segment_start_weight"),
+        ("data.generate.oracle=markov", "data.generate.oracle"),  # an ogbench option (debug.yaml is metaworld)
+        ("data.generate.action_noise=0.1", "data.generate.action_noise"),
         ("logger=tensorboard", "logger"),
         ("name=a/b", "name"),
     ],

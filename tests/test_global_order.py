@@ -27,12 +27,12 @@ def sources(tmp_path_factory):
     return roots, manifests, specs, norms
 
 
-def _build(sources, order, n_sources=1, batch=6, buffer=20, resample=True):
+def _build(sources, order, n_sources=1, batch=6, buffer=20, resample=True, start_weight=1):
     roots, manifests, specs, norms = sources
     roots, manifests = roots[:n_sources], manifests[:n_sources]
     names = [s["name"] for s in specs][:n_sources]
     return build_stream(roots, manifests, [0.7, 0.3][:n_sources], "weights", norms, names, 2, 4, batch, buffer,
-                        seed=3, resample=resample, order=order)
+                        seed=3, resample=resample, order=order, start_weight=start_weight)
 
 
 def _part(stream, part: int, parts: int, start: int = 0):
@@ -52,11 +52,12 @@ def _interleaved(stream, parts: int, n: int, start: int = 0) -> list[list[str]]:
     return [next(its[j % parts])["key"] for j in range(n)]
 
 
-@pytest.mark.parametrize("n_sources", [1, 2])
-def test_one_process_global_order_is_the_part_order(sources, n_sources):
-    """With one process and no workers, global order changes nothing: the same batches, tensor for tensor."""
-    part = iter(_build(sources, "part", n_sources))
-    glob = iter(_build(sources, "global", n_sources))
+@pytest.mark.parametrize("n_sources,start_weight", [(1, 1), (2, 1), (1, 3)])
+def test_one_process_global_order_is_the_part_order(sources, n_sources, start_weight):
+    """With one process and no workers, global order changes nothing: the same batches, tensor for tensor
+    (also with segment starts weighted: data.segment_start_weight)."""
+    part = iter(_build(sources, "part", n_sources, start_weight=start_weight))
+    glob = iter(_build(sources, "global", n_sources, start_weight=start_weight))
     for _ in range(40):  # 240 windows: several epochs of the 10 + 5 short episodes
         a, b = next(part), next(glob)
         assert a["key"] == b["key"]

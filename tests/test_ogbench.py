@@ -83,6 +83,34 @@ def test_observation_layout_matches_state_names(env) -> None:
     assert "put_cube_in_drawer" not in feasible  # drawer only half open
 
 
+@pytest.mark.parametrize("noise", [0.0, 0.3])
+def test_action_noise_is_executed_but_not_recorded(env, monkeypatch, noise: float) -> None:
+    """DART-style demos: the env executes the oracle's action plus N(0, noise) (clipped); the rollout records the
+    oracle's own action. Without noise the two are the same array values."""
+    executed: list[np.ndarray] = []
+    real_step = oracle_mod.step
+
+    def spy(e, action):
+        executed.append(np.asarray(action).copy())
+        return real_step(e, action)
+
+    monkeypatch.setattr(oracle_mod, "step", spy)
+    markov = oracle_mod.make_oracles(env, "markov")
+    og.reset(env, 3)
+    state, _ = og.set_scene(env, **PREREQUISITES["open_drawer"])
+    with oracle_mod.seeded_global_rng(3):
+        r, _ = oracle_mod.run_subtask(env, markov, "open_drawer", state, np.random.default_rng(3), action_noise=noise)
+    diff = np.stack(executed) - r.actions  # (T, 5)
+    assert len(executed) == len(r.actions) >= 20
+    inner = np.abs(r.actions) < 0.5  # entries whose noise the [-1, 1] clip rarely cuts
+    if noise == 0.0:
+        assert np.array_equal(np.stack(executed), r.actions)
+    else:
+        assert 0.5 * noise < diff[inner].std() < 1.5 * noise and abs(diff[inner].mean()) < 0.5 * noise
+    with pytest.raises(ValueError, match="action_noise must be >= 0"):
+        oracle_mod.run_subtask(env, markov, "open_drawer", state, np.random.default_rng(0), action_noise=-0.1)
+
+
 def test_relative_layout_matches_the_simulator(env) -> None:
     """relative_state's cube and handle offsets equal the simulator's sites minus the pinch site (x10), for
     random scenes and every drawer/window position; the yaw term is 4 x (cube - gripper yaw)."""

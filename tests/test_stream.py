@@ -16,7 +16,7 @@ import dit_policy.data.stream as stream_mod
 from data_tools.shards import Episode, load_manifest, write_dataset
 from dit_policy.data.normalize import Normalizer
 from dit_policy.data.stream import EpisodeWindowStream, decode_episode, make_loader, shard_urls
-from dit_policy.data.windows import cut_windows, window_indices
+from dit_policy.data.windows import cut_windows, segment_windows, window_indices
 
 S, A = 3, 2
 TO, H = 2, 3
@@ -76,6 +76,24 @@ def test_cut_windows_hand_computed() -> None:
     for w in wins:
         assert w["instruction"] == "go" and w["task"] == "t" and w["embodiment"] == "toy"
         assert w["state"].shape == (2, 3) and w["action"].shape == (3, 2)
+
+
+def test_segment_start_windows_are_cut_start_weight_times() -> None:
+    """start_weight w: each segment's first H windows come w times (equal copies, own dicts), the rest once."""
+    segments = [{"start": 0, "end": 5, "instruction": "open"}, {"start": 5, "end": 7, "instruction": "close"}]
+    ep = _toy_episode(7, segments)
+    once = list(cut_windows(ep, obs_horizon=2, action_horizon=3))
+    thrice = list(cut_windows(ep, obs_horizon=2, action_horizon=3, start_weight=3))
+    assert len(thrice) == segment_windows(5, 3, 3) + segment_windows(2, 3, 3) == (5 + 2 * 3) + (2 + 2 * 2)
+    steps = [int(w["key"].rsplit(":", 1)[1]) for w in thrice]
+    assert steps == [0, 0, 0, 1, 1, 1, 2, 2, 2, 3, 4, 5, 5, 5, 6, 6, 6]
+    by_step = {int(w["key"].rsplit(":", 1)[1]): w for w in once}
+    for w, t in zip(thrice, steps):
+        np.testing.assert_array_equal(w["state"], by_step[t]["state"])
+        np.testing.assert_array_equal(w["action"], by_step[t]["action"])
+    assert thrice[0] is not thrice[1]
+    with pytest.raises(ValueError, match="start_weight must be >= 1"):
+        list(cut_windows(ep, 2, 3, start_weight=0))
 
 
 def test_cut_windows_multi_segment() -> None:

@@ -36,7 +36,7 @@ from webdataset.tariterators import base_plus_ext
 
 from dit_policy.data.images import decode_cameras
 from dit_policy.data.shard_format import decode_episode
-from dit_policy.data.windows import cut_windows
+from dit_policy.data.windows import cut_windows, segment_windows
 
 
 @dataclass
@@ -98,7 +98,8 @@ def build_index(stream) -> list[list[IndexedEpisode]]:
             except Exception as exn:  # noqa: BLE001 - any decode failure means a corrupt sample
                 stream._on_error(exn, url)
                 continue
-            n = sum(max(0, int(s["end"]) - int(s["start"])) for s in ep["meta"]["segments"])
+            n = sum(segment_windows(int(s["end"]) - int(s["start"]), stream.action_horizon, stream.start_weight)
+                    for s in ep["meta"]["segments"])
             episodes.append(IndexedEpisode(key, members, n))
             stream.good += 1
     if any(index):  # nothing readable at all is its own error (`identities`)
@@ -158,7 +159,7 @@ class EpisodeCache:
                     ep["features"] = s.features.load(s.urls[u], ep["key"], s.camera_names)
                 ep["state"] = s.normalizer.state.normalize(ep["state"])
                 ep["action"] = s.normalizer.action.normalize(ep["action"])
-                self.items[(u, e)] = list(cut_windows(ep, s.obs_horizon, s.action_horizon))
+                self.items[(u, e)] = list(cut_windows(ep, s.obs_horizon, s.action_horizon, s.start_weight))
             while len(self.items) > self.capacity:
                 self.items.popitem(last=False)
         self.items.move_to_end((u, e))

@@ -167,7 +167,8 @@ def build_stream(roots: list[str], manifests: list[dict], weights: list[float], 
                  normalizers: dict[str, Normalizer], embodiments: list[str], obs_horizon: int,
                  action_horizon: int, batch_size: int, shuffle_buffer: int, seed: int, resample: bool = True,
                  cameras: list[str] | None = None, augment: dict | None = None, features=None,
-                 order: str = "part", max_corrupt_fraction: float = 0.25, cache_dir: str | None = None):
+                 order: str = "part", max_corrupt_fraction: float = 0.25, cache_dir: str | None = None,
+                 start_weight: int = 1):
     """The training stream: one EpisodeWindowStream, or a MixtureStream over several sources.
 
     `features` (a FeatureStore, one source only) replaces the cameras' frames by cached backbone tokens.
@@ -175,7 +176,8 @@ def build_stream(roots: list[str], manifests: list[dict], weights: list[float], 
     `cameras` (the policy's, the union over sources) are decoded in the workers, each source its own subset;
     `augment` (per-camera AugmentConfig, None = off) is training-only. `order`: "part" or "global" (see
     dit_policy/data/global_order.py). `max_corrupt_fraction`: per source, see EpisodeWindowStream. Roots may be
-    URLs (`dit_policy.data.remote`); `cache_dir` keeps local copies of remote shards.
+    URLs (`dit_policy.data.remote`); `cache_dir` keeps local copies of remote shards. `start_weight`: copies
+    of each segment's first `action_horizon` windows (`windows.cut_windows`).
     """
     cameras = list(cameras or [])
     check_cameras(roots, manifests, cameras)
@@ -190,7 +192,7 @@ def build_stream(roots: list[str], manifests: list[dict], weights: list[float], 
             shard_urls(root, m), normalizers[emb["name"]], emb["state_dim"], emb["action_dim"], obs_horizon,
             action_horizon, batch_size, shuffle_buffer, seed=seed + 7 * k, resample=resample,
             embodiments=embodiments, cameras=cams, augment=augmenter, features=features, order=order,
-            max_corrupt_fraction=max_corrupt_fraction, cache_dir=cache_dir))
+            max_corrupt_fraction=max_corrupt_fraction, cache_dir=cache_dir, start_weight=start_weight))
     if len(streams) == 1:
         return streams[0]
     probs = mixture_weights(weights, [int(m["num_frames"]) for m in manifests], balance)

@@ -67,6 +67,7 @@ class EpisodeWindowStream(IterableDataset):
             any world size and worker count; see dit_policy/data/global_order.py).
         max_corrupt_fraction: the most corrupt records (episodes, or whole unreadable shards) per record read
             that the stream skips before it raises CorruptDataError.
+        start_weight: copies of each segment's first `action_horizon` windows (`windows.cut_windows`).
     """
 
     def __init__(
@@ -88,6 +89,7 @@ class EpisodeWindowStream(IterableDataset):
         order: str = "part",
         max_corrupt_fraction: float = 0.25,
         cache_dir: str | None = None,
+        start_weight: int = 1,
     ):
         if not urls:
             raise ValueError("the stream got an empty shard list")
@@ -109,6 +111,9 @@ class EpisodeWindowStream(IterableDataset):
         self.cameras, self.augment = list(cameras or []), augment
         self.camera_names = [c["name"] for c in self.cameras]
         self.features = features
+        if start_weight < 1:
+            raise ValueError(f"start_weight must be >= 1, got {start_weight}")
+        self.start_weight = int(start_weight)
         if not 0.0 <= max_corrupt_fraction <= 1.0:
             raise ValueError(f"max_corrupt_fraction must be in [0, 1], got {max_corrupt_fraction}")
         self.corrupt, self.good, self.max_corrupt_fraction = 0, 0, float(max_corrupt_fraction)
@@ -225,7 +230,7 @@ class EpisodeWindowStream(IterableDataset):
         """Shuffled windows of this rank/worker part (normalized, un-collated); endless when resampling."""
         rng = random.Random((self.seed + 1) * 7919 + part)
         windows = (w for ep in self._episodes(part, parts)
-                   for w in cut_windows(ep, self.obs_horizon, self.action_horizon))
+                   for w in cut_windows(ep, self.obs_horizon, self.action_horizon, self.start_weight))
         if self.shuffle_buffer > 1:
             windows = wds.shuffle(self.shuffle_buffer, self.shuffle_buffer, rng=rng)(windows)
         return windows

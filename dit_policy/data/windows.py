@@ -4,7 +4,8 @@ A window at step t of a segment [s, e) holds
     obs     steps t-To+1 .. t      clamped at the episode start (repeats the first frame; obs_is_pad marks it)
     action  steps t .. t+H-1       clamped at the segment end (repeats the last action; action_is_pad marks it)
 The segment's instruction labels every window cut from it, CALVIN-style, so actions never run into the
-next subtask's instruction.
+next subtask's instruction. With `start_weight` w > 1, each of a segment's first H windows (those whose chunk
+starts the subtask: where the arm heads first) is cut w times, so they weigh w times as much in training.
 """
 
 from __future__ import annotations
@@ -25,11 +26,19 @@ def window_indices(start: int, end: int, obs_horizon: int, action_horizon: int):
     return np.maximum(obs_raw, 0), obs_is_pad, np.minimum(act_raw, end - 1), act_is_pad
 
 
-def cut_windows(episode: dict, obs_horizon: int, action_horizon: int):
+def segment_windows(length: int, action_horizon: int, start_weight: int = 1) -> int:
+    """Windows `cut_windows` yields for a segment of `length` steps."""
+    return max(0, length) + (start_weight - 1) * min(max(0, length), action_horizon)
+
+
+def cut_windows(episode: dict, obs_horizon: int, action_horizon: int, start_weight: int = 1):
     """Yield window dicts for every step of every language segment of a decoded episode.
 
     `episode` has state [T, S], action [T, A], and meta with "segments" [{start, end, instruction}].
+    `start_weight`: copies of each of a segment's first `action_horizon` windows (1 = every window once).
     """
+    if start_weight < 1:
+        raise ValueError(f"start_weight must be >= 1, got {start_weight}")
     state, action, meta = episode["state"], episode["action"], episode["meta"]
     for seg in meta["segments"]:
         start, end = int(seg["start"]), int(seg["end"])
@@ -57,3 +66,5 @@ def cut_windows(episode: dict, obs_horizon: int, action_horizon: int):
             if feats:
                 window["features"] = {cam: f[obs_idx[i]] for cam, f in feats.items()}  # (To, P, C)
             yield window
+            for _ in range(start_weight - 1 if i < action_horizon else 0):
+                yield dict(window)  # its own dict: collation and augmentation never share one

@@ -102,7 +102,7 @@ class SubtaskRollout:
 
     subtask: str
     states: np.ndarray  # [T, 40] float32
-    actions: np.ndarray  # [T, 5] float32
+    actions: np.ndarray  # [T, 5] float32, the oracle's (without any executed noise)
     success: bool
     healthy: bool
     frames: dict[str, np.ndarray] | None = None  # camera -> uint8 [T, h, w, 3], frame t shows state t
@@ -116,14 +116,20 @@ def run_subtask(
     rng: np.random.Generator,
     max_steps: int = MAX_SUBTASK_STEPS,
     renderer=None,
+    action_noise: float = 0.0,
 ) -> tuple[SubtaskRollout, np.ndarray]:
     """Drive `subtask` with its oracle until the oracle is done (it retracts the arm to a random pose).
 
     Call inside `seeded_global_rng` for reproducibility. Success is judged once the oracle is done, from
     the scene state; the subtask also fails if the cube leaves the table/drawer (`is_healthy`) or the oracle
     is not done after `max_steps`. With a `renderer` (`make_renderer`), its cameras are rendered before
-    every action (rendering draws no random numbers). Returns the rollout and the state after its last action.
+    every action (rendering draws no random numbers). With `action_noise` s > 0 (DART-style), the env executes
+    the oracle's action plus Gaussian noise of std s (from `rng`, clipped to [-1, 1]) while the rollout records
+    the oracle's own action: the demos then show how the oracle corrects the deviations it is pushed into.
+    Returns the rollout and the state after its last action.
     """
+    if action_noise < 0:
+        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     info = set_subtask_target(env, subtask, rng)
     oracle = oracles[ORACLE_FAMILY[subtask]]
     oracle.reset(state, info)
@@ -137,7 +143,10 @@ def run_subtask(
         if renderer is not None:
             for cam, image in renderer.render().items():
                 images[cam].append(image)
-        state, info = step(env, action)
+        executed = action
+        if action_noise > 0:
+            executed = np.clip(action + rng.normal(0.0, action_noise, action.shape), -1.0, 1.0).astype(np.float32)
+        state, info = step(env, executed)
         healthy = healthy and is_healthy(env)
         if oracle.done or not healthy:
             break

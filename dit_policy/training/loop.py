@@ -292,7 +292,8 @@ def train(cfg: Config) -> dict:
                           cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size,
                           cfg.data.shuffle_buffer, seed=cfg.train.seed, cameras=cfg.policy.vision.cameras,
                           augment=cfg.data.augment, features=features, order=cfg.data.order,
-                          max_corrupt_fraction=cfg.data.max_corrupt_fraction, cache_dir=cfg.data.cache_dir)
+                          max_corrupt_fraction=cfg.data.max_corrupt_fraction, cache_dir=cfg.data.cache_dir,
+                          start_weight=cfg.data.segment_start_weight)
     rephrase = make_rephraser(cfg, accelerator.print)
     position = resume_position(resumed, stream, accelerator.num_processes, cfg.train.grad_accum, accelerator.print)
     batches = iter(make_loader(stream, cfg.data.num_workers, seed=cfg.train.seed))
