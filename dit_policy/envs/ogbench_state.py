@@ -95,6 +95,5 @@ def relative_state(state: np.ndarray) -> np.ndarray:
 
 def layout_state(layout: str, state: np.ndarray) -> np.ndarray:
     """OGBench 40-d state(s) in `layout`: unchanged for "scene", `relative_state` for "relative"."""
-    if layout not in STATE_LAYOUTS:
-        raise ValueError(f"unknown OGBench state layout '{layout}', expected one of {list(STATE_LAYOUTS)}")
+    embodiment(layout)  # validates it
     return np.asarray(state, np.float32) if layout == "scene" else relative_state(state)

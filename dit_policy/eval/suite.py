@@ -165,8 +165,13 @@ class Suite:
 
     def policy_embodiment(self, policy: ChunkPolicy) -> Mapping[str, Any]:
         """The embodiment spec `policy` is evaluated with (a suite whose envs offer several state layouts picks
-        the one the policy serves); default: `embodiment`."""
+        the one the policy serves: `first_served`); default: `embodiment`."""
         return self.embodiment
+
+    def first_served(self, policy: Any, specs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+        """The first of `specs` (one per state layout) whose name `policy` serves, else `embodiment`."""
+        names = getattr(policy, "embodiment_names", None) or [getattr(policy, "embodiment", {}).get("name")]
+        return dict(next((s for s in specs if s["name"] in names), self.embodiment))
 
     def cameras(self) -> tuple[str, ...]:
         """The cameras the suite's envs can render (for `--video-camera` and a policy's cameras)."""

@@ -137,11 +137,7 @@ class LiberoSuite(MetaWorldSuite):
 
     def policy_embodiment(self, policy: Any) -> dict[str, Any]:
         """The spec of the first state layout (proprio, scene, privileged) that `policy` serves, else proprio."""
-        names = getattr(policy, "embodiment_names", None) or [getattr(policy, "embodiment", {}).get("name")]
-        for layout in le.STATE_LAYOUTS:
-            if le.embodiment(layout)["name"] in names:
-                return le.embodiment(layout)
-        return self.embodiment
+        return self.first_served(policy, [le.embodiment(layout) for layout in le.STATE_LAYOUTS])
 
     def evaluate(self, policy: Any, options) -> dict[str, Any]:
         """MetaWorldSuite's evaluation on the state layout of `policy_embodiment(policy)`."""

@@ -235,11 +235,7 @@ class OGBenchSceneSuite(Suite):
 
     def policy_embodiment(self, policy: Any) -> dict[str, Any]:
         """The spec of the first state layout (scene, relative) that `policy` serves, else the scene one."""
-        names = getattr(policy, "embodiment_names", None) or [getattr(policy, "embodiment", {}).get("name")]
-        for layout in og.STATE_LAYOUTS:
-            if og.embodiment(layout)["name"] in names:
-                return og.embodiment(layout)
-        return dict(self.embodiment)
+        return self.first_served(policy, [og.embodiment(layout) for layout in og.STATE_LAYOUTS])
 
     def expert(self) -> OGBenchOraclePolicy:
         return OGBenchOraclePolicy()
