@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen = sub.add_parser("generate", help="generate demonstrations from a simulator's scripted experts")
     from dit_policy.eval.suites import get_suite, list_suites
 
-    suites = [n for n in list_suites() if get_suite(n).generator is not None]
+    suites = [n for n in list_suites() if get_suite(n).generator is not None and n not in GENERATORS]  # pusht: both
     sources = gen.add_subparsers(dest="source", required=True, metavar="{" + ",".join([*GENERATORS, *suites]) + "}")
     for name in GENERATORS:
         module = generator(name)

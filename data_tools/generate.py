@@ -8,6 +8,7 @@ Sources (one module each, imported only when asked for):
     metaworld   MetaWorld v3 scripted experts (Sawyer)           data_tools.metaworld_gen
     ogbench     OGBench scene-v0 chains of oracle subtasks       data_tools.ogbench_gen
     libero      LIBERO libero-object pick-and-place (Panda)      data_tools.libero_gen
+    pusht       PushT push-planner expert (gym-pusht)            data_tools.pusht_gen
 
 Every module defines `NAME`, `HELP`, `add_arguments(parser, fixed)` (its CLI options, leaving out the dests
 in `fixed`, which become the parser's defaults), `run(args) -> exit code` and

@@ -49,13 +49,14 @@ class GenerateConfig:
             or [front] (ogbench).
         image_size: rendered square image side.
         codec: frame codec of the cameras (h264 | jpeg | png).
-        episodes: ogbench: play episodes (chains of `subtasks_per_episode` subtasks) to write.
+        episodes: ogbench: play episodes (chains of `subtasks_per_episode` subtasks) to write; pusht: demos.
         subtasks_per_episode: ogbench: subtasks chained per episode.
         state_layout: libero: proprio (8-D, as LIBERO's own datasets; its default) | scene (+ every object and
             fixture of the scene in a task-independent order, "panda_libero_scene": what a state-only policy
             needs) | privileged (+ the task's goal objects, "panda_libero_privileged"; for comparison only).
             ogbench: scene (OGBench's 40-d observation; its default) | relative (+ the cube and the drawer and
-            window handles relative to the gripper, "ur5e_ogbench_scene_relative"). null = the default.
+            window handles relative to the gripper, "ur5e_ogbench_scene_relative"). pusht: keypoints (the agent
+            and the T's 8 corners, 18-D; its default) | pose (5-D, Diffusion Policy's zarr). null = the default.
         oracle: ogbench: plan (OGBench's "play" keyframe plans, default) | markov (closed-loop, state-driven).
         action_noise: ogbench: std of Gaussian noise on the executed actions; the demos record the oracle's own
             action, so they show its corrections (DART-style). 0 = off.
@@ -78,9 +79,10 @@ class GenerateConfig:
     action_noise: float = 0.0
 
     def __post_init__(self) -> None:
-        layouts = {"libero": ("proprio", "scene", "privileged"), "ogbench": ("scene", "relative")}
+        layouts = {"libero": ("proprio", "scene", "privileged"), "ogbench": ("scene", "relative"),
+                   "pusht": ("keypoints", "pose")}
         _check(self.state_layout is None or self.source in layouts, "data.generate.state_layout",
-               "is a libero or ogbench option")
+               "is a libero, ogbench or pusht option")
         _check(self.state_layout is None or self.state_layout in layouts.get(self.source, ()),
                "data.generate.state_layout", f"must be one of {layouts.get(self.source)} for {self.source}")
         _check(self.oracle in ("plan", "markov"), "data.generate.oracle", "must be plan or markov")

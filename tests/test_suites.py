@@ -20,7 +20,7 @@ from dit_policy.eval.suite import Suite
 from dit_policy.eval.suites import get_suite, list_suites, register_suite
 from tests.conftest import REPO
 
-NAMES = ("metaworld-mt10", "metaworld-wall3", "ogbench-scene")
+NAMES = ("metaworld-mt10", "metaworld-wall3", "ogbench-scene", "pusht")
 
 
 def test_registry_lists_the_suites_and_each_module_defines_its_own() -> None:
