@@ -58,10 +58,13 @@ def evaluate_checkpoint(ckpt: Path, args: argparse.Namespace) -> dict:
 
     policy = Policy.from_pretrained(ckpt)
     policy.eval()
+    if args.action_exec is not None:
+        policy.action_exec = args.action_exec  # replan every K actions (test-time; the checkpoint's otherwise)
     t0 = time.time()
     report = evaluate(policy, suite="pusht", episodes_per_task=args.episodes, seed=args.seed, workers=args.workers,
                       heldout=not args.no_heldout, progress=False, checkpoint=str(ckpt),
-                      out_dir=ckpt.parent.parent / "eval_pusht" if ckpt.parent.name == "checkpoints" else None)
+                      out_dir=(ckpt.parent.parent / f"eval_pusht_seed{args.seed}_ta{policy.action_exec}"
+                               if ckpt.parent.name == "checkpoints" else None))
     extra = report["pusht"]
     return {
         "success": report["mean_success"], "ci95": report["ci95"],
@@ -72,6 +75,7 @@ def evaluate_checkpoint(ckpt: Path, args: argparse.Namespace) -> dict:
         "route_entropy": round(extra["routes"]["entropy"], 4),
         "routes_failed": {k: round(v, 3) for k, v in extra["routes"]["failed_frequencies"].items()},
         "batch1_chunk_latency_ms": round(1000 * batch1_latency(policy, args.latency_calls), 2),
+        "action_exec": policy.action_exec,
         "eval_wall_s": round(time.time() - t0, 1),
     }
 
@@ -111,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (default: 0)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--latency-calls", type=int, default=20)
+    p.add_argument("--action-exec", type=int, default=None, help="replan every K actions (default: the checkpoint's)")
     p.add_argument("--no-heldout", action="store_true", help="skip the held-out paraphrase evaluation")
     p.add_argument("--data", default=None, help="the demos' dataset (default: the first run's data.root)")
     p.add_argument("--run-root", default="runs")
