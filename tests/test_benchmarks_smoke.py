@@ -306,3 +306,18 @@ def test_scene_diagnosis_benchmark(tmp_path):
     assert out["closed_loop"]["open_drawer"] == {"isolation": 0.5, "isolation_heldout": 0.25,
                                                  "in_chains": {"rate": 0.5, "successes": 1, "attempts": 2}}
     assert out["closed_loop"]["_calvin"]["avg_len"] == 1.5
+
+
+def test_pusht_benchmark(tmp_path):
+    pytest.importorskip("gym_pusht")
+    out = _bench("pusht.py", "--episodes", "1", "--latency-calls", "1", "--no-heldout", "--workers", "1",
+                 "--run-root", str(tmp_path / "runs"), f"data.root={tmp_path / 'd'}", "data.generate.episodes=2",
+                 "data.generate.workers=1", "train.steps=2", "train.batch_size=8", "train.ckpt_every=2",
+                 "train.threads=1", "policy.dit.size=tiny", "data.num_workers=0", "data.shuffle_buffer=100",
+                 "policy.num_inference_steps=2")
+    assert (out["benchmark"], out["episodes"], out["demos"]["episodes"]) == ("pusht", 1, 2)
+    assert set(out["runs"]) == {"dit", "mlp_bc"}
+    for run in out["runs"].values():
+        assert run["trained_here"] and run["steps"] == 2 and run["samples_per_s"] > 0
+        assert 0.0 <= run["avg_max_coverage"] <= 1.0 and run["batch1_chunk_latency_ms"] > 0
+        assert set(run["routes_successful"]) == {"left", "right", "none"}
