@@ -87,6 +87,10 @@ def _recipe(name: str, request, tmp_path: Path) -> tuple[list[str], list[str]]:
         return [f"data.root={tmp_path / 'libero'}", "data.generate.episodes_per_task=1",
                 f"data.generate.tasks=[{first}]", "data.generate.workers=1"], \
             ["panda_libero_privileged" if "privileged" in name else "panda_libero_scene"]
+    if name == "pusht.yaml":  # its own generate block (source pusht), 2 demos
+        pytest.importorskip("gym_pusht", reason="needs pip install -e '.[pusht]'")
+        return [f"data.root={tmp_path / 'pusht'}", "data.generate.episodes=2", "data.generate.workers=1"], \
+            ["pusht_keypoints"]
     if name == "mix_metaworld_ogbench.yaml":
         return [f"data.sources=[{{path: {fx('debug_data')}, weight: 1.0}}, {{path: {fx('scene_data')}, "
                 f"weight: 1.0}}]"], [SAWYER, UR5E]
