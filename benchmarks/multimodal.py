@@ -201,19 +201,24 @@ def resolve_checkpoint(path: str) -> Path:
     raise SystemExit(f"error: {path} is neither a checkpoint dir (model.safetensors) nor a run dir")
 
 
+def parse_checkpoints(text: str) -> dict[str, Path]:
+    """`--checkpoints name=DIR[,name=DIR...]` -> {name: checkpoint dir} (each DIR resolved by resolve_checkpoint)."""
+    targets = {}
+    for item in text.split(","):
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise SystemExit(f"error: --checkpoints expects name=DIR[,name=DIR...], got '{item}'")
+        targets[name] = resolve_checkpoint(path)
+    return targets
+
+
 def run_benchmark(args: argparse.Namespace) -> dict:
     from dit_policy.config import ConfigError, load_config
     from dit_policy.training.loop import train
 
     runs: dict[str, dict] = {}
     if args.checkpoints:
-        targets = {}
-        for item in args.checkpoints.split(","):
-            name, sep, path = item.partition("=")
-            if not sep or not name or not path:
-                raise SystemExit(f"error: --checkpoints expects name=DIR[,name=DIR...], got '{item}'")
-            targets[name] = resolve_checkpoint(path)
-        for name, ckpt in targets.items():
+        for name, ckpt in parse_checkpoints(args.checkpoints).items():
             runs[name] = {"checkpoint": str(ckpt), "trained_here": False}
     else:
         names = args.variants.split(",")

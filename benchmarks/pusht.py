@@ -27,6 +27,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.multimodal import parse_checkpoints, resolve_checkpoint  # noqa: E402 - the same run/checkpoint rules
+
 CONFIG = ROOT / "configs" / "pusht.yaml"
 VARIANTS: dict[str, list[str]] = {"dit": [], "mlp_bc": ["policy.type=mlp_bc"]}
 
@@ -80,17 +82,6 @@ def evaluate_checkpoint(ckpt: Path, args: argparse.Namespace) -> dict:
     }
 
 
-def resolve_checkpoint(path: str) -> Path:
-    from dit_policy.training.checkpoint import latest_checkpoint
-
-    p = Path(path)
-    if (p / "model.safetensors").is_file():
-        return p
-    if (p / "checkpoints").is_dir():
-        return Path(latest_checkpoint(p))
-    raise SystemExit(f"error: {path} is neither a checkpoint dir (model.safetensors) nor a run dir")
-
-
 def demo_routes(ckpt: Path, data: str | None) -> dict:
     """The routes and entropy of the demos (the manifest's provenance) of `data` or the checkpoint's run."""
     from omegaconf import OmegaConf
@@ -126,11 +117,8 @@ def main(argv: list[str] | None = None) -> int:
 
     runs: dict[str, dict] = {}
     if args.checkpoints:
-        for item in args.checkpoints.split(","):
-            name, sep, path = item.partition("=")
-            if not sep or not name or not path:
-                raise SystemExit(f"error: --checkpoints expects name=DIR[,name=DIR...], got '{item}'")
-            runs[name] = {"checkpoint": str(resolve_checkpoint(path)), "trained_here": False}
+        for name, ckpt in parse_checkpoints(args.checkpoints).items():
+            runs[name] = {"checkpoint": str(ckpt), "trained_here": False}
     else:
         from dit_policy.config import load_config
         from dit_policy.training.loop import train

@@ -25,6 +25,7 @@ Reset seeds: gym-pusht's own reset (agent and block uniformly placed, block angl
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -98,15 +99,22 @@ def outline(pose: Sequence[float]) -> np.ndarray:
     return rotate(float(pose[2]), OUTLINE) + np.asarray(pose[:2], float)
 
 
+@functools.cache
+def _goal_polygon():
+    import shapely.geometry as sg
+
+    return sg.Polygon(outline(GOAL_POSE))
+
+
 def coverage(pose: Sequence[float]) -> float:
     """Fraction of the target pose's area the T covers at `pose` (gym-pusht's `info["coverage"]`)."""
     import shapely.geometry as sg
 
-    block = sg.Polygon(outline(pose))
-    return float(block.intersection(sg.Polygon(outline(GOAL_POSE))).area / T_AREA)
+    return float(sg.Polygon(outline(pose)).intersection(_goal_polygon()).area / T_AREA)
 
 
-def _local_keypoints() -> np.ndarray:
+@functools.cache
+def local_keypoints() -> np.ndarray:
     """gym-pusht's 8 keypoints [8, 2] in the block frame, in `get_keypoints` order (the two boxes' vertices as
     pymunk stores them)."""
     import pymunk
@@ -114,16 +122,6 @@ def _local_keypoints() -> np.ndarray:
 
     body, shapes = PushTEnv.add_tee(pymunk.Space(), (0, 0), 0)
     return np.array([tuple(v) for shape in shapes for v in shape.get_vertices()], float)
-
-
-_LOCAL_KP: np.ndarray | None = None
-
-
-def local_keypoints() -> np.ndarray:
-    global _LOCAL_KP
-    if _LOCAL_KP is None:
-        _LOCAL_KP = _local_keypoints()
-    return _LOCAL_KP
 
 
 def keypoints(pose: Sequence[float]) -> np.ndarray:
@@ -173,12 +171,11 @@ def classify_route(states: np.ndarray) -> str:
 
 
 def route_entropy(labels: Sequence[str]) -> float:
-    """H(labels) / log 2 over the routes given: 1 is an even split between both sides, 0 one side only."""
-    n = len(labels)
-    if not n:
-        return 0.0
-    counts = [sum(lab == r for lab in labels) for r in set(labels)]
-    return float(-sum(c / n * math.log(c / n) for c in counts) / math.log(len(ROUTE_MODES)))
+    """H(labels) / log 2 over the routes given: 1 is an even split between both sides, 0 one side only (wall3's
+    `normalized_entropy`, over PushT's two routes)."""
+    from dit_policy.envs.metaworld_wall import normalized_entropy
+
+    return normalized_entropy(labels, len(ROUTE_MODES))
 
 
 # --- the simulator ----------------------------------------------------------------------------------------
