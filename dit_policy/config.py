@@ -14,11 +14,12 @@ from omegaconf.errors import OmegaConfBaseException
 
 from dit_policy.data.generators import GENERATORS
 from dit_policy.diffusion import OBJECTIVES, FlowConfig
+from dit_policy.eval.suite import EvalOptions
 from dit_policy.eval.suites import DEFAULT_SUITE
 from dit_policy.models.dit import DiTConfig
 from dit_policy.models.moe import MoEConfig
 from dit_policy.models.vision import VisionConfig
-from dit_policy.schema import ConfigError, check
+from dit_policy.schema import ConfigError, build, check, one_line
 
 __all__ = ["AugmentConfig", "Config", "ConfigError", "DataConfig", "DiTConfig", "EvalConfig", "FinetuneConfig",
            "FlowConfig", "GenerateConfig", "MoEConfig", "PolicyConfig", "SourceConfig", "TrainConfig",
@@ -347,44 +348,19 @@ class TrainConfig:
 
 
 @dataclass
-class EvalConfig:
-    """Evaluation run by the training job after its last step.
+class EvalConfig(EvalOptions):
+    """Evaluation run by the training job after its last step: the evaluation schema (`EvalOptions`: episodes,
+    seed, workers, heldout, swap, tasks, max_steps, calvin_chains, perturb, videos, ...; the options dit-eval
+    takes as flags or `eval.KEY=VALUE`) plus what only a training run needs. `tasks` is checked before training;
+    `out_dir` defaults to the run's eval/ folder and `checkpoint` to the evaluated checkpoint.
 
     Args:
         after_train: evaluate the final EMA checkpoint when training ends.
         suite: evaluation suite, a name registered in `dit_policy.eval.suites` (`dit-eval --list-suites`).
-        episodes_per_task: rollouts per task.
-        seed: evaluation seed (its reset seeds never overlap training demos).
-        workers: env worker processes.
-        heldout: also evaluate with held-out instruction paraphrases.
-        swap: also run the instruction-swap check.
-        tasks: a subset of the suite's tasks (null = all), like dit-eval's --tasks; checked before training.
-        max_steps: env step limit per episode (per subtask of a chain); null = the suite's.
-        calvin_chains: also run this many CALVIN-protocol chains (dit-eval's --calvin-chains; suites that
-            have them); 0 = none.
-        perturb: also evaluate these perturbed variants (dit-eval's --perturb; LIBERO suites: LIBERO-PRO's).
-        failure_videos: also record the first failed main episode of each task (dit-eval's --failure-videos).
     """
 
     after_train: bool = False
     suite: str = DEFAULT_SUITE
-    episodes_per_task: int = 10
-    seed: int = 0
-    workers: int = 2
-    heldout: bool = True
-    swap: bool = True
-    tasks: list[str] | None = None
-    max_steps: int | None = None
-    calvin_chains: int = 0
-    perturb: list[str] = field(default_factory=list)
-    failure_videos: bool = False
-
-    def __post_init__(self) -> None:
-        _check(self.episodes_per_task >= 1, "eval.episodes_per_task", "must be >= 1")
-        _check(0 <= self.calvin_chains <= 1_000_000, "eval.calvin_chains", "must be in [0, 1000000]")
-        _check(0 <= self.seed < 99, "eval.seed", "must be in [0, 99)")
-        _check(self.workers >= 1, "eval.workers", "must be >= 1")
-        _check(self.max_steps is None or self.max_steps >= 1, "eval.max_steps", "must be >= 1")
 
 
 @dataclass
@@ -467,36 +443,22 @@ class Config:
         return Path(self.run_root) / self.name
 
 
-def _one_line(err: OmegaConfBaseException) -> str:
-    key = getattr(err, "full_key", None)
-    msg = str(err).splitlines()[0]
-    return f"config key '{key}': {msg}" if key else f"config: {msg}"
-
-
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
     """Merge schema defaults, the YAML file at `path` and `key=value` overrides into a validated Config."""
-    try:
-        parts = [OmegaConf.structured(Config)]
-        if path is not None:
-            if not Path(path).is_file():
-                raise ConfigError(f"config file not found: {path}")
+    parts = []
+    if path is not None:
+        if not Path(path).is_file():
+            raise ConfigError(f"config file not found: {path}")
+        try:
             parts.append(OmegaConf.load(path))
-        for item in overrides or []:
-            if "=" not in item:
-                raise ConfigError(f"override '{item}' is not of the form key=value")
-        parts.append(OmegaConf.from_dotlist(list(overrides or [])))
-        merged = OmegaConf.merge(*parts)
-        return OmegaConf.to_object(merged)
-    except OmegaConfBaseException as err:
-        raise ConfigError(_one_line(err)) from None
+        except OmegaConfBaseException as err:
+            raise ConfigError(one_line(err)) from None
+    return build(Config, *parts, overrides=list(overrides or []))
 
 
 def config_from_dict(data: dict) -> Config:
     """A Config from a plain dict (e.g. a checkpoint's config.yaml), validated against the schema."""
-    try:
-        return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.create(data)))
-    except OmegaConfBaseException as err:
-        raise ConfigError(_one_line(err)) from None
+    return build(Config, data)
 
 
 def to_yaml(cfg: Config) -> str:

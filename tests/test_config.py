@@ -178,3 +178,60 @@ def test_yaml_round_trip() -> None:
 def test_config_from_dict_rejects_unknown_key() -> None:
     with pytest.raises(ConfigError, match=r"'policy\.horizon'"):
         config_from_dict({"policy": {"horizon": 3}})
+
+
+def test_one_eval_schema_for_training_dit_eval_and_evaluate() -> None:
+    """A training run's eval section is the evaluation schema (EvalOptions) plus after_train and suite; the
+    same range check guards every way in: a train override, EvalOptions itself and dit-eval's flags."""
+    from dit_policy.eval import cli
+    from dit_policy.eval.suite import EvalOptions
+    from dit_policy.eval.suites import get_suite
+
+    cfg = load_config(DEBUG_YAML, ["eval.videos=1", "eval.video_size=96", "eval.max_concurrent=4"])
+    assert isinstance(cfg.eval, EvalOptions)
+    assert (cfg.eval.videos, cfg.eval.video_size, cfg.eval.max_concurrent) == (1, 96, 4)
+    with pytest.raises(ConfigError) as from_train:
+        load_config(DEBUG_YAML, ["eval.seed=200"])
+    with pytest.raises(ConfigError) as direct:
+        EvalOptions(seed=200)
+    assert str(from_train.value) == str(direct.value) == "config key 'eval.seed': must be in [0, 99) (got 200)"
+    args = cli.build_parser().parse_args(["--policy", "expert", "--seed", "200"])
+    with pytest.raises(SystemExit, match=r"^dit-eval: error: --seed must be in \[0, 99\) \(got 200\)$"):
+        cli.options_from_args(args, get_suite("metaworld-mt10"))
+    # flags and eval.KEY=VALUE overrides build the same dataclass; overrides come last
+    args = cli.build_parser().parse_args(["--policy", "expert", "--seed", "3", "--no-heldout", "--tasks",
+                                          "reach-v3", "eval.seed=4", "eval.video_fps=12"])
+    opts = cli.options_from_args(args, get_suite("metaworld-mt10"))
+    assert (opts.seed, opts.heldout, opts.swap, opts.tasks, opts.video_fps) == (4, False, True, ["reach-v3"], 12)
+    assert opts.episodes_per_task == EvalOptions.episodes_per_task and opts.checkpoint == "expert"
+
+
+@pytest.mark.parametrize(("options", "key"), [
+    ({"episodes_per_task": 0}, "eval.episodes_per_task"), ({"workers": 0}, "eval.workers"),
+    ({"calvin_chains": -1}, "eval.calvin_chains"), ({"max_steps": 0}, "eval.max_steps"),
+    ({"videos": 11}, "eval.videos"), ({"tasks": []}, "eval.tasks"), ({"tasks": ["a", "a"]}, "eval.tasks"),
+    ({"perturb": ["lan", "lan"]}, "eval.perturb"), ({"video_fps": 0}, "eval.video_fps"),
+])
+def test_eval_options_name_the_bad_key(options: dict, key: str) -> None:
+    from dit_policy.eval.suite import EvalOptions
+
+    with pytest.raises(ConfigError, match=rf"^config key '{key}': "):
+        EvalOptions(**options)
+
+
+def test_dit_eval_refuses_a_bad_override() -> None:
+    from dit_policy.eval import cli
+
+    with pytest.raises(SystemExit, match=r"^dit-eval: error: config key 'eval.sed': .*Did you mean"):
+        cli.run(["--policy", "expert", "eval.sed=3"])
+    with pytest.raises(SystemExit, match=r"^dit-eval: error: override 'seed=3' must be eval.KEY=VALUE"):
+        cli.run(["--policy", "expert", "seed=3"])
+
+
+def test_train_refuses_eval_options_the_suite_cannot_honour() -> None:
+    from dit_policy.training.loop import check_eval
+
+    cfg = load_config(DEBUG_YAML, ["eval.after_train=true", "eval.calvin_chains=5"])
+    with pytest.raises(ConfigError, match="config key 'eval': suite 'metaworld-mt10' has no CALVIN-protocol chains"):
+        check_eval(cfg)
+    check_eval(load_config(DEBUG_YAML, ["eval.after_train=true", "eval.videos=1"]))  # out_dir: the run's eval/

@@ -7,6 +7,7 @@
     dit-eval --policy expert --suite ogbench-scene --tasks open_drawer,lock_window --episodes-per-task 5
     dit-eval --policy expert --suite ogbench-scene --calvin-chains 50 --out /tmp/eval_calvin  # + CALVIN chains
     dit-eval --policy expert --suite metaworld-wall3 --out /tmp/eval_wall   # + the routes around the wall
+    dit-eval --policy expert --suite pusht --videos 2 --out /tmp/eval_pusht eval.video_size=128  # any option
     dit-eval --list-suites                                                    # the registered suites
 
 Bad input (missing checkpoint, unknown suite or task, out-of-range counts) exits with one line
@@ -42,10 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
                         f"--list-suites describes them)")
     p.add_argument("--list-suites", action="store_true",
                    help="print the registered suites (name, tasks, step limit, embodiment) and exit")
-    p.add_argument("--episodes-per-task", type=int, default=10, help="episodes per task and evaluation")
-    p.add_argument("--seed", type=int, default=0, help="evaluation seed in [0, 99)")
+    p.add_argument("--episodes-per-task", type=int, default=None, help="episodes per task and evaluation (default: 10)")
+    p.add_argument("--seed", type=int, default=None, help="evaluation seed in [0, 99) (default: 0)")
     p.add_argument("--out", help="directory for report.json, report.md and success.png (default: print only)")
-    p.add_argument("--workers", type=int, default=2, help="env worker processes (default: 2)")
+    p.add_argument("--workers", type=int, default=None, help="env worker processes (default: 2)")
     p.add_argument("--max-concurrent", type=int, default=None,
                    help="most episodes in flight (default: the suite's, e.g. all of one evaluation, or fewer "
                         "where each env takes much memory)")
@@ -57,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         nargs="?",
         const=50,
-        default=0,
+        default=None,
         metavar="N",
         help="also run N CALVIN-protocol chains of 5 subtasks (suites that have them; N is 50 when the flag "
         "has no value, CALVIN uses 1000); with --out they resume from OUT/calvin_chains.jsonl",
@@ -81,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--videos",
         type=int,
-        default=0,
+        default=None,
         help="record the first K main episodes of each task as mp4 in OUT/videos/ (needs --out)",
     )
     p.add_argument(
@@ -106,6 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="camera of the videos (default: the policy's first, else the suite's)",
     )
+    p.add_argument("overrides", nargs="*", metavar="eval.KEY=VALUE",
+                   help="overrides of any evaluation option (the fields of EvalOptions, as a training config's "
+                        "eval: section spells them), e.g. eval.video_size=128 eval.max_steps=300")
     return p
 
 
@@ -146,10 +150,45 @@ def format_suites() -> str:
     return "\n".join("  ".join(str(r[k]).ljust(widths[k]) for k in keys).rstrip() for r in [header, *rows])
 
 
+# dit-eval's flags -> the EvalOptions field each one sets (the others: `eval.KEY=VALUE` overrides)
+FLAGS = {"episodes_per_task": "--episodes-per-task", "seed": "--seed", "out_dir": "--out", "workers": "--workers",
+         "max_concurrent": "--max-concurrent", "heldout": "--no-heldout", "swap": "--no-swap", "chains": "--no-chains",
+         "calvin_chains": "--calvin-chains", "tasks": "--tasks", "progress": "--no-progress", "videos": "--videos",
+         "video_camera": "--video-camera", "perturb": "--perturb", "failure_videos": "--failure-videos"}
+
+
+def options_from_args(args: argparse.Namespace, suite: Any) -> Any:
+    """The EvalOptions of this run: the schema's defaults, then the flags given, then `eval.KEY=VALUE`
+    overrides, validated once by `EvalOptions`; a bad value is one `_error` line naming its flag (or key)."""
+    from dit_policy.eval.suite import EvalOptions
+    from dit_policy.schema import ConfigError, build
+
+    given = {"episodes_per_task": args.episodes_per_task, "seed": args.seed, "out_dir": args.out,
+             "workers": args.workers, "max_concurrent": args.max_concurrent, "calvin_chains": args.calvin_chains,
+             "videos": args.videos, "video_camera": args.video_camera,
+             "tasks": args.tasks.split(",") if args.tasks else None,
+             "heldout": False if args.no_heldout else None, "swap": False if args.no_swap else None,
+             "chains": False if args.no_chains else None, "progress": False if args.no_progress else None,
+             "failure_videos": True if args.failure_videos else None}
+    if args.perturb:
+        perturb = [p for p in args.perturb.split(",") if p]
+        given["perturb"] = list(suite.perturbations()) if perturb == ["all"] else perturb
+    given = {k: v for k, v in given.items() if v is not None}
+    given["checkpoint"] = "expert" if args.policy == "expert" else str(Path(args.checkpoint).resolve())
+    bad = [o for o in args.overrides if not o.startswith("eval.")]
+    if bad:
+        raise _error(f"override '{bad[0]}' must be eval.KEY=VALUE (a field of EvalOptions)")
+    try:
+        return build(EvalOptions, given, overrides=[o[len("eval."):] for o in args.overrides], prefix="eval.")
+    except ConfigError as e:
+        key, _, msg = str(e).partition("': ")
+        key = key.removeprefix("config key 'eval.")
+        raise _error(f"{FLAGS[key]} {msg}" if key in FLAGS else str(e)) from None
+
+
 def run(argv: list[str] | None = None) -> dict[str, Any]:
     """Parse args, evaluate, print the per-task table and write the report. Returns the report dict."""
     args = build_parser().parse_args(argv)
-    from dit_policy.eval.suite import EvalOptions
     from dit_policy.eval.suites import format_table, get_suite
 
     if args.list_suites:
@@ -164,61 +203,17 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
             raise _error("--checkpoint DIR is required (or use --policy expert)")
         if not os.path.isdir(args.checkpoint):
             raise _error(f"checkpoint directory '{args.checkpoint}' does not exist")
-    try:
-        tasks = suite.resolve_tasks(args.tasks.split(",") if args.tasks else None)
-    except ValueError as e:
-        raise _error(str(e)) from None
-    if not 1 <= args.episodes_per_task <= 10_000:
-        raise _error(f"--episodes-per-task must be in [1, 10000], got {args.episodes_per_task}")
-    if not 0 <= args.seed < 99:
-        raise _error(f"--seed must be in [0, 99), got {args.seed}")
-    if args.workers < 1:
-        raise _error(f"--workers must be >= 1, got {args.workers}")
-    if args.max_concurrent is not None and args.max_concurrent < 1:
-        raise _error(f"--max-concurrent must be >= 1, got {args.max_concurrent}")
     if args.inference_steps is not None and args.inference_steps < 1:
         raise _error(f"--inference-steps must be >= 1, got {args.inference_steps}")
     if args.action_exec is not None and args.action_exec < 1:
         raise _error(f"--action-exec must be >= 1, got {args.action_exec}")
     if args.action_exec is not None and args.policy == "expert":
         raise _error("--action-exec needs a checkpoint policy (the scripted experts act step by step)")
-    if not 0 <= args.videos <= args.episodes_per_task:
-        raise _error(
-            f"--videos must be in [0, --episodes-per-task={args.episodes_per_task}], got {args.videos}"
-        )
-    if not 0 <= args.calvin_chains <= 1_000_000:
-        raise _error(f"--calvin-chains must be in [0, 1000000], got {args.calvin_chains}")
-    if args.failure_videos and not args.out:
-        raise _error("--failure-videos needs --out (videos are written to OUT/videos/failures/)")
-    if args.videos and not args.out:
-        raise _error("--videos needs --out (videos are written to OUT/videos/)")
-    if args.video_camera is not None and args.video_camera not in suite.cameras():
-        raise _error(f"unknown --video-camera '{args.video_camera}', expected one of {list(suite.cameras())}")
     if args.out and os.path.exists(args.out) and not os.path.isdir(args.out):
         raise _error(f"--out '{args.out}' exists and is not a directory")
-    perturb = tuple(p for p in args.perturb.split(",") if p)
-    if perturb == ("all",):
-        perturb = suite.perturbations()
-    name = "expert" if args.policy == "expert" else str(Path(args.checkpoint).resolve())
-    options = EvalOptions(
-        episodes_per_task=args.episodes_per_task,
-        seed=args.seed,
-        out_dir=args.out,
-        workers=args.workers,
-        heldout=not args.no_heldout,
-        swap=not args.no_swap,
-        chains=not args.no_chains,
-        calvin_chains=args.calvin_chains,
-        tasks=tasks,
-        progress=not args.no_progress,
-        checkpoint=name,
-        max_concurrent=args.max_concurrent,
-        videos=args.videos,
-        video_camera=args.video_camera,
-        perturb=perturb,
-        failure_videos=args.failure_videos,
-    )
+    options = options_from_args(args, suite)
     try:
+        suite.resolve_tasks(options.tasks)
         suite.check_options(options)
     except ValueError as e:
         raise _error(str(e)) from None

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from dit_policy.eval.runner import EpisodeResult
 
-__all__ = ["base_report", "check_counts", "mean", "perturbation_report", "rates", "wilson_interval"]
+__all__ = ["base_report", "mean", "perturbation_report", "rates", "wilson_interval"]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -33,14 +33,6 @@ def mean(xs: Sequence[bool | float]) -> float:
 def rates(results: Sequence[EpisodeResult], tasks: Sequence[str]) -> dict[str, float]:
     """Success rate per scene task (`EpisodeResult.env_task`), in `tasks` order."""
     return {t: mean([r.success for r in results if r.env_task == t]) for t in tasks}
-
-
-def check_counts(episodes_per_task: int, seed: int) -> None:
-    """ValueError unless 1 <= episodes_per_task <= 10000 and the eval seed is in [0, 99)."""
-    if not 1 <= episodes_per_task <= 10_000:
-        raise ValueError(f"episodes_per_task must be in [1, 10000], got {episodes_per_task}")
-    if not 0 <= seed < 99:
-        raise ValueError(f"seed must be in [0, 99), got {seed}")
 
 
 def base_report(

@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
+
+from dit_policy.schema import check
 
 if TYPE_CHECKING:
     from dit_policy.envs.backend import EnvBackend
@@ -29,27 +31,31 @@ __all__ = ["EvalOptions", "Suite"]
 PERTURB = "perturb:"  # evaluation kind prefix of a perturbation (`EvalOptions.perturb`)
 
 
-@dataclass(frozen=True)
+@dataclass
 class EvalOptions:
     """The options of one evaluation, the same for every suite (a suite ignores the ones that do not apply
-    to it, or refuses them in `Suite.check_options`).
+    to it, or refuses them in `Suite.check_options`). The one evaluation schema: `dit-eval` builds it from its
+    flags plus `eval.KEY=VALUE` overrides, a training run's `eval:` section (`config.EvalConfig`) extends it,
+    and `suites.evaluate(policy, suite, **options)` takes its fields. Ranges are checked here, once.
 
     Args:
         episodes_per_task: episodes per task in each evaluation, in [1, 10000].
         seed: evaluation seed in [0, 99); picks the reset seeds / init states.
-        out_dir: if given, write report.json, report.md and success.png there.
+        out_dir: if given, write report.json, report.md and success.png there (a training run's: its
+            eval/ folder when unset).
         workers: env worker processes.
         heldout: also evaluate with held-out paraphrases.
         swap: also run the instruction-swap check (suites that have one).
         chains: also run the suite's instruction chains (suites that have them).
         calvin_chains: also run this many CALVIN-protocol chains (`dit_policy.eval.chains`; suites with
-            `has_calvin_chains`); 0 runs none.
-        tasks: a subset of the suite's tasks (None: all).
+            `has_calvin_chains`), in [0, 1000000]; 0 runs none.
+        tasks: a subset of the suite's tasks (None: all), non-empty and without repeats.
         progress: show tqdm progress bars.
-        checkpoint: checkpoint path or name recorded in the report.
+        checkpoint: checkpoint path or name recorded in the report (a training run's: its final checkpoint).
         max_concurrent: the most episodes in flight at once (None: the suite's default).
         max_steps: env step limit per episode (per subtask for chains); None: the suite's `max_steps`.
-        videos: record the first `videos` main episodes of each task as mp4 in out_dir/videos/ (needs out_dir).
+        videos: record the first `videos` main episodes of each task as mp4 in out_dir/videos/ (needs out_dir),
+            in [0, episodes_per_task].
         video_camera: camera of the videos (None: the policy's first camera, else the suite's default).
         video_size: video frame size in pixels (None: the policy's image size, else the suite's default).
         video_fps: frame rate of the videos.
@@ -61,13 +67,13 @@ class EvalOptions:
 
     episodes_per_task: int = 10
     seed: int = 0
-    out_dir: str | os.PathLike[str] | None = None
+    out_dir: str | None = None
     workers: int = 2
     heldout: bool = True
     swap: bool = True
     chains: bool = True
     calvin_chains: int = 0
-    tasks: Sequence[str] | None = None
+    tasks: list[str] | None = None
     progress: bool = True
     checkpoint: str | None = None
     max_concurrent: int | None = None
@@ -76,8 +82,29 @@ class EvalOptions:
     video_camera: str | None = None
     video_size: int | None = None
     video_fps: int = 30
-    perturb: Sequence[str] = ()
+    perturb: list[str] = field(default_factory=list)
     failure_videos: bool = False
+
+    def __post_init__(self) -> None:
+        if self.out_dir is not None:
+            self.out_dir = os.fspath(self.out_dir)
+        e = self.episodes_per_task
+        check(1 <= e <= 10_000, "eval.episodes_per_task", f"must be in [1, 10000] (got {e})")
+        check(0 <= self.seed < 99, "eval.seed", f"must be in [0, 99) (got {self.seed})")
+        check(self.workers >= 1, "eval.workers", f"must be >= 1 (got {self.workers})")
+        check(0 <= self.calvin_chains <= 1_000_000, "eval.calvin_chains",
+              f"must be in [0, 1000000] (got {self.calvin_chains})")
+        for key in ("max_concurrent", "max_steps", "video_size"):
+            value = getattr(self, key)
+            check(value is None or value >= 1, f"eval.{key}", f"must be >= 1, or null (got {value})")
+        check(self.video_fps >= 1, "eval.video_fps", f"must be >= 1 (got {self.video_fps})")
+        check(0 <= self.videos <= e, "eval.videos", f"must be in [0, episodes_per_task={e}] (got {self.videos})")
+        if self.tasks is not None:
+            tasks = list(self.tasks)
+            check(bool(tasks) and len(set(tasks)) == len(tasks), "eval.tasks",
+                  f"must be a non-empty list without repeats, or null for all (got {tasks})")
+        perturb = list(self.perturb)
+        check(len(set(perturb)) == len(perturb), "eval.perturb", f"names a perturbation twice (got {perturb})")
 
 
 class Suite:
@@ -136,23 +163,22 @@ class Suite:
     # --- how it is evaluated -----------------------------------------------------------------------
 
     def check_options(self, options: EvalOptions) -> None:
-        """ValueError naming an option this suite cannot honour (called before anything runs)."""
-        if options.videos < 0:
-            raise ValueError(f"videos must be >= 0, got {options.videos}")
+        """ValueError naming an option this suite cannot honour (called before anything runs; the option's own
+        range was checked when it was built)."""
         if options.videos and options.out_dir is None:
             raise ValueError("videos > 0 needs out_dir (the videos are written to out_dir/videos/)")
         if options.failure_videos and options.out_dir is None:
             raise ValueError("failure_videos needs out_dir (the videos are written to out_dir/videos/failures/)")
-        if not 0 <= options.calvin_chains <= 1_000_000:
-            raise ValueError(f"calvin_chains must be in [0, 1000000], got {options.calvin_chains}")
         if options.calvin_chains and not self.has_calvin_chains:
             raise ValueError(f"suite '{self.name}' has no CALVIN-protocol chains (calvin_chains must be 0)")
+        if options.video_camera is not None and options.video_camera not in self.cameras():
+            raise ValueError(f"unknown video_camera '{options.video_camera}', expected one of {list(self.cameras())}")
         if options.perturb:
             known = self.perturbations()
             unknown = [p for p in options.perturb if p not in known]
-            if unknown or len(set(options.perturb)) != len(options.perturb):
-                raise ValueError(f"unknown or repeated perturbation(s) {unknown or list(options.perturb)} of suite "
-                                 f"'{self.name}', expected some of {list(known)}")
+            if unknown:
+                raise ValueError(f"unknown perturbation(s) {unknown} of suite '{self.name}', expected some of "
+                                 f"{list(known)}")
 
     def evaluation_phrasings(self) -> set[str]:
         """Every instruction an evaluation gives that no demo does: the held-out paraphrases of every task (and

@@ -7,6 +7,7 @@ train(cfg):  run dir + resolved config.yaml (before step 0) → dataset (generat
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -28,6 +29,7 @@ from dit_policy.data.remote import is_remote
 from dit_policy.data.shard_format import load_manifest
 from dit_policy.data.stream import make_loader
 from dit_policy.errors import one_line
+from dit_policy.eval.suite import EvalOptions
 from dit_policy.models.moe import accumulate_moe, moe_logs, reduce_moe
 from dit_policy.models.policy import Policy
 from dit_policy.training import faults
@@ -139,6 +141,11 @@ def check_eval(cfg: Config) -> None:
         suite.resolve_tasks(cfg.eval.tasks)
     except ValueError as err:
         raise ConfigError(f"config key 'eval.tasks': {err}") from None
+    options = dataclasses.replace(cfg.eval, out_dir=cfg.eval.out_dir or str(cfg.run_dir / "eval"))
+    try:
+        suite.check_options(options)
+    except ValueError as err:
+        raise ConfigError(f"config key 'eval': {err}") from None
 
 
 def update_policy(policy, batch: dict, optimizer, scheduler, accelerator: Accelerator, grad_clip: float) -> dict:
@@ -450,13 +457,13 @@ def evaluate_run(cfg: Config, run_dir: Path) -> dict:
 
     ckpt = latest_checkpoint(run_dir)
     policy = Policy.from_pretrained(ckpt)
-    out = run_dir / "eval"
-    shutil.rmtree(out, ignore_errors=True)
-    report = evaluate(policy, suite=cfg.eval.suite, episodes_per_task=cfg.eval.episodes_per_task,
-                      seed=cfg.eval.seed, out_dir=out, workers=cfg.eval.workers, heldout=cfg.eval.heldout,
-                      swap=cfg.eval.swap, checkpoint=str(ckpt), tasks=cfg.eval.tasks,
-                      max_steps=cfg.eval.max_steps, calvin_chains=cfg.eval.calvin_chains,
-                      perturb=tuple(cfg.eval.perturb), failure_videos=cfg.eval.failure_videos)
+    options = {f.name: getattr(cfg.eval, f.name) for f in dataclasses.fields(EvalOptions)}
+    if cfg.eval.out_dir is None:  # the run's own eval/ folder is replaced; a folder the user names is not
+        options["out_dir"] = run_dir / "eval"
+        shutil.rmtree(options["out_dir"], ignore_errors=True)
+    out = Path(options["out_dir"])
+    options["checkpoint"] = cfg.eval.checkpoint or str(ckpt)
+    report = evaluate(policy, suite=cfg.eval.suite, **options)
     print(format_table(report), flush=True)
     print(f"Evaluation report: {out / 'report.json'}", flush=True)
     return report

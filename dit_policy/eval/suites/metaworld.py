@@ -20,7 +20,7 @@ from typing import Any
 
 from dit_policy.envs import metaworld_env as mw
 from dit_policy.eval.embodiment import use_embodiment
-from dit_policy.eval.metrics import base_report, check_counts, mean, rates
+from dit_policy.eval.metrics import base_report, mean, rates
 from dit_policy.eval.report import write_report
 from dit_policy.eval.runner import (
     ChunkPolicy,
@@ -150,10 +150,6 @@ class MetaWorldSuite(Suite):
         return []
 
     # --- the evaluation ----------------------------------------------------------------------------
-
-    def check_options(self, options: EvalOptions) -> None:
-        check_counts(options.episodes_per_task, options.seed)
-        super().check_options(options)
 
     def evaluate(self, policy: ChunkPolicy, options: EvalOptions) -> dict[str, Any]:
         """Run the main, held-out and instruction-swap evaluations; return (and optionally write) a report.

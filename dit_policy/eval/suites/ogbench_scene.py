@@ -33,7 +33,7 @@ from dit_policy.envs import ogbench_env as og
 from dit_policy.envs import ogbench_oracle as oracle_mod
 from dit_policy.envs.ogbench_backend import HOLD_STEPS, SceneBackend, chain_env_task
 from dit_policy.eval.embodiment import use_embodiment
-from dit_policy.eval.metrics import base_report, check_counts, mean
+from dit_policy.eval.metrics import base_report, mean
 from dit_policy.eval.report import write_report
 from dit_policy.eval.runner import EnvPool, Episode, policy_views, run_episodes
 from dit_policy.eval.suite import EvalOptions, Suite
@@ -242,10 +242,6 @@ class OGBenchSceneSuite(Suite):
 
     def cameras(self) -> tuple[str, ...]:
         return og.CAMERAS
-
-    def check_options(self, options: EvalOptions) -> None:
-        check_counts(options.episodes_per_task, options.seed)
-        super().check_options(options)
 
     def evaluate(self, policy: Any, options: EvalOptions, chain_tasks: Sequence[int] | None = None) -> dict[str, Any]:
         """Run the suite (see the module doc); return (and optionally write) the report. `swap` does not apply.
