@@ -166,7 +166,7 @@ def test_mixed_cameras_train_and_absent_cameras_change_nothing(robots, typ):
     # the absent cameras' tokens are masked out of the context; a robot without cameras pools to zero
     ids = batch["embodiment_id"]
     state = batch["obs"]["state"]
-    _, _, ctx_mask, pooled, _ = policy.encode(state, batch["instruction"], ids, None, noisy, mask)
+    ctx_mask = policy.encode(state, batch["instruction"], ids, None, noisy, mask).ctx_mask
     if typ == "dit":
         n_vis = policy.vision.num_tokens
         vis_mask = ctx_mask[:, -n_vis:].view(len(ids), 2, -1)  # (B, n_cam, To * P)

@@ -398,7 +398,7 @@ def test_predict_mlp_bc_matches_manual_pipeline() -> None:
     instr = ["reach the goal", "close the drawer", "reach the goal"]
     out = policy.predict_action_chunk({"state": obs["state"].numpy()}, instr)  # numpy input works too
     with torch.no_grad():
-        _, _, _, pooled, _ = policy.encode(policy.normalizer.state.normalize(obs["state"]), instr)
+        pooled = policy.encode(policy.normalizer.state.normalize(obs["state"]), instr).pooled
         head_out = policy.adapters["toy"].head_out
         expected = policy.normalizer.action.unnormalize(head_out(policy.head(pooled)).view(3, 4, A))
     torch.testing.assert_close(out, expected, rtol=1e-6, atol=1e-5)

@@ -87,8 +87,8 @@ def test_ddpm_loss_equals_diffusers_ddpm_with_the_same_draws() -> None:
     noise = torch.randn(action.shape, dtype=action.dtype)
     t = torch.randint(0, 100, (action.shape[0],))
     x_t = _diffusers_schedulers()[0].add_noise(action, noise, t)
-    cond, ctx, ctx_mask, pooled, groups = policy.encode(batch["obs"]["state"], batch["instruction"])
-    pred = policy._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups, batch["action_is_pad"])[0]  # padded: masked
+    c = policy.encode(batch["obs"]["state"], batch["instruction"])
+    pred = policy._predict(x_t, t, c, batch["action_is_pad"])[0]  # padded: masked
     valid = (~batch["action_is_pad"]).to(pred.dtype)[..., None].expand_as(pred)
     expected = ((pred - noise) ** 2 * valid).sum() / valid.sum()
     # exact: the same draws through the same ops (diffusers add_noise, _predict)
@@ -99,7 +99,7 @@ def _diffusers_ddim_chunk(policy, obs, t_shift: int = 0, clip_sample: bool = Tru
     """The chunk from diffusers' DDIM step over policy._predict, with optional bugs: the model told a timestep
     `t_shift` off the scheduler's, or x0 left unclipped."""
     state = policy.normalizer.state.normalize(torch.as_tensor(obs["state"], dtype=torch.float32))
-    cond, ctx, ctx_mask, pooled, groups = policy.encode(state, INSTR, torch.zeros(3, dtype=torch.long))
+    c = policy.encode(state, INSTR, torch.zeros(3, dtype=torch.long))
     sched = _diffusers_schedulers()[1]
     if not clip_sample:
         sched = DDIMScheduler.from_config(sched.config, clip_sample=False)
@@ -107,7 +107,7 @@ def _diffusers_ddim_chunk(policy, obs, t_shift: int = 0, clip_sample: bool = Tru
     x = torch.randn((3, 4, A), generator=torch.Generator().manual_seed(3))
     for t in sched.timesteps:
         t_model = torch.full((3,), int(t) + t_shift, dtype=torch.long)
-        eps = policy._predict(x, t_model, cond, ctx, ctx_mask, pooled, groups)[0]
+        eps = policy._predict(x, t_model, c)[0]
         x = sched.step(eps, t, x).prev_sample
     return policy.normalizer.action.unnormalize(x)
 
@@ -275,7 +275,7 @@ def test_flow_guidance_combines_the_two_velocities() -> None:
     x = torch.randn((3, 4, A), generator=torch.Generator().manual_seed(0))
     for k in range(3):
         t = torch.full((6,), 100.0 * (1 - k / 3))
-        v_c, v_u = policy._predict(x.repeat(2, 1, 1), t, *enc)[0].chunk(2)
+        v_c, v_u = policy._predict(x.repeat(2, 1, 1), t, enc)[0].chunk(2)
         x = x - (v_u + w * (v_c - v_u)) / 3
     torch.testing.assert_close(guided, policy.normalizer.action.unnormalize(x), rtol=1e-5, atol=1e-4)
     policy.cfg.guidance_scale = 1.0

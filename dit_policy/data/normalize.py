@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -49,17 +49,29 @@ class FieldNorm:
         scale = np.where(scale < _EPS, 1.0, scale)
         return cls(mode, offset.astype(np.float32), scale.astype(np.float32), clip)
 
+    _tensors: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def tensors(self, device: torch.device | str) -> tuple[torch.Tensor, torch.Tensor]:
+        """(offset, scale) as float32 tensors on `device`, made once per device (inference calls this on
+        every chunk)."""
+        key = str(device)
+        if key not in self._tensors:
+            self._tensors[key] = (torch.as_tensor(self.offset, device=device),
+                                  torch.as_tensor(self.scale, device=device))
+        return self._tensors[key]
+
     def normalize(self, x):
         if isinstance(x, torch.Tensor):
-            y = (x - torch.as_tensor(self.offset, device=x.device)) / torch.as_tensor(self.scale, device=x.device)
+            offset, scale = self.tensors(x.device)
+            y = (x - offset) / scale
             return y.clamp(-self.clip, self.clip) if self.clip else y
         y = (x - self.offset) / self.scale
         return np.clip(y, -self.clip, self.clip) if self.clip else y
 
     def unnormalize(self, y):
         if isinstance(y, torch.Tensor):
-            scale = torch.as_tensor(self.scale, device=y.device)
-            return y * scale + torch.as_tensor(self.offset, device=y.device)
+            offset, scale = self.tensors(y.device)
+            return y * scale + offset
         return y * self.scale + self.offset
 
 
@@ -67,10 +79,10 @@ class Normalizer:
     """Normalization of one embodiment's state and action, built from manifest stats."""
 
     def __init__(self, embodiment: str, stats: dict, state_mode: str, action_mode: str):
-        for field in ("state", "action"):
-            missing = [k for k in STAT_KEYS if k not in stats.get(field, {})]
+        for part in ("state", "action"):
+            missing = [k for k in STAT_KEYS if k not in stats.get(part, {})]
             if missing:
-                raise ValueError(f"normalization stats for '{embodiment}' lack {field}.{missing}")
+                raise ValueError(f"normalization stats for '{embodiment}' lack {part}.{missing}")
         self.embodiment = embodiment
         self.stats = {f: {k: [float(v) for v in stats[f][k]] for k in STAT_KEYS} for f in ("state", "action")}
         self.state_mode, self.action_mode = state_mode, action_mode

@@ -45,9 +45,10 @@ from torch import nn
 from dit_policy.config import Config, ConfigError, PolicyConfig
 from dit_policy.data.normalize import Normalizer
 from dit_policy.models.dit import dit_dims
+from dit_policy.models.io import read_checkpoint
 from dit_policy.models.lora import merge_trunk_lora  # noqa: F401 - re-exported
 from dit_policy.models.moe import expert_hidden
-from dit_policy.models.policy import Policy, read_checkpoint
+from dit_policy.models.policy import Policy
 from dit_policy.training.checkpoint import latest_checkpoint
 
 REPORT_NAME = "init_report.json"

@@ -11,25 +11,20 @@ API
 from __future__ import annotations
 
 import functools
-import json
-from dataclasses import asdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
-from omegaconf import OmegaConf
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 from torch import nn
 
-from dit_policy.checksums import MANIFEST, verify
 from dit_policy.config import PolicyConfig
 from dit_policy.data.normalize import Normalizer
 from dit_policy.diffusion import build_objective
 from dit_policy.models.dit import DiT, dit_dims
 from dit_policy.models.encoders import StateEncoder, TextEncoder
 from dit_policy.models.fast import FastSampler
+from dit_policy.models.io import load_weights, read_checkpoint, save_pretrained
 from dit_policy.models.moe import MoEStats, RoutingCache, moe_stats_metrics
 from dit_policy.models.rollout import FrameFeatureCache, RolloutState
 from dit_policy.models.vision import VisionEncoder, camera_presence, embodiment_camera_sets
@@ -39,6 +34,25 @@ from dit_policy.models.vision import VisionEncoder, camera_presence, embodiment_
 def get_text_encoder(name: str, max_tokens: int, pooling: str = "tokens") -> TextEncoder:
     """One frozen text encoder (and its instruction cache) per process, name and pooling."""
     return TextEncoder(name, max_tokens, pooling)
+
+
+@dataclass
+class Conditioning:
+    """One chunk's encodings (`Policy.encode`), computed once and read by every denoising step.
+
+    Attributes:
+        cond: (B, D) pooled state [+ cameras] + pooled language: the AdaLN-Zero condition.
+        ctx: (B, L + To [+ N], D) language, state [and camera] tokens the DiT cross-attends to (None: mlp_bc).
+        ctx_mask: (B, L + To [+ N]) True = a token to attend to (None: mlp_bc).
+        pooled: (B, 2D) [pooled state; pooled language], the MLP-BC head's input.
+        groups: [(embodiment, sample indices or None)] the batch's embodiments (`Policy._groups`).
+    """
+
+    cond: torch.Tensor
+    ctx: torch.Tensor | None
+    ctx_mask: torch.Tensor | None
+    pooled: torch.Tensor
+    groups: list[tuple[str, torch.Tensor | None]]
 
 
 class EmbodimentAdapter(nn.Module):
@@ -128,7 +142,6 @@ class Policy(nn.Module):
                 width = cfg.mlp_hidden
             self.head = nn.Sequential(*layers)  # shared; each adapter's head_out reads its own actions
         self.initialize_weights()
-        self._norm_cache: dict = {}  # (field norm id, device) -> its tensors (built once, not per call)
         self._fast = FastSampler()  # the fast path's weight copies, sampling plans and compiled chunk
         self._rollout: RolloutState | None = None  # select_action's history / queue / features
         self._rollout_generator: torch.Generator | list[torch.Generator] | None = None
@@ -223,9 +236,9 @@ class Policy(nn.Module):
     def encode(self, state: torch.Tensor, instruction: list[str], emb_ids: torch.Tensor | None = None,
                drop_lang: torch.Tensor | None = None, images: dict[str, torch.Tensor] | None = None,
                image_mask: dict[str, torch.Tensor] | None = None, features: dict[str, torch.Tensor] | None = None,
-               *, full_lang: bool = False):
-        """Normalized state (B, To, S*) + instructions [B] -> cond (B, D), ctx (B, L+To[+N], D), ctx_mask,
-        pooled (B, 2D).
+               *, full_lang: bool = False) -> Conditioning:
+        """Normalized state (B, To, S*) + instructions [B] -> the chunk's Conditioning: cond (B, D),
+        ctx (B, L+To[+N], D), ctx_mask (B, L+To[+N]), pooled (B, 2D) and the embodiment groups.
 
         `full_lang`: L = max_tokens always (the padding masked), not the batch's longest instruction, so the
         context's shape does not depend on the instructions (what a compiled chunk needs).
@@ -275,23 +288,23 @@ class Policy(nn.Module):
         cond = obs_pool + lang_pool  # (B, D)
         pooled = torch.cat([obs_pool, lang_pool], dim=-1)  # (B, 2D), the MLP-BC input
         if self.lang_proj is None:
-            return cond, None, None, pooled, groups
+            return Conditioning(cond, None, None, pooled, groups)
         ctx = torch.cat([self.lang_proj(lang), obs_tok], dim=1)  # (B, L + To [+ N], D)
         obs_mask = torch.ones(obs_tok.shape[:2], dtype=torch.bool, device=device)  # (B, To [+ N])
         if vis_mask is not None:  # absent cameras' tokens are never attended to
             obs_mask[:, obs_mask.shape[1] - vis_mask.shape[1]:] = vis_mask
         ctx_mask = torch.cat([lang_mask, obs_mask], 1)  # (B, L + To [+ N])
-        return cond, ctx, ctx_mask, pooled, groups
+        return Conditioning(cond, ctx, ctx_mask, pooled, groups)
 
-    def _predict(self, x_t, t, cond, ctx, ctx_mask, pooled, groups, action_pad=None,
+    def _predict(self, x_t, t, c: Conditioning, action_pad=None,
                  moe_stats: MoEStats | None = None, moe_cache: RoutingCache | None = None) -> list[torch.Tensor]:
         """Per group: the objective's output (dit, from x_t (B, H, A*)) or actions (mlp_bc), (n_k, H, A_k).
 
         `action_pad` (B, H), True = padded step: masked out of the trunk's self-attention (training only).
         `moe_stats` / `moe_cache` go to the trunk (MoE losses and usage in training; noise-routing cache)."""
-        b = cond.shape[0]
+        b, groups = c.cond.shape[0], c.groups
         if self.cfg.type != "dit":
-            hidden = self.head(pooled)  # (B, hidden)
+            hidden = self.head(c.pooled)  # (B, hidden)
             outs = []
             for name, idx in groups:
                 adapter = self.adapters[name]
@@ -303,7 +316,7 @@ class Policy(nn.Module):
             adapter = self.adapters[name]
             rows = x_t if idx is None else x_t[idx]
             tok_parts.append((idx, adapter.action_in(rows[..., : adapter.action_dim])))  # (n, H, D)
-        feat = self.trunk(self._scatter(tok_parts, b), t, cond, ctx, ctx_mask, action_pad, moe_stats,
+        feat = self.trunk(self._scatter(tok_parts, b), t, c.cond, c.ctx, c.ctx_mask, action_pad, moe_stats,
                           moe_cache)  # (B, H, D)
         return [self.adapters[name].action_out(feat if idx is None else feat[idx]) for name, idx in groups]
 
@@ -330,10 +343,8 @@ class Policy(nn.Module):
         drop = None
         if self.training and self.cfg.lang_dropout > 0:
             drop = torch.rand(b, device=state.device) < self.cfg.lang_dropout
-        cond, ctx, ctx_mask, pooled, groups = self.encode(state, batch["instruction"],
-                                                          batch.get("embodiment_id"), drop,
-                                                          batch["obs"].get("images"), batch["obs"].get("image_mask"),
-                                                          batch["obs"].get("features"))
+        c = self.encode(state, batch["instruction"], batch.get("embodiment_id"), drop, batch["obs"].get("images"),
+                        batch["obs"].get("image_mask"), batch["obs"].get("features"))
         t = None
         target = action
         if self.cfg.type == "dit":
@@ -341,17 +352,17 @@ class Policy(nn.Module):
         else:
             x_t = None
         moe_stats = MoEStats() if self.cfg.type == "dit" and self.trunk.moe is not None else None
-        preds = self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups, batch["action_is_pad"], moe_stats)
+        preds = self._predict(x_t, t, c, batch["action_is_pad"], moe_stats)
         err_sum, count = action.new_zeros(()), action.new_zeros(())
         metrics = {}
-        for (name, idx), pred in zip(groups, preds):
+        for (name, idx), pred in zip(c.groups, preds):
             tgt = (target if idx is None else target[idx])[..., : pred.shape[-1]]  # (n, H, A_k)
             pad = batch["action_is_pad"] if idx is None else batch["action_is_pad"][idx]
             valid = (~pad).to(pred.dtype)[..., None].expand_as(pred)  # (n, H, A_k)
-            e, c = ((pred - tgt) ** 2 * valid).sum(), valid.sum()
-            err_sum, count = err_sum + e, count + c
-            if len(groups) > 1:
-                metrics[f"loss/{name}"] = (e / c.clamp(min=1.0)).detach()
+            e, n = ((pred - tgt) ** 2 * valid).sum(), valid.sum()
+            err_sum, count = err_sum + e, count + n
+            if len(c.groups) > 1:
+                metrics[f"loss/{name}"] = (e / n.clamp(min=1.0)).detach()
         own = err_sum / count.clamp(min=1.0)
         norm = batch.get("loss_norm")
         loss = own if norm is None else err_sum / norm
@@ -363,23 +374,6 @@ class Policy(nn.Module):
         return loss, metrics
 
     # ---- inference -------------------------------------------------------------------------------------
-    def _norm_tensors(self, field, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-        """(offset, scale) of a FieldNorm as tensors on `device`, made once (not on every call)."""
-        key = (id(field), str(device))
-        if key not in self._norm_cache:
-            self._norm_cache[key] = (field, torch.as_tensor(field.offset, device=device),
-                                     torch.as_tensor(field.scale, device=device))
-        return self._norm_cache[key][1:]
-
-    def _normalize_state(self, normalizer: Normalizer, x: torch.Tensor) -> torch.Tensor:
-        offset, scale = self._norm_tensors(normalizer.state, x.device)
-        y = (x - offset) / scale  # FieldNorm.normalize, same ops
-        return y.clamp(-normalizer.state.clip, normalizer.state.clip) if normalizer.state.clip else y
-
-    def _unnormalize_action(self, normalizer: Normalizer, y: torch.Tensor) -> torch.Tensor:
-        offset, scale = self._norm_tensors(normalizer.action, y.device)
-        return y * scale + offset  # FieldNorm.unnormalize, same ops
-
     @torch.no_grad()
     def predict_action_chunk(self, obs: dict, instruction: list[str], embodiment: str | None = None,
                              generator: torch.Generator | list[torch.Generator] | None = None, *,
@@ -417,7 +411,7 @@ class Policy(nn.Module):
         was_training = self.training
         if was_training:  # a full eval()/train() walk over every module costs ~2 ms: only when needed
             self.eval()
-        state = self._normalize_state(normalizer, state) if fast else normalizer.state.normalize(state)
+        state = normalizer.state.normalize(state)
         b, h, a = state.shape[0], self.action_horizon, adapter.action_dim
         guided = self.cfg.type == "dit" and self.cfg.guidance_scale != 1.0
         full_lang = fast and self.cfg.compile_inference  # a compiled chunk sees one context shape
@@ -434,12 +428,10 @@ class Policy(nn.Module):
             drop = torch.cat([torch.zeros(b, dtype=torch.bool), torch.ones(b, dtype=torch.bool)]).to(device)
             images2 = {cam: torch.cat([x, x]) for cam, x in images.items()}
             feats2 = None if features is None else {cam: torch.cat([x, x]) for cam, x in features.items()}
-            cond, ctx, ctx_mask, pooled, groups = self.encode(state.repeat(2, 1, 1), list(instruction) * 2,
-                                                              ids.repeat(2), drop, images2, None, feats2,
-                                                              full_lang=full_lang)
+            c = self.encode(state.repeat(2, 1, 1), list(instruction) * 2, ids.repeat(2), drop, images2, None, feats2,
+                            full_lang=full_lang)
         else:
-            cond, ctx, ctx_mask, pooled, groups = self.encode(state, list(instruction), ids, None, images, None,
-                                                              features, full_lang=full_lang)
+            c = self.encode(state, list(instruction), ids, None, images, None, features, full_lang=full_lang)
         if self.cfg.type == "dit":
             w = self.cfg.guidance_scale
             # noise-routed MoE: route once per denoising step of this chunk (the cache dies with the chunk)
@@ -448,25 +440,24 @@ class Policy(nn.Module):
                 # the result is cloned outside it so callers get an ordinary tensor
                 with torch.inference_mode():
                     action = self._fast.sample(self.trunk, adapter, self.diffusion, self.cfg.num_inference_steps,
-                                               (b, h, a), device, generator, cond, ctx, ctx_mask,
+                                               (b, h, a), device, generator, c.cond, c.ctx, c.ctx_mask,
                                                w if guided else None, cache, self.cfg.compile_inference)
                 action = action.clone()
             else:
                 def model_fn(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
                     if not guided:
-                        return self._predict(x_t, t, cond, ctx, ctx_mask, pooled, groups, moe_cache=cache)[0]
-                    out_c, out_u = self._predict(x_t.repeat(2, 1, 1), t.repeat(2), cond, ctx, ctx_mask, pooled,
-                                                 groups, moe_cache=cache)[0].chunk(2)
+                        return self._predict(x_t, t, c, moe_cache=cache)[0]
+                    out_c, out_u = self._predict(x_t.repeat(2, 1, 1), t.repeat(2), c, moe_cache=cache)[0].chunk(2)
                     # guidance is linear in the model output, so it is the same for epsilon and for velocity
                     return out_u + w * (out_c - out_u)
 
                 action = self.diffusion.sample(model_fn, (b, h, a), device, generator, self.cfg.num_inference_steps)
         else:
-            action = self._predict(None, None, cond, ctx, ctx_mask, pooled, groups)[0]
+            action = self._predict(None, None, c)[0]
         if was_training:
             self.train()
         action = action.float()
-        return self._unnormalize_action(normalizer, action) if fast else normalizer.action.unnormalize(action)
+        return normalizer.action.unnormalize(action)
 
     # ---- robot loops (LeRobot's select_action convention) ---------------------------------------------
     def reset(self, generator: torch.Generator | list[torch.Generator] | None = None) -> None:
@@ -516,64 +507,13 @@ class Policy(nn.Module):
             roll.enqueue(chunk)  # (B, H, A) -> the first Ta actions
         return roll.pop()  # (B, A)
 
-    # ---- persistence -----------------------------------------------------------------------------------
+    # ---- persistence (dit_policy.models.io) ------------------------------------------------------------
     def save_pretrained(self, path: str | Path, state_dict: dict | None = None) -> None:
         """Write model.safetensors, config.yaml and normalization.json into `path` (no pickle)."""
-        path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
-        sd = state_dict if state_dict is not None else self.state_dict()
-        if any(k.startswith("trunk.") and ".lora_A." in k for k in sd):
-            from dit_policy.models.lora import merge_trunk_lora  # peft only when LoRA was used
-
-            sd = merge_trunk_lora(self, sd)  # a LoRA fine-tune saves plain weights: from_pretrained needs no peft
-        save_file({k: v.detach().cpu().contiguous() for k, v in sd.items()}, str(path / "model.safetensors"))
-        meta = {"policy": asdict(self.cfg), "embodiments": list(self.embodiments.values())}
-        (path / "config.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
-        norms = {name: n.to_dict() for name, n in self.normalizers.items()}
-        (path / "normalization.json").write_text(json.dumps(norms, indent=1))
+        save_pretrained(self, path, state_dict)
 
     @classmethod
     def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu") -> Policy:
         """Load a policy saved by `save_pretrained` (or a training checkpoint dir)."""
-        path = Path(path)
         pcfg, embodiments, normalizers, sd = read_checkpoint(path)
-        policy = cls(pcfg, embodiments, normalizers)
-        own = policy.state_dict()
-        missing, unexpected = sorted(set(own) - set(sd)), sorted(set(sd) - set(own))
-        bad = [k for k in own if k in sd and own[k].shape != sd[k].shape]
-        if missing or unexpected or bad:
-            raise ValueError(f"checkpoint {path} does not fit the model: missing={missing[:5]} "
-                             f"unexpected={unexpected[:5]} shape_mismatch={bad[:5]}")
-        policy.load_state_dict(sd)
-        return policy.to(device).eval()
-
-
-def read_checkpoint(path: str | Path) -> tuple[PolicyConfig, list[dict], dict[str, Normalizer], dict]:
-    """(policy config, embodiment specs, normalizers, state_dict) of a `save_pretrained` / checkpoint dir.
-
-    A missing dir or file raises FileNotFoundError, unreadable contents ValueError; one line naming the path.
-    A training checkpoint (with a manifest.json) whose files differ from their sha256 is a CheckpointError.
-    """
-    path = Path(path)
-    if not path.is_dir():
-        raise FileNotFoundError(f"checkpoint dir not found: {path}")
-    files = ("model.safetensors", "config.yaml", "normalization.json")
-    for name in files:
-        if not (path / name).is_file():
-            raise FileNotFoundError(f"checkpoint {path} lacks {name}")
-    if (path / MANIFEST).is_file():  # a training checkpoint: its hashes are checked before anything is read
-        verify(path.resolve(), only=files)  # named by its step dir, not `last`
-    try:
-        meta = yaml.safe_load((path / "config.yaml").read_text())
-        pcfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(PolicyConfig), meta["policy"]))
-        pcfg.vision.pretrained = "false"  # the checkpoint holds the trained backbone
-        embodiments = list(meta["embodiments"])
-        norms = json.loads((path / "normalization.json").read_text())
-        normalizers = {e["name"]: Normalizer.from_dict(norms[e["name"]]) for e in embodiments}
-    except Exception as err:  # noqa: BLE001 - any parse failure means a corrupt checkpoint
-        raise ValueError(f"corrupt checkpoint metadata in {path}: {str(err).splitlines()[0]}") from None
-    try:
-        sd = load_file(str(path / "model.safetensors"))
-    except (SafetensorError, OSError, ValueError) as err:
-        raise ValueError(f"corrupt checkpoint file {path / 'model.safetensors'}: {err}") from None
-    return pcfg, embodiments, normalizers, sd
+        return load_weights(cls(pcfg, embodiments, normalizers), sd, path).to(device).eval()
