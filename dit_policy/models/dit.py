@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
-from einops import rearrange
 from timm.layers import Mlp
 from torch import nn
 
@@ -92,6 +91,42 @@ def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch
     return x * (1 + scale) + shift  # x (B, N, D), shift/scale (B, 1, D)
 
 
+def layer_norm(norm: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
+    """nn.LayerNorm.forward without the module call (the same F.layer_norm)."""
+    return F.layer_norm(x, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+
+
+class Modules:
+    """How the trunk applies its Linear layers and FFNs: as module calls, what training (autograd, FSDP's
+    hooks on the blocks, peft's LoRA wrappers) and the plain inference path run. The fast inference path
+    (`dit_policy.models.fast.FastOps`) passes an object with the same three methods that runs the same
+    products on transposed weight copies; everything else of the trunk is this file's code in both."""
+
+    def linear(self, x: torch.Tensor, layer: nn.Module) -> torch.Tensor:
+        return layer(x)
+
+    def qkv(self, x: torch.Tensor, attn: Attention) -> tuple[torch.Tensor, torch.Tensor]:
+        """Self-attention's projections of x (B, N, D): q (B, N, D), kv (B, N, 2D)."""
+        return self.linear(x, attn.q), self.linear(x, attn.kv)
+
+    def mlp(self, x: torch.Tensor, mlp: nn.Module) -> torch.Tensor:
+        return mlp(x)
+
+
+MODULES = Modules()
+
+
+def split_heads(x: torch.Tensor, heads: int) -> torch.Tensor:
+    b, n, d = x.shape
+    return x.view(b, n, heads, d // heads).transpose(1, 2)  # (B, N, h*d) -> (B, h, N, d)
+
+
+def split_kv(kv: torch.Tensor, heads: int) -> tuple[torch.Tensor, torch.Tensor]:
+    b, m, d2 = kv.shape
+    k, v = kv.view(b, m, 2, heads, d2 // (2 * heads)).permute(2, 0, 3, 1, 4)  # (B, M, 2*h*d) -> 2 x (B, h, M, d)
+    return k, v
+
+
 class Attention(nn.Module):
     """Multi-head attention (self when `ctx` is None, else cross) on scaled_dot_product_attention."""
 
@@ -104,18 +139,24 @@ class Attention(nn.Module):
 
     def project_kv(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Context (B, M, D) -> keys, values (B, h, M, d) each."""
-        k, v = rearrange(self.kv(ctx), "b m (two h d) -> two b h m d", two=2, h=self.heads)  # (B, h, M, d)
-        return k, v
+        return split_kv(self.kv(ctx), self.heads)
 
     def forward(self, x: torch.Tensor, ctx: torch.Tensor | None = None, mask: torch.Tensor | None = None,
-                kv: tuple[torch.Tensor, torch.Tensor] | None = None):
-        """`kv`: keys and values already projected from the context (`project_kv`), e.g. once per chunk."""
-        q = rearrange(self.q(x), "b n (h d) -> b h n d", h=self.heads)  # (B, h, N, d)
-        k, v = kv if kv is not None else self.project_kv(x if ctx is None else ctx)  # (B, h, M, d)
+                kv: tuple[torch.Tensor, torch.Tensor] | None = None, ops: Modules = MODULES) -> torch.Tensor:
+        """x (B, N, D) queries -> (B, N, D). Keys/values: from x (self-attention: `ctx` and `kv` None), from
+        `ctx` (B, M, D), or `kv` already projected from the context (`project_kv`, e.g. once per chunk).
+        `mask` (B, M): True = a key to attend to."""
+        if kv is None and ctx is None:
+            q, kv_x = ops.qkv(x, self)  # (B, N, D), (B, N, 2D)
+            k, v = split_kv(kv_x, self.heads)  # (B, h, N, d)
+        else:
+            q = ops.linear(x, self.q)  # (B, N, D)
+            k, v = kv if kv is not None else self.project_kv(ctx)  # (B, h, M, d)
         attn_mask = None if mask is None else mask[:, None, None, :]  # (B, 1, 1, M), True = attend
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
-                                             dropout_p=self.dropout if self.training else 0.0)
-        return self.proj(rearrange(out, "b h n d -> b n (h d)"))  # (B, N, D)
+        out = F.scaled_dot_product_attention(split_heads(q, self.heads), k, v, attn_mask=attn_mask,
+                                             dropout_p=self.dropout if self.training else 0.0)  # (B, h, N, d)
+        b, _, n, _ = out.shape
+        return ops.linear(out.transpose(1, 2).reshape(b, n, -1), self.proj)  # (B, N, D)
 
 
 class DiTBlock(nn.Module):
@@ -144,21 +185,30 @@ class DiTBlock(nn.Module):
                 x_mask: torch.Tensor | None = None, route_in: torch.Tensor | None = None,
                 moe_stats: MoEStats | None = None, moe_cache: RoutingCache | None = None,
                 ctx_kv: tuple[torch.Tensor, torch.Tensor] | None = None):
-        # x (B, H, D) action tokens; c (B, D) condition; ctx (B, M, D) context tokens; ctx_mask (B, M);
-        # ctx_kv: this block's cross-attention keys/values of ctx (`context_kv`), computed once per chunk;
-        # x_mask (B, H) True = an action token other action tokens may attend to (None = all);
-        # route_in (B, D) what a noise router reads; moe_stats / moe_cache: see MoEFFN.forward
-        mods = self.adaLN(c)[:, None].chunk(9, dim=-1)  # 9 x (B, 1, D)
-        sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mods
-        x = x + g1 * self.attn(modulate(self.norm1(x), sh1, sc1), mask=x_mask)
+        # x (B, H, D) action tokens; c (B, D) condition -> its 9 modulations (B, 1, 9D), inside the block
+        # (the FSDP unit) so that its sharded adaLN weights are gathered; the rest: see `run`
+        return self.run(x, self.adaLN(c)[:, None], ctx, ctx_mask, x_mask, route_in, moe_stats, moe_cache, ctx_kv)
+
+    def run(self, x: torch.Tensor, mods: torch.Tensor, ctx: torch.Tensor | None, ctx_mask: torch.Tensor | None,
+            x_mask: torch.Tensor | None = None, route_in: torch.Tensor | None = None,
+            moe_stats: MoEStats | None = None, moe_cache: RoutingCache | None = None,
+            ctx_kv: tuple[torch.Tensor, torch.Tensor] | None = None, ops: Modules = MODULES) -> torch.Tensor:
+        """The block given its modulations `mods` (B, 1, 9D) (`forward`'s, or precomputed for a whole chunk by
+        the fast path). x (B, H, D) action tokens; ctx (B, M, D) context tokens, or `ctx_kv` this block's
+        cross-attention keys/values of them (`context_kv`, once per chunk); ctx_mask (B, M); x_mask (B, H)
+        True = an action token other action tokens may attend to (None = all); route_in (B, D) what a noise
+        router reads; moe_stats / moe_cache: see MoEFFN.forward; `ops`: how Linear layers run."""
+        sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mods.chunk(9, dim=-1)  # 9 x (B, 1, D)
+        x = x + g1 * self.attn.forward(modulate(layer_norm(self.norm1, x), sh1, sc1), mask=x_mask, ops=ops)
+        h = modulate(layer_norm(self.norm2, x), sh2, sc2)
         if ctx_kv is None:
-            x = x + g2 * self.cross(modulate(self.norm2(x), sh2, sc2), self.ctx_norm(ctx), ctx_mask)
+            x = x + g2 * self.cross.forward(h, self.ctx_norm(ctx), ctx_mask, ops=ops)
         else:
-            x = x + g2 * self.cross(modulate(self.norm2(x), sh2, sc2), None, ctx_mask, kv=ctx_kv)
-        h = modulate(self.norm3(x), sh3, sc3)
+            x = x + g2 * self.cross.forward(h, None, ctx_mask, kv=ctx_kv, ops=ops)
+        h = modulate(layer_norm(self.norm3, x), sh3, sc3)
         if isinstance(self.mlp, MoEFFN):
             return x + g3 * self.mlp(h, route_in, moe_stats, moe_cache)
-        return x + g3 * self.mlp(h)
+        return x + g3 * ops.mlp(h, self.mlp)
 
     def context_kv(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Context tokens (B, M, D) -> this block's cross-attention keys, values (B, h, M, d): they depend
@@ -249,7 +299,7 @@ class DiT(nn.Module):
         `ctx_kv` (from `context_kv`): every block's cross-attention keys/values, precomputed once per chunk.
         """
         x = tokens + self.pos[:, : tokens.shape[1]]  # (B, H, D)
-        temb = self.t_embed(self.t_proj(t).to(cond.dtype))  # (B, D)
+        temb = self.time_embedding(t, cond.dtype)  # (B, D)
         c = temb + cond  # (B, D)
         route_in = c if self.moe is not None and self.moe.router_cond else temb  # what a noise router reads
         step = moe_cache.begin(t) if moe_cache is not None and self.noise_routed else None
@@ -260,6 +310,36 @@ class DiT(nn.Module):
             x = block(x, c, ctx, ctx_mask, x_mask, route_in, moe_stats, step, None if ctx_kv is None else ctx_kv[i])
         shift, scale = self.final_adaLN(c)[:, None].chunk(2, dim=-1)  # 2 x (B, 1, D)
         return modulate(self.final_norm(x), shift, scale)  # (B, H, D)
+
+    def time_embedding(self, t: torch.Tensor, dtype: torch.dtype, ops: Modules = MODULES) -> torch.Tensor:
+        """Timesteps t (N,) -> their embedding (N, D) (diffusers' sinusoid, then TimestepEmbedding's MLP)."""
+        te = self.t_embed
+        return ops.linear(te.act(ops.linear(self.t_proj(t).to(dtype), te.linear_1)), te.linear_2)
+
+    def conditioning(self, t: torch.Tensor, cond: torch.Tensor, ops: Modules = MODULES) -> tuple:
+        """Everything of a step that depends only on (t, cond), t (N,), cond (N, D) -> (route_in (N, D),
+        [per block its modulations (N, 1, 9D)], the final layer's (N, 1, 2D)): what `forward` computes inside
+        the blocks, here for `step` (the fast path runs it once for all of a chunk's steps)."""
+        temb = self.time_embedding(t, cond.dtype, ops)  # (N, D)
+        c = temb + cond  # (N, D)
+        silu_c = F.silu(c)  # the SiLU of every adaLN Sequential, once
+        route_in = c if self.moe is not None and self.moe.router_cond else temb
+        mods = [ops.linear(silu_c, block.adaLN[-1])[:, None] for block in self.blocks]  # (N, 1, 9D) each
+        return route_in, mods, ops.linear(silu_c, self.final_adaLN[-1])[:, None]  # ..., (N, 1, 2D)
+
+    def step(self, tokens: torch.Tensor, t: torch.Tensor, pre: tuple, ctx_kv: list[tuple[torch.Tensor, torch.Tensor]],
+             ctx_mask: torch.Tensor | None, moe_cache: RoutingCache | None = None,
+             ops: Modules = MODULES) -> torch.Tensor:
+        """`forward` at inference (no padding, no MoE statistics) from this step's `conditioning` `pre` and
+        every block's context keys/values `ctx_kv` (`context_kv`, once per chunk): tokens (B, H, D) ->
+        (B, H, D). `ctx_mask` None: every context token is attended to."""
+        x = tokens + self.pos[:, : tokens.shape[1]]  # (B, H, D)
+        route_in, mods, final = pre
+        step = moe_cache.begin(t) if moe_cache is not None and self.noise_routed else None
+        for block, kv, mod in zip(self.blocks, ctx_kv, mods):
+            x = block.run(x, mod, None, ctx_mask, None, route_in, None, step, kv, ops)
+        shift, scale = final.chunk(2, dim=-1)  # 2 x (B, 1, D)
+        return modulate(layer_norm(self.final_norm, x), shift, scale)  # (B, H, D)
 
     def context_kv(self, ctx: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Every block's cross-attention keys/values of the context (B, M, D): [(B, h, M, d) x 2] per block."""

@@ -4,8 +4,9 @@ What the plain path (`Policy.predict_action_chunk(..., fast=False)`: the trunk's
 objective's sampler) repeats in every denoising step, and what this one does instead:
     cross-attention keys/values   LayerNorm + kv projection of the whole context, in every block and step
                                   -> once per chunk (`DiT.context_kv`); they depend on neither x_t nor t
-    module calls                  ~25 nn.Module __call__s and 5 einops parses per block and step
-                                  -> the same torch functions called directly on the same weights
+    module calls                  ~25 nn.Module __call__s per block and step -> the same trunk code
+                                  (`DiT.step`, `DiTBlock.run`) with its Linear layers and FFN run by
+                                  `FastOps` on the same weights
     sampler                       diffusers' DDIMScheduler.step (config look-ups, variance, Python per step)
                                   -> its coefficients precomputed per chunk as the same 0-d tensors; the
                                   same tensor ops in the same order (eta = 0, x0 clipped)
@@ -33,8 +34,8 @@ import torch
 import torch.nn.functional as F
 
 from dit_policy.diffusion import DDPM, Objective, RectifiedFlow, start_noise
-from dit_policy.models.dit import DiT
-from dit_policy.models.moe import MoEFFN, RoutingCache
+from dit_policy.models.dit import MODULES, DiT, Modules
+from dit_policy.models.moe import RoutingCache
 
 
 class WeightCache:
@@ -92,86 +93,60 @@ def fused_linear(x: torch.Tensor, layers: tuple[torch.nn.Linear, ...], wc: Weigh
     return y.view(*x.shape[:-1], wt.shape[1])
 
 
+class FastOps(Modules):
+    """The trunk's Linear layers and FFNs on `wc`'s transposed weight copies (`Modules`' three methods, the
+    same products): self-attention's q and kv in one matmul, the dense FFN without its module calls."""
+
+    def __init__(self, wc: WeightCache):
+        self.wc = wc
+
+    def linear(self, x: torch.Tensor, layer: torch.nn.Module) -> torch.Tensor:
+        return linear(x, layer, self.wc)
+
+    def qkv(self, x: torch.Tensor, attn: torch.nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+        if not (plain_linear(attn.q) and plain_linear(attn.kv)):
+            return super().qkv(x, attn)
+        out = fused_linear(x, (attn.q, attn.kv), self.wc)  # (B, N, 3D): q | k | v
+        d = attn.q.out_features
+        return out[..., :d], out[..., d:]  # (B, N, D), (B, N, 2D)
+
+    def mlp(self, x: torch.Tensor, mlp: torch.nn.Module) -> torch.Tensor:
+        return self.linear(mlp.norm(mlp.act(self.linear(x, mlp.fc1))), mlp.fc2)  # timm Mlp at eval, drop = 0
+
+
+def trunk_ops(wc: WeightCache | None) -> Modules:
+    """FastOps on `wc`, or the plain module calls when there is none."""
+    return MODULES if wc is None else FastOps(wc)
+
+
 class TimeConditioning:
     """Everything of a denoising step that depends only on (t, cond), for all the chunk's steps at once.
 
     Per step the trunk needs c = t_embed(t) + cond, SiLU(c), every block's AdaLN modulations and the final
-    layer's shift/scale: ~6 + depth + 1 small matmuls on B rows. They do not depend on x_t, so this runs them
-    once on the K*B rows of all K steps (a few matmuls in all); `steps[k]` is step k's share, what
-    `trunk_step` takes as `pre`: (route_in (B, D), per block (B, 1, 9D), final (B, 1, 2D)).
+    layer's shift/scale: ~6 + depth + 1 small matmuls on B rows. They do not depend on x_t, so this runs
+    `DiT.conditioning` once on the K*B rows of all K steps (a few matmuls in all); `steps[k]` is step k's
+    share, what `DiT.step` takes as `pre`: (route_in (B, D), per block (B, 1, 9D), final (B, 1, 2D)).
     """
 
     def __init__(self, trunk: DiT, ts: list[torch.Tensor], cond: torch.Tensor, wc: WeightCache | None):
         k, b = len(ts), cond.shape[0]
-        t_all = torch.cat(ts)  # (K*B,)
-        te = trunk.t_embed
-        temb = linear(te.act(linear(trunk.t_proj(t_all).to(cond.dtype), te.linear_1, wc)), te.linear_2, wc)
-        c = temb + cond.repeat(k, 1)  # (K*B, D)
-        silu_c = F.silu(c)
-        route_in = c if trunk.moe is not None and trunk.moe.router_cond else temb
-        mods = [linear(silu_c, block.adaLN[-1], wc).view(k, b, 1, -1) for block in trunk.blocks]  # (K, B, 1, 9D)
-        final = linear(silu_c, trunk.final_adaLN[-1], wc).view(k, b, 1, -1)  # (K, B, 1, 2D)
-        route_in = route_in.view(k, b, -1)
+        route_in, mods, final = trunk.conditioning(torch.cat(ts), cond.repeat(k, 1), trunk_ops(wc))  # K*B rows
+        route_in, final = route_in.view(k, b, -1), final.view(k, b, 1, -1)  # (K, B, D), (K, B, 1, 2D)
+        mods = [m.view(k, b, 1, -1) for m in mods]  # (K, B, 1, 9D) each
         self.steps = [(route_in[i], [m[i] for m in mods], final[i]) for i in range(k)]  # chunked per step
-
-
-def _heads(x: torch.Tensor, heads: int) -> torch.Tensor:
-    b, n, d = x.shape
-    return x.view(b, n, heads, d // heads).transpose(1, 2)  # (B, h, N, d), the layout einops gives
 
 
 def trunk_step(trunk: DiT, tokens: torch.Tensor, t: torch.Tensor, cond: torch.Tensor,
                ctx_kv: list[tuple[torch.Tensor, torch.Tensor]], ctx_mask: torch.Tensor | None,
                moe_cache: RoutingCache | None = None, wc: WeightCache | None = None,
                pre: tuple | None = None) -> torch.Tensor:
-    """`DiT.forward` at inference (eval mode, no padding, no MoE statistics) with precomputed context keys and
-    values, written with direct torch calls. tokens (B, H, D), t (B,), cond (B, D) -> (B, H, D).
-
-    `wc` (a WeightCache): matmuls on transposed weight copies, self-attention q and kv fused; `pre` (this
-    step's `TimeConditioning.steps[k]`): the step's time conditioning precomputed. Without them the ops are
-    exactly the plain path's. `ctx_mask` None: every context token is attended to."""
-    x = tokens + trunk.pos[:, : tokens.shape[1]]  # (B, H, D)
-    if pre is None:
-        te = trunk.t_embed
-        temb = linear(te.act(linear(trunk.t_proj(t).to(cond.dtype), te.linear_1, wc)), te.linear_2, wc)  # (B, D)
-        c = temb + cond  # (B, D)
-        silu_c = F.silu(c)
-        route_in = c if trunk.moe is not None and trunk.moe.router_cond else temb
-        mods = [linear(silu_c, block.adaLN[-1], wc)[:, None] for block in trunk.blocks]  # (B, 1, 9D) each
-        final = linear(silu_c, trunk.final_adaLN[-1], wc)[:, None]  # (B, 1, 2D)
-    else:
-        route_in, mods, final = pre
-    shift, scale = final.chunk(2, dim=-1)  # 2 x (B, 1, D)
-    step = moe_cache.begin(t) if moe_cache is not None and trunk.noise_routed else None
-    attn_mask = None if ctx_mask is None else ctx_mask[:, None, None, :]  # (B, 1, 1, M)
-    b, n, d = x.shape
-    for block, (k_c, v_c), mod in zip(trunk.blocks, ctx_kv, mods):
-        heads = block.attn.heads
-        sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = mod.chunk(9, dim=-1)  # 9 x (B, 1, D)
-        # self-attention over the action tokens
-        h = F.layer_norm(x, (d,), None, None, block.norm1.eps) * (1 + sc1) + sh1
-        if wc is not None and plain_linear(block.attn.q) and plain_linear(block.attn.kv):
-            qkv = fused_linear(h, (block.attn.q, block.attn.kv), wc)  # (B, H, 3D): q | k | v
-            q = _heads(qkv[..., :d], heads)  # (B, h, H, d)
-            k, v = qkv[..., d:].view(b, n, 2, heads, d // heads).permute(2, 0, 3, 1, 4)  # (B, h, H, d)
-        else:
-            q = _heads(linear(h, block.attn.q, wc), heads)  # (B, h, H, d)
-            k, v = linear(h, block.attn.kv, wc).view(b, n, 2, heads, d // heads).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=None, dropout_p=0.0)
-        x = x + g1 * linear(out.transpose(1, 2).reshape(b, n, d), block.attn.proj, wc)
-        # cross-attention to the context (keys/values computed once per chunk)
-        h = F.layer_norm(x, (d,), None, None, block.norm2.eps) * (1 + sc2) + sh2
-        q = _heads(linear(h, block.cross.q, wc), heads)
-        out = F.scaled_dot_product_attention(q, k_c, v_c, attn_mask=attn_mask, dropout_p=0.0)
-        x = x + g2 * linear(out.transpose(1, 2).reshape(b, n, d), block.cross.proj, wc)
-        # FFN
-        h = F.layer_norm(x, (d,), None, None, block.norm3.eps) * (1 + sc3) + sh3
-        if isinstance(block.mlp, MoEFFN):
-            x = x + g3 * block.mlp(h, route_in, None, step)
-        else:
-            mlp = block.mlp
-            x = x + g3 * linear(mlp.norm(mlp.act(linear(h, mlp.fc1, wc))), mlp.fc2, wc)
-    return F.layer_norm(x, (d,), None, None, trunk.final_norm.eps) * (1 + scale) + shift  # (B, H, D)
+    """`DiT.step` (the trunk at inference with precomputed context keys and values): tokens (B, H, D), t (B,),
+    cond (B, D) -> (B, H, D). `wc` (a WeightCache): matmuls on transposed weight copies, self-attention q
+    and kv fused; `pre` (this step's `TimeConditioning.steps[k]`): the step's time conditioning precomputed.
+    Without them the ops are the plain path's. `ctx_mask` None: every context token is attended to."""
+    ops = trunk_ops(wc)
+    return trunk.step(tokens, t, pre if pre is not None else trunk.conditioning(t, cond, ops), ctx_kv, ctx_mask,
+                      moe_cache, ops)
 
 
 class SamplingPlan:
