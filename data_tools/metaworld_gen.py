@@ -34,17 +34,16 @@ from __future__ import annotations
 import importlib.metadata
 import math
 import multiprocessing as mp
-import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
-import dit_policy
+from data_tools import collect
+from data_tools.collect import collect_until, first_kept
 from data_tools.shards import (
     Episode,
     camera_entries,
@@ -57,7 +56,7 @@ from data_tools.shards import (
 from dit_policy.data import codecs
 from dit_policy.envs import metaworld_env as mw
 from dit_policy.envs.metaworld_wall import MODES, classify_route, normalized_entropy
-from dit_policy.errors import GenerationError  # also <module>.GenerationError
+from dit_policy.errors import GenerationError  # noqa: F401 - also <module>.GenerationError
 
 CHUNK_EPISODES = 10  # episodes per work item; fixed so scheduling never depends on the worker count
 MAX_EPISODE_INDEX = 10_000  # episode_seed accepts indices below this
@@ -186,49 +185,30 @@ def collect_rollouts(
     `failed_rollouts`, if given, is filled with each task's counted failed rollouts. `routes=False` runs
     MetaWorld's own single-route experts on the wall tasks (suite mt50) instead of the two-route ones.
 
-    Runs in rounds: each round attempts, for every task still short, the missing count divided by the
-    task's success rate so far, plus a 5% margin. Failures are counted only below the last kept index,
+    Runs in rounds (`data_tools.collect.collect_until`); failures are counted only below the last kept index,
     so neither the counts nor the kept episodes depend on the margin or the worker count.
     """
-    attempts_cap = min(MAX_EPISODE_INDEX, 2 * episodes_per_task + 20)
+    cap = min(MAX_EPISODE_INDEX, 2 * episodes_per_task + 20)
     cams = tuple(cameras or ())
-    done: dict[str, dict[int, Rollout]] = {t: {} for t in tasks}
-    next_index = dict.fromkeys(tasks, 0)
-
-    def successes(task: str) -> int:
-        return sum(r.success for r in done[task].values())
-
     first_round_chunks = len(tasks) * math.ceil(math.ceil(1.05 * episodes_per_task) / CHUNK_EPISODES)
     workers = min(workers, first_round_chunks)
     failed = 0
+
+    def count_failures(chunk: list[Rollout]) -> None:
+        nonlocal failed
+        failed += sum(not r.success for r in chunk)
+        bar.set_postfix(failed=failed)
+
     bar = tqdm(total=0, unit="ep", desc="metaworld episodes", disable=not progress, dynamic_ncols=True)
     pool = worker_pool(workers, ["metaworld", "metaworld.policies", "data_tools.metaworld_gen"]) if workers > 1 else None
     try:
-        while short := [t for t in tasks if successes(t) < episodes_per_task]:
-            work = []
-            for task in short:
-                if next_index[task] >= attempts_cap:
-                    raise GenerationError(
-                        f"the {task} expert succeeded only {successes(task)} times in "
-                        f"{next_index[task]} episodes; need {episodes_per_task}"
-                    )
-                missing = episodes_per_task - successes(task)
-                rate = successes(task) / next_index[task] if next_index[task] else 1.0  # observed so far
-                stop = min(attempts_cap, next_index[task] + math.ceil(1.05 * missing / max(rate, 0.25)))
-                work += [
-                    (task, s, min(s + CHUNK_EPISODES, stop), seed, extra_steps, cams, image_size, codec, routes)
-                    for s in range(next_index[task], stop, CHUNK_EPISODES)
-                ]
-                next_index[task] = stop
-            bar.total += sum(w[2] - w[1] for w in work)
-            bar.refresh()
-            results = pool.imap_unordered(_run_chunk, work) if pool else map(_run_chunk, work)
-            for chunk in results:
-                for r in chunk:
-                    done[r.task][r.episode] = r
-                    failed += not r.success
-                bar.update(len(chunk))
-                bar.set_postfix(failed=failed)
+        done = collect_until(
+            tasks, episodes_per_task, cap, CHUNK_EPISODES,
+            lambda task, start, stop: (task, start, stop, seed, extra_steps, cams, image_size, codec, routes),
+            _run_chunk, lambda r: (r.task, r.episode), lambda r: r.success,
+            lambda task, have, tried: f"the {task} expert succeeded only {have} times in {tried} episodes; "
+                                      f"need {episodes_per_task}",
+            pool, bar, count_failures)
     finally:
         bar.close()
         if pool is not None:
@@ -239,13 +219,11 @@ def collect_rollouts(
     kept: dict[str, list[Rollout]] = {}
     failures: dict[str, int] = {}
     for task in tasks:
-        ordered = [done[task][i] for i in sorted(done[task])]
-        kept[task] = [r for r in ordered if r.success][:episodes_per_task]
-        last = kept[task][-1].episode
-        failed = [r for r in ordered if not r.success and r.episode < last]
-        failures[task] = len(failed)
+        kept[task], tried = first_kept(done[task], episodes_per_task, lambda r: r.success)
+        failed_rollouts_of = [r for r in tried if not r.success]
+        failures[task] = len(failed_rollouts_of)
         if failed_rollouts is not None:
-            failed_rollouts[task] = failed
+            failed_rollouts[task] = failed_rollouts_of
     return kept, failures
 
 
@@ -362,18 +340,10 @@ def generate_metaworld(
     check_output_dir(out_dir, overwrite)  # fail before spending minutes on rollouts
 
     dataset = f"metaworld_{suite}"
-    provenance = {
-        "generator": "data_tools.metaworld_gen",
-        "dit_policy_version": dit_policy.__version__,
-        "metaworld_version": importlib.metadata.version("metaworld"),
-        "suite": suite,
-        "seed": seed,
-        "episodes_per_task": episodes_per_task,
-        "extra_steps": extra_steps,
-        "max_episode_steps": max(mw.max_episode_steps(t) for t in tasks),
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "command": list(sys.argv),
-    }
+    provenance = collect.provenance(
+        "data_tools.metaworld_gen", metaworld_version=importlib.metadata.version("metaworld"), suite=suite,
+        seed=seed, episodes_per_task=episodes_per_task, extra_steps=extra_steps,
+        max_episode_steps=max(mw.max_episode_steps(t) for t in tasks))
     embodiment = dict(mw.EMBODIMENT)
     if cameras:
         provenance["render"] = render_provenance(
@@ -428,34 +398,11 @@ def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
 
 def run(args: Any) -> int:
     """`dit-data generate metaworld ...`: generate, then print one summary line."""
-    import time
-
-    start = time.perf_counter()
-    try:
-        manifest = generate_metaworld(
-            args.out,
-            suite=args.suite,
-            episodes_per_task=args.episodes_per_task,
-            workers=args.workers,
-            seed=args.seed,
-            episodes_per_shard=args.episodes_per_shard,
-            extra_steps=args.extra_steps,
-            overwrite=args.overwrite,
-            progress=not args.no_progress,
-            tasks=args.tasks,
-            cameras=args.cameras,
-            image_size=args.image_size,
-            codec=args.codec,
-        )
-    except GenerationError as e:
-        raise SystemExit(f"dit-data: error: {e}") from None
-    failed = sum(manifest["provenance"]["failed_episodes"].values())
-    print(
-        f"wrote {manifest['num_episodes']} episodes ({manifest['num_frames']} frames, {failed} failed "
-        f"rollouts dropped) in {len(manifest['shards'])} shards to {args.out} "
-        f"in {time.perf_counter() - start:.1f} s"
-    )
-    return 0
+    return collect.run_cli(
+        args, generate_metaworld,
+        lambda prov: f"{sum(prov['failed_episodes'].values())} failed rollouts dropped",
+        suite=args.suite, episodes_per_task=args.episodes_per_task, workers=args.workers, seed=args.seed,
+        episodes_per_shard=args.episodes_per_shard, extra_steps=args.extra_steps, tasks=args.tasks)
 
 
 def from_config(root: str | Path, gen: Any) -> dict:

@@ -32,19 +32,18 @@ from __future__ import annotations
 import importlib.metadata
 import math
 import multiprocessing as mp
-import sys
 import time
 from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
-import dit_policy
+from data_tools import collect
+from data_tools.collect import collect_until, first_kept
 from data_tools.shards import (
     Episode,
     camera_entries,
@@ -57,7 +56,7 @@ from data_tools.shards import (
 from dit_policy.data import codecs
 from dit_policy.envs import ogbench_env as og
 from dit_policy.envs import ogbench_oracle as oracle_mod
-from dit_policy.errors import GenerationError  # also <module>.GenerationError
+from dit_policy.errors import GenerationError  # noqa: F401 - also <module>.GenerationError
 
 CHUNK_EPISODES = 4  # episode indices per work item; fixed so scheduling never depends on the worker count
 MAX_EPISODE_INDEX = 1_000_000
@@ -210,48 +209,31 @@ def collect_chains(
 ) -> tuple[list[ChainRollout], list[ChainRollout]]:
     """The first `episodes` kept chains (index order), and every attempted chain below the last kept index.
 
-    Runs in rounds like `metaworld_gen.collect_rollouts`: each round attempts the missing count divided by
-    the keep rate so far, plus a 5% margin; only indices below the last kept one are reported, so neither
-    the kept chains nor the reported failures depend on the margin or the worker count.
+    Runs in rounds (`data_tools.collect.collect_until`); only indices up to the last kept one are reported, so
+    neither the kept chains nor the reported failures depend on the margin or the worker count.
     """
-    attempts_cap = min(MAX_EPISODE_INDEX, 3 * episodes + 20)
-    done: dict[int, ChainRollout] = {}
-    next_index = 0
-
-    def kept() -> int:
-        return sum(bool(r.segments) for r in done.values())
-
+    cap = min(MAX_EPISODE_INDEX, 3 * episodes + 20)
     workers = min(workers, math.ceil(math.ceil(1.05 * episodes) / CHUNK_EPISODES))
+    failed = 0
+
+    def count_failures(chunk: list[ChainRollout]) -> None:
+        nonlocal failed
+        failed += sum(r.failed is not None for r in chunk)
+        bar.set_postfix(failed_subtasks=failed)
+
     bar = tqdm(total=0, unit="ep", desc=f"ogbench {env} episodes", disable=not progress, dynamic_ncols=True)
     # triton before OGBench: dm_control opens EGL at import (MUJOCO_GL=egl), see ogbench_env.make_env
     preload = ["triton", "ogbench.manipspace.envs.scene_env", "data_tools.ogbench_gen"]
     pool = worker_pool(workers, preload) if workers > 1 else None
-    failed = 0
     try:
-        while kept() < episodes:
-            if next_index >= attempts_cap:
-                raise GenerationError(
-                    f"only {kept()} of {next_index} OGBench {env} chains had a successful first subtask; "
-                    f"need {episodes}"
-                )
-            missing = episodes - kept()
-            rate = kept() / next_index if next_index else 1.0
-            stop = min(attempts_cap, next_index + math.ceil(1.05 * missing / max(rate, 0.25)))
-            work = [
-                (env, oracle, s, min(s + CHUNK_EPISODES, stop), seed, subtasks_per_episode, tuple(cameras),
-                 image_size, codec, action_noise)
-                for s in range(next_index, stop, CHUNK_EPISODES)
-            ]
-            next_index = stop
-            bar.total += sum(w[3] - w[2] for w in work)
-            bar.refresh()
-            results = pool.imap_unordered(_run_chunk, work) if pool else map(_run_chunk, work)
-            for chunk in results:
-                for r in chunk:
-                    done[r.episode] = r
-                    failed += r.failed is not None
-                bar.update(len(chunk))
-                bar.set_postfix(failed_subtasks=failed)
+        done = collect_until(
+            [None], episodes, cap, CHUNK_EPISODES,
+            lambda _, start, stop: (env, oracle, start, stop, seed, subtasks_per_episode, tuple(cameras),
+                                    image_size, codec, action_noise),
+            _run_chunk, lambda r: (None, r.episode), lambda r: bool(r.segments),
+            lambda _, have, tried: f"only {have} of {tried} OGBench {env} chains had a successful first subtask; "
+                                   f"need {episodes}",
+            pool, bar, count_failures)
     finally:
         bar.close()
         if pool is not None:
@@ -259,10 +241,7 @@ def collect_chains(
             pool.join()
         else:
             _clear_caches()  # don't keep MuJoCo envs or GL contexts alive in a caller's process
-    ordered = [done[i] for i in sorted(done)]
-    keep = [r for r in ordered if r.segments][:episodes]
-    last = keep[-1].episode
-    return keep, [r for r in ordered if r.episode <= last]
+    return first_kept(done[None], episodes, lambda r: bool(r.segments))
 
 
 def _episodes(kept: list[ChainRollout], dataset: str, oracle: str, codec: str = codecs.DEFAULT_CODEC,
@@ -373,9 +352,7 @@ def generate_ogbench(
     start = time.perf_counter()
     kept, attempted = collect_chains(episodes, env, seed, subtasks_per_episode, workers, oracle, progress,
                                      tuple(cameras), image_size, codec, action_noise)
-    provenance = {
-        "generator": "data_tools.ogbench_gen",
-        "dit_policy_version": dit_policy.__version__,
+    provenance = collect.provenance("data_tools.ogbench_gen", **{
         "ogbench_version": importlib.metadata.version("ogbench"),
         "mujoco_version": importlib.metadata.version("mujoco"),
         "env": f"{env}-v0",
@@ -388,9 +365,7 @@ def generate_ogbench(
         "max_subtask_steps": oracle_mod.MAX_SUBTASK_STEPS,
         "failure_policy": "episodes end before their first failed subtask; empty ones are dropped",
         **_summary(attempted, kept, time.perf_counter() - start),
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "command": list(sys.argv),
-    }
+    })
     embodiment = og.embodiment(state_layout)
     if cameras:
         provenance["render"] = render_provenance(
@@ -443,24 +418,16 @@ def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
 
 def run(args: Any) -> int:
     """`dit-data generate ogbench ...`: generate, then print one summary line."""
-    start = time.perf_counter()
-    try:
-        manifest = generate_ogbench(
-            args.out, env=args.env, episodes=args.episodes, workers=args.workers, seed=args.seed,
-            subtasks_per_episode=args.subtasks_per_episode, episodes_per_shard=args.episodes_per_shard,
-            overwrite=args.overwrite, progress=not args.no_progress, oracle=args.oracle, cameras=args.cameras,
-            image_size=args.image_size, codec=args.codec, state_layout=args.state, action_noise=args.action_noise,
-        )
-    except GenerationError as e:
-        raise SystemExit(f"dit-data: error: {e}") from None
-    prov = manifest["provenance"]
-    print(
-        f"wrote {manifest['num_episodes']} episodes ({manifest['num_frames']} frames; "
-        f"{sum(prov['subtask_failures'].values())} failed subtasks: {prov['episodes_truncated']} episodes "
-        f"truncated, {prov['episodes_dropped']} dropped) in {len(manifest['shards'])} shards to {args.out} "
-        f"in {time.perf_counter() - start:.1f} s ({prov['env_steps_per_second_per_worker']} steps/s/worker)"
-    )
-    return 0
+
+    def summary(prov: dict) -> str:
+        return (f"{sum(prov['subtask_failures'].values())} failed subtasks: {prov['episodes_truncated']} episodes "
+                f"truncated, {prov['episodes_dropped']} dropped; {prov['env_steps_per_second_per_worker']} "
+                f"steps/s/worker")
+
+    return collect.run_cli(
+        args, generate_ogbench, summary, env=args.env, episodes=args.episodes, workers=args.workers,
+        seed=args.seed, subtasks_per_episode=args.subtasks_per_episode, episodes_per_shard=args.episodes_per_shard,
+        oracle=args.oracle, state_layout=args.state, action_noise=args.action_noise)
 
 
 def from_config(root: str | Path, gen: Any) -> dict:

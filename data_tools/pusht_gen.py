@@ -19,20 +19,18 @@ before each action, frame t shows state t) at --image-size (96 for Diffusion Pol
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Iterator
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-import dit_policy
+from data_tools import collect
+from data_tools.collect import collect_until, first_kept
 from data_tools.shards import Episode, camera_entries, check_output_dir, worker_pool, write_dataset
 from dit_policy.data import codecs
 from dit_policy.envs import pusht_env as pe
-from dit_policy.errors import GenerationError
 
 NAME = "pusht"
 HELP = "PushT push-planner expert (gym-pusht; state, optional top camera)"
@@ -103,47 +101,43 @@ def generate_pusht(out_dir: str | Path, episodes: int = 200, workers: int = 2, s
     check_output_dir(out_dir, overwrite)
     cap = min(2 * episodes + 50, pe.TRAIN_SEEDS_PER_SLOT)
     start_time = time.perf_counter()
-    kept: list[dict] = []
-    failed: list[int] = []
+    failed_count = 0
+
+    def count_failures(chunk: list[dict]) -> None:
+        nonlocal failed_count
+        failed_count += sum(r["success_step"] is None for r in chunk)
+        bar.set_postfix(failed=failed_count)
+
+    succeeded = lambda r: r["success_step"] is not None  # noqa: E731
     pool = worker_pool(workers, ["data_tools.pusht_gen"]) if workers > 1 else None
     try:
-        work = [(seed, s, min(_CHUNK, cap - s), state, extra_steps, tuple(cameras), image_size, codec)
-                for s in range(0, cap, _CHUNK)]
-        results = pool.imap(_run_chunk, work) if pool else map(_run_chunk, work)
-        with tqdm(total=episodes, desc="pusht demos", unit="ep", disable=not progress) as bar:
-            for chunk in results:
-                for r in chunk:
-                    if len(kept) >= episodes:
-                        break
-                    if r["success_step"] is None:
-                        failed.append(r["seed"])
-                    else:
-                        kept.append(r)
-                        bar.update(1)
-                bar.set_postfix(failed=len(failed))
-                if len(kept) >= episodes:
-                    break
+        with tqdm(total=0, desc="pusht demos", unit="ep", disable=not progress) as bar:
+            done = collect_until(
+                [None], episodes, cap, _CHUNK,
+                lambda _, start, stop: (seed, start, stop - start, state, extra_steps, tuple(cameras), image_size,
+                                        codec),
+                _run_chunk, lambda r: (None, r["attempt"]), succeeded,
+                lambda _, have, tried: f"the PushT expert succeeded only {have} times in {tried} attempts; "
+                                       f"need {episodes}",
+                pool, bar, count_failures)
     finally:
         if pool is not None:
             pool.terminate()
             pool.join()
-    if len(kept) < episodes:
-        raise GenerationError(f"the PushT expert succeeded only {len(kept)} times in {cap} attempts; need {episodes}")
+    kept, tried = first_kept(done[None], episodes, succeeded)
+    failed = [r["seed"] for r in tried if not succeeded(r)]
     routes = [r["route"] for r in kept]
     embodiment = pe.embodiment(state)
     if cameras:
         embodiment["cameras"] = camera_entries(cameras, image_size, codec)
     train, heldout = get_suite(INSTRUCTION_SUITE).instructions(pe.TASK)
-    provenance = {
-        "generator": "data_tools.pusht_gen", "dit_policy_version": dit_policy.__version__,
-        "state": state, "seed": seed, "episodes": episodes, "extra_steps": extra_steps, "max_episode_steps": pe.MAX_STEPS,
+    provenance = collect.provenance(
+        "data_tools.pusht_gen", **{"state": state, "seed": seed, "episodes": episodes, "extra_steps": extra_steps, "max_episode_steps": pe.MAX_STEPS,
         "demo_starts": f"gym-pusht reset seeds [{pe.episode_seed('train', seed, 0)}, ...) (eval: >= {pe.EVAL_SEED_BASE})",
         "failed_episodes": {pe.TASK: len(failed)}, "failed_seeds": failed,
         "routes": {lab: routes.count(lab) for lab in pe.ROUTE_LABELS}, "route_entropy": pe.route_entropy(routes),
         "mean_length": float(np.mean([len(r["state"]) for r in kept])),
-        "generation_s": round(time.perf_counter() - start_time, 1), "workers": workers,
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"), "command": list(sys.argv),
-    }
+        "generation_s": round(time.perf_counter() - start_time, 1), "workers": workers})
     if cameras:
         provenance["render"] = {"renderer": "gym-pusht pygame drawing (PushTRenderer)", "codec_opts":
                                 codecs.DEFAULT_OPTS[codec]}
@@ -175,19 +169,12 @@ def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
 
 def run(args: Any) -> int:
     """`dit-data generate pusht ...`: generate, then print one summary line."""
-    try:
-        manifest = generate_pusht(args.out, episodes=args.episodes, workers=args.workers, seed=args.seed,
-                                  state=args.state, extra_steps=args.extra_steps, cameras=args.cameras,
-                                  image_size=args.image_size, codec=args.codec,
-                                  episodes_per_shard=args.episodes_per_shard, overwrite=args.overwrite,
-                                  progress=not args.no_progress)
-    except GenerationError as e:
-        raise SystemExit(f"dit-data: error: {e}") from None
-    prov = manifest["provenance"]
-    print(f"wrote {manifest['num_episodes']} episodes ({manifest['num_frames']} frames, "
-          f"{prov['failed_episodes'][pe.TASK]} failed rollouts dropped; routes {prov['routes']}, entropy "
-          f"{prov['route_entropy']:.2f}) in {len(manifest['shards'])} shards to {args.out} in {prov['generation_s']} s")
-    return 0
+    return collect.run_cli(
+        args, generate_pusht,
+        lambda prov: f"{prov['failed_episodes'][pe.TASK]} failed rollouts dropped; routes {prov['routes']}, "
+                     f"entropy {prov['route_entropy']:.2f}",
+        episodes=args.episodes, workers=args.workers, seed=args.seed, state=args.state,
+        extra_steps=args.extra_steps, episodes_per_shard=args.episodes_per_shard)
 
 
 def from_config(root: str | Path, gen: Any) -> dict:
