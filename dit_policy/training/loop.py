@@ -1,8 +1,9 @@
 """The one training loop, as small functions, on Accelerate (DDP/FSDP, mixed precision, accumulation).
 
-train(cfg):  run dir + resolved config.yaml (before step 0) → dataset (generated if the config says so)
-             → policy, AdamW, warmup+cosine schedule, EMA → stream → loop of update_policy → atomic
-             checkpoints → optional evaluation of the final EMA weights.
+train(cfg), in named steps: check_eval → make_accelerator → prepare_run_dir (resolved config.yaml before
+step 0) → ensure_datasets (generated if the config says so) → build_policy → prepare_training (AdamW,
+warmup + cosine, EMA) → restore (resume) → open_batches (stream, loader, rephraser) → run_steps (train_step
+= update_policy per micro-batch; logs; save_step = atomic checkpoints) → evaluate_run (the final EMA weights).
 """
 
 from __future__ import annotations
@@ -244,134 +245,18 @@ def train(cfg: Config) -> dict:
     run_dir = prepare_run_dir(cfg, accelerator)
     roots, manifests, weights = ensure_datasets(cfg, accelerator)
     t_data = time.time()
-    specs, normalizers = embodiments_and_normalizers(manifests, cfg.data.state_norm, cfg.data.action_norm)
-    cameras = served_cameras(manifests, cfg.policy.vision.cameras)  # robot -> its subset of the policy's cameras
-
     set_seed(cfg.train.seed)  # identical init on every rank
     resume_ckpt = latest_checkpoint(run_dir) if cfg.resume else None
-    if cfg.init_from:  # a pretrained trunk (+ old robots), new robots' adapters, cfg.finetune.mode applied
-        from dit_policy.models.finetune import build_finetune_policy, param_groups
-
-        policy = build_finetune_policy(cfg, specs, normalizers, run_dir, resume_ckpt, accelerator.is_main_process,
-                                       embodiment_cameras=cameras)
-        normalizers = policy.normalizers  # the checkpoint's robots keep their stats
-    else:
-        policy = Policy(cfg.policy, specs, normalizers, embodiment_cameras=cameras)
-    if cfg.train.compile and hasattr(policy, "trunk"):
-        policy.trunk.compile()
-    if cfg.init_from:  # loaded tensors may train slower than fresh ones (finetune.pretrained_lr_scale)
-        params = param_groups(policy, cfg.train.lr, cfg.finetune.pretrained_lr_scale)
-    else:
-        params = [p for p in policy.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
-                                  betas=(0.9, 0.95))
-    scheduler = LambdaLR(optimizer, lr_lambda(cfg.train.warmup_steps, cfg.train.steps, cfg.train.min_lr_ratio))
-    policy, optimizer = accelerator.prepare(policy, optimizer)
-    raw = accelerator.unwrap_model(policy)
-    policy_names = list(raw.embodiment_names)  # embodiment_id order (a fine-tune puts the checkpoint's first)
-    ema = None
-    if cfg.train.ema_decay > 0:
-        ema = ShardedEMA(raw.parameters(), decay=cfg.train.ema_decay, use_ema_warmup=True, power=2 / 3)
-        ema.to(accelerator.device)
-    state = TrainState(policy, optimizer, scheduler, ema)
-
-    start_step, resumed = 0, None
-    if cfg.resume:
-        if resume_ckpt is not None:
-            resumed = load_checkpoint(accelerator, resume_ckpt, state)
-            start_step = resumed["step"]
-            if accelerator.is_main_process:  # a kill between the rename and `last` left it one behind
-                point_last(resume_ckpt)
-            accelerator.print(f"Resumed from {resume_ckpt} at step {start_step}")
-        else:
-            accelerator.print(f"resume=true but {run_dir} has no intact checkpoint yet: starting from step 0")
-    if resumed is None:  # per-rank noise streams; a resumed run continues the restored RNG state instead
-        set_seed(cfg.train.seed, device_specific=True)
-    elif not resumed["rng_restored"]:  # another world size: no saved generator belongs to this rank
-        set_seed(cfg.train.seed + start_step, device_specific=True)
-        accelerator.print(f"world size {resumed.get('world_size')} -> {accelerator.num_processes}: the ranks' "
-                          f"noise generators are re-seeded (seed + step {start_step})")
-
-    from dit_policy.data.features import open_features
-
-    features = open_features(cfg, raw, roots, manifests)  # cached frozen-encoder tokens (data.features)
-    stream = build_stream(roots, manifests, weights, cfg.data.balance, normalizers, policy_names,
-                          cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size,
-                          cfg.data.shuffle_buffer, seed=cfg.train.seed, cameras=cfg.policy.vision.cameras,
-                          augment=cfg.data.augment, features=features, order=cfg.data.order,
-                          max_corrupt_fraction=cfg.data.max_corrupt_fraction, cache_dir=cfg.data.cache_dir,
-                          start_weight=cfg.data.segment_start_weight)
-    rephrase = make_rephraser(cfg, accelerator.print)
-    position = resume_position(resumed, stream, accelerator.num_processes, cfg.train.grad_accum, accelerator.print)
-    batches = iter(make_loader(stream, cfg.data.num_workers, seed=cfg.train.seed))
+    policy = build_policy(cfg, manifests, run_dir, resume_ckpt, accelerator)
+    state = prepare_training(cfg, policy, accelerator)
+    start_step, resumed = restore(cfg, accelerator, run_dir, resume_ckpt, state)
+    raw = accelerator.unwrap_model(state.model)
+    batches, position, rephrase = open_batches(cfg, accelerator, raw, roots, manifests, weights, resumed)
     init_logger(cfg, accelerator, run_dir)
-
-    def inference_weights() -> dict | None:
-        """The full weights model.safetensors holds (the EMA's when on); None = raw's own state dict.
-        Under FSDP a collective (shards gathered), so every rank computes it before save_checkpoint."""
-        if ema is None and not accelerator.is_fsdp2:
-            return None
-        if ema is not None:
-            ema.store(raw.parameters())
-            ema.copy_to(raw.parameters())
-        sd = full_state_dict(raw)
-        if ema is not None:
-            ema.restore(raw.parameters())
-        return sd
-
-    samples_per_step = cfg.train.batch_size * cfg.train.grad_accum * accelerator.num_processes
     end_step = cfg.train.steps if cfg.train.stop_at is None else min(cfg.train.steps, cfg.train.stop_at)
-    # updated by hand, not iterated: a generator's finalizer runs while an error unwinds the loop, and
-    # torch's SIGCHLD handler firing inside it would print a traceback no one can catch (workers.py)
-    bar = tqdm(initial=start_step, total=cfg.train.steps,
-               disable=not accelerator.is_main_process, desc="train", dynamic_ncols=True)
-    moe_acc, moe_window, moe_last = {}, None, start_step  # MoE usage since the last log; last window's figures
-    policy.train()
-    rank = accelerator.process_index
-    step = start_step
-    with bar, guard(batches, lambda: step, keep=(TrainingError,)):  # a dead worker: one line, wherever it shows
-        for _ in range(position):  # the per-part stream replays its batches up to the saved step
-            next(batches)
-        t_loop, last_log, metrics = time.time(), time.time(), {}
-        for step in range(start_step, end_step):
-            micro = [to_device(rephrased(next_batch(batches, step), rephrase, cfg.train.seed, step, k, rank),
-                               accelerator.device) for k in range(cfg.train.grad_accum)]
-            norm = step_loss_norm(raw, micro, accelerator)  # the whole step's count: one big batch's mean
-            for batch in micro:
-                batch["loss_norm"] = norm
-                if faults.point(f"batch_{step}", rank) == "nan":
-                    batch["obs"]["state"][0, -1, 0] = float("nan")
-                try:
-                    metrics = update_policy(policy, batch, optimizer, scheduler, accelerator, cfg.train.grad_clip)
-                except TrainingError as err:
-                    keys = batch.get("key", [])
-                    shown = ", ".join(keys[:8]) + (f" (+{len(keys) - 8} more)" if len(keys) > 8 else "")
-                    raise TrainingError(f"{err} at step {step}; batch keys: {shown or '?'}") from None
-                accumulate_moe(moe_acc, metrics)
-            if ema is not None:
-                ema.step(raw.parameters())
-            done = step + 1
-            faults.point(f"step_{done}", rank)
-            if done % cfg.train.log_every == 0 or done == cfg.train.steps:
-                now = time.time()
-                sps = samples_per_step * cfg.train.log_every / max(now - last_log, 1e-9)
-                last_log = now
-                logs = {"train/loss": float(metrics["loss"]), "train/lr": scheduler.get_last_lr()[0],
-                        "train/samples_per_s": sps, "data/corrupt_samples": int(batch["corrupt"])}
-                if "grad_norm" in metrics:
-                    logs["train/grad_norm"] = float(metrics["grad_norm"])
-                if moe_acc:  # all ranks reach this together (same steps), as reduce_moe's all-reduce needs
-                    moe_window = reduce_moe(moe_acc, accelerator) | {"window_steps": done - moe_last}
-                    moe_acc, moe_last = {}, done
-                    logs |= moe_logs(moe_window)
-                bar.set_postfix(loss=f"{logs['train/loss']:.4f}", lr=f"{logs['train/lr']:.1e}", sps=f"{sps:.0f}")
-                accelerator.log(logs, step=done)
-            if done % cfg.train.ckpt_every == 0 or done == end_step:
-                sd = inference_weights() if accelerator.is_fsdp2 or accelerator.is_main_process else None
-                save_checkpoint(accelerator, run_dir, done, lambda path, sd=sd: raw.save_pretrained(path, state_dict=sd),
-                                state, keep=cfg.train.keep_checkpoints,
-                                trainer=trainer_record(cfg, accelerator.num_processes, done))
-            bar.update(1)
+    t_loop = time.time()
+    metrics, moe_window = run_steps(cfg, accelerator, state, batches, position, rephrase, run_dir, start_step,
+                                    end_step)
     t_train = time.time()
     summary = {"run_dir": str(run_dir), "steps": cfg.train.steps, "start_step": start_step, "end_step": end_step,
                "num_processes": accelerator.num_processes, "mixed_precision": accelerator.mixed_precision,
@@ -388,6 +273,179 @@ def train(cfg: Config) -> dict:
         (run_dir / "summary.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "report"},
                                                          indent=1))
     return summary
+
+
+def build_policy(cfg: Config, manifests: list[dict], run_dir: Path, resume_ckpt: Path | None,
+                 accelerator: Accelerator) -> Policy:
+    """The policy the run trains: fresh, or (init_from) a pretrained trunk and old robots with new robots'
+    adapters and cfg.finetune.mode applied; `policy.trunk.compile()` with train.compile."""
+    specs, normalizers = embodiments_and_normalizers(manifests, cfg.data.state_norm, cfg.data.action_norm)
+    cameras = served_cameras(manifests, cfg.policy.vision.cameras)  # robot -> its subset of the policy's cameras
+    if cfg.init_from:  # the checkpoint's robots keep their stats (policy.normalizers)
+        from dit_policy.models.finetune import build_finetune_policy
+
+        policy = build_finetune_policy(cfg, specs, normalizers, run_dir, resume_ckpt, accelerator.is_main_process,
+                                       embodiment_cameras=cameras)
+    else:
+        policy = Policy(cfg.policy, specs, normalizers, embodiment_cameras=cameras)
+    if cfg.train.compile and hasattr(policy, "trunk"):
+        policy.trunk.compile()
+    return policy
+
+
+def prepare_training(cfg: Config, policy: Policy, accelerator: Accelerator) -> TrainState:
+    """AdamW (two lr groups for a fine-tune: finetune.pretrained_lr_scale), the warmup + cosine schedule, the
+    accelerate-prepared model and optimizer, and the EMA of the raw weights."""
+    if cfg.init_from:  # loaded tensors may train slower than fresh ones
+        from dit_policy.models.finetune import param_groups
+
+        params = param_groups(policy, cfg.train.lr, cfg.finetune.pretrained_lr_scale)
+    else:
+        params = [p for p in policy.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
+                                  betas=(0.9, 0.95))
+    scheduler = LambdaLR(optimizer, lr_lambda(cfg.train.warmup_steps, cfg.train.steps, cfg.train.min_lr_ratio))
+    model, optimizer = accelerator.prepare(policy, optimizer)
+    ema = None
+    if cfg.train.ema_decay > 0:
+        ema = ShardedEMA(accelerator.unwrap_model(model).parameters(), decay=cfg.train.ema_decay,
+                         use_ema_warmup=True, power=2 / 3)
+        ema.to(accelerator.device)
+    return TrainState(model, optimizer, scheduler, ema)
+
+
+def restore(cfg: Config, accelerator: Accelerator, run_dir: Path, resume_ckpt: Path | None,
+            state: TrainState) -> tuple[int, dict | None]:
+    """(start step, the resumed checkpoint's record or None): `state` loaded from `resume_ckpt` when resuming,
+    and the ranks' noise generators seeded (restored with the checkpoint when the world size matches)."""
+    start_step, resumed = 0, None
+    if cfg.resume:
+        if resume_ckpt is not None:
+            resumed = load_checkpoint(accelerator, resume_ckpt, state)
+            start_step = resumed["step"]
+            if accelerator.is_main_process:  # a kill between the rename and `last` left it one behind
+                point_last(resume_ckpt)
+            accelerator.print(f"Resumed from {resume_ckpt} at step {start_step}")
+        else:
+            accelerator.print(f"resume=true but {run_dir} has no intact checkpoint yet: starting from step 0")
+    if resumed is None:  # per-rank noise streams; a resumed run continues the restored RNG state instead
+        set_seed(cfg.train.seed, device_specific=True)
+    elif not resumed["rng_restored"]:  # another world size: no saved generator belongs to this rank
+        set_seed(cfg.train.seed + start_step, device_specific=True)
+        accelerator.print(f"world size {resumed.get('world_size')} -> {accelerator.num_processes}: the ranks' "
+                          f"noise generators are re-seeded (seed + step {start_step})")
+    return start_step, resumed
+
+
+def open_batches(cfg: Config, accelerator: Accelerator, raw: Policy, roots: list, manifests: list[dict],
+                 weights: list[float], resumed: dict | None):
+    """(batch iterator, batches to skip to the resumed position, the instruction rephraser or None): the
+    sharded window stream of every dataset (cached frozen-encoder tokens with data.features) behind the
+    DataLoader's workers."""
+    from dit_policy.data.features import open_features
+
+    features = open_features(cfg, raw, roots, manifests)
+    stream = build_stream(roots, manifests, weights, cfg.data.balance, raw.normalizers, list(raw.embodiment_names),
+                          cfg.policy.obs_horizon, cfg.policy.action_horizon, cfg.train.batch_size,
+                          cfg.data.shuffle_buffer, seed=cfg.train.seed, cameras=cfg.policy.vision.cameras,
+                          augment=cfg.data.augment, features=features, order=cfg.data.order,
+                          max_corrupt_fraction=cfg.data.max_corrupt_fraction, cache_dir=cfg.data.cache_dir,
+                          start_weight=cfg.data.segment_start_weight)
+    rephrase = make_rephraser(cfg, accelerator.print)
+    position = resume_position(resumed, stream, accelerator.num_processes, cfg.train.grad_accum, accelerator.print)
+    return iter(make_loader(stream, cfg.data.num_workers, seed=cfg.train.seed)), position, rephrase
+
+
+def run_steps(cfg: Config, accelerator: Accelerator, state: TrainState, batches, position: int, rephrase,
+              run_dir: Path, start_step: int, end_step: int) -> tuple[dict, dict | None]:
+    """Optimizer steps start_step .. end_step - 1, each: train_step, EMA, log (every train.log_every) and
+    checkpoint (every train.ckpt_every, and at the end). Returns (the last step's metrics, the last logging
+    window's MoE usage or None)."""
+    raw = accelerator.unwrap_model(state.model)
+    samples_per_step = cfg.train.batch_size * cfg.train.grad_accum * accelerator.num_processes
+    # updated by hand, not iterated: a generator's finalizer runs while an error unwinds the loop, and
+    # torch's SIGCHLD handler firing inside it would print a traceback no one can catch (workers.py)
+    bar = tqdm(initial=start_step, total=cfg.train.steps,
+               disable=not accelerator.is_main_process, desc="train", dynamic_ncols=True)
+    moe_acc, moe_window, moe_last = {}, None, start_step  # MoE usage since the last log; last window's figures
+    state.model.train()
+    rank = accelerator.process_index
+    step = start_step
+    with bar, guard(batches, lambda: step, keep=(TrainingError,)):  # a dead worker: one line, wherever it shows
+        for _ in range(position):  # the per-part stream replays its batches up to the saved step
+            next(batches)
+        last_log, metrics = time.time(), {}
+        for step in range(start_step, end_step):
+            metrics, batch = train_step(cfg, accelerator, state, batches, rephrase, step, moe_acc)
+            if state.ema is not None:
+                state.ema.step(raw.parameters())
+            done = step + 1
+            faults.point(f"step_{done}", rank)
+            if done % cfg.train.log_every == 0 or done == cfg.train.steps:
+                now = time.time()
+                sps = samples_per_step * cfg.train.log_every / max(now - last_log, 1e-9)
+                last_log = now
+                logs = {"train/loss": float(metrics["loss"]), "train/lr": state.scheduler.get_last_lr()[0],
+                        "train/samples_per_s": sps, "data/corrupt_samples": int(batch["corrupt"])}
+                if "grad_norm" in metrics:
+                    logs["train/grad_norm"] = float(metrics["grad_norm"])
+                if moe_acc:  # all ranks reach this together (same steps), as reduce_moe's all-reduce needs
+                    moe_window = reduce_moe(moe_acc, accelerator) | {"window_steps": done - moe_last}
+                    moe_acc, moe_last = {}, done
+                    logs |= moe_logs(moe_window)
+                bar.set_postfix(loss=f"{logs['train/loss']:.4f}", lr=f"{logs['train/lr']:.1e}", sps=f"{sps:.0f}")
+                accelerator.log(logs, step=done)
+            if done % cfg.train.ckpt_every == 0 or done == end_step:
+                save_step(cfg, accelerator, state, run_dir, done)
+            bar.update(1)
+    return metrics, moe_window
+
+
+def train_step(cfg: Config, accelerator: Accelerator, state: TrainState, batches, rephrase, step: int,
+               moe_acc: dict) -> tuple[dict, dict]:
+    """One optimizer step over train.grad_accum micro-batches (their loss normalised as one big batch's);
+    MoE usage accumulates into `moe_acc`. Returns (the last micro-batch's metrics, that batch)."""
+    raw, rank = accelerator.unwrap_model(state.model), accelerator.process_index
+    micro = [to_device(rephrased(next_batch(batches, step), rephrase, cfg.train.seed, step, k, rank),
+                       accelerator.device) for k in range(cfg.train.grad_accum)]
+    norm = step_loss_norm(raw, micro, accelerator)  # the whole step's count: one big batch's mean
+    for batch in micro:
+        batch["loss_norm"] = norm
+        if faults.point(f"batch_{step}", rank) == "nan":
+            batch["obs"]["state"][0, -1, 0] = float("nan")
+        try:
+            metrics = update_policy(state.model, batch, state.optimizer, state.scheduler, accelerator,
+                                    cfg.train.grad_clip)
+        except TrainingError as err:
+            keys = batch.get("key", [])
+            shown = ", ".join(keys[:8]) + (f" (+{len(keys) - 8} more)" if len(keys) > 8 else "")
+            raise TrainingError(f"{err} at step {step}; batch keys: {shown or '?'}") from None
+        accumulate_moe(moe_acc, metrics)
+    return metrics, batch
+
+
+def save_step(cfg: Config, accelerator: Accelerator, state: TrainState, run_dir: Path, done: int) -> None:
+    """Checkpoint step `done` atomically: the inference weights (the EMA's when on; gathered under FSDP, a
+    collective every rank joins) as model.safetensors, plus the training state for resume."""
+    raw = accelerator.unwrap_model(state.model)
+    sd = inference_weights(raw, state.ema, accelerator) if accelerator.is_fsdp2 or accelerator.is_main_process \
+        else None
+    save_checkpoint(accelerator, run_dir, done, lambda path, sd=sd: raw.save_pretrained(path, state_dict=sd),
+                    state, keep=cfg.train.keep_checkpoints, trainer=trainer_record(cfg, accelerator.num_processes, done))
+
+
+def inference_weights(raw: Policy, ema, accelerator: Accelerator) -> dict | None:
+    """The full weights model.safetensors holds (the EMA's when on); None = raw's own state dict.
+    Under FSDP a collective (shards gathered), so every rank computes it before save_checkpoint."""
+    if ema is None and not accelerator.is_fsdp2:
+        return None
+    if ema is not None:
+        ema.store(raw.parameters())
+        ema.copy_to(raw.parameters())
+    sd = full_state_dict(raw)
+    if ema is not None:
+        ema.restore(raw.parameters())
+    return sd
 
 
 def trainer_record(cfg: Config, world_size: int, step: int) -> dict:
