@@ -1,4 +1,4 @@
-# FSDP2 on one CPU machine, 2 processes (gloo): the CI check of the FSDP path (tests/test_scale.py).
+# FSDP2 on one CPU machine, 2 processes (gloo): the CI check of the FSDP path (tests/training/test_scale.py).
 # accelerate itself turns FSDP on a CPU into plain DDP (its FSDP switch only fires on an accelerator device),
 # so dit_policy.training.loop.make_accelerator re-applies it (see docs/ARCHITECTURE.md, "Scale-out").
 compute_environment: LOCAL_MACHINE

@@ -1,4 +1,4 @@
-"""Launched by tests/test_training.py under `accelerate launch` (a helper script, not a test module).
+"""Launched by tests/training/test_training.py under `accelerate launch` (a helper script, not a test module).
 
     python -m tests.ddp_probe train --config C [key=value ...]
         the real `train.py` entry (`dit_policy.training.cli.main`), then every rank writes its final unwrapped

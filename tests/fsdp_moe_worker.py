@@ -1,4 +1,4 @@
-"""torchrun worker of tests/test_moe.py: FSDP2 with DiTBlock as the wrap unit, on a noise-routed MoE policy.
+"""torchrun worker of tests/models/test_moe.py: FSDP2 with DiTBlock as the wrap unit, on a noise-routed MoE policy.
 
 Each rank trains 2 SGD steps on its own batch (so the ranks route to different experts); rank 0 checks the
 sharded model against one unsharded copy that averages the ranks' gradients, and prints JSON.
@@ -14,8 +14,8 @@ import torch.distributed as dist
 from torch.distributed.fsdp import fully_shard
 
 from dit_policy.models.dit import DiTBlock
-from tests.test_models import _batch, _perturb
-from tests.test_moe import _moe_policy
+from tests.models.test_models import _batch, _perturb
+from tests.models.test_moe import _moe_policy
 
 
 def main() -> None:

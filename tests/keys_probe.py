@@ -1,4 +1,4 @@
-"""Launched by tests/test_faults.py (also under `accelerate launch`; a helper script, not a test module).
+"""Launched by tests/training/test_faults.py (also under `accelerate launch`; a helper script, not a test module).
 
     python -m tests.keys_probe --config C [key=value ...]
         the real `train.py` entry; every rank records the window keys of each batch it trained on and writes

@@ -1,4 +1,4 @@
-"""Launched by tests/test_scale.py under `accelerate launch` (a helper script, not a test module).
+"""Launched by tests/training/test_scale.py under `accelerate launch` (a helper script, not a test module).
 
     python -m tests.scale_probe --config C [key=value ...]
 

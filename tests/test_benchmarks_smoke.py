@@ -281,7 +281,7 @@ def test_scene_diagnosis_benchmark(tmp_path):
     from dit_policy.data.normalize import Normalizer
     from dit_policy.envs import ogbench_env as og
     from dit_policy.models.policy import Policy
-    from tests.test_eval_ogbench import _stats
+    from tests.eval.test_eval_ogbench import _stats
 
     data = tmp_path / "scene"
     generate_ogbench(data, episodes=2, workers=1, seed=0, subtasks_per_episode=3, progress=False)

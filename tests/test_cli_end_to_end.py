@@ -62,7 +62,7 @@ def test_dit_eval_on_a_checkpoint_writes_the_report(checkpoint, tmp_path):
 
 # ---- dit-data convert ----------------------------------------------------------------------------------------
 def test_convert_hdf5_through_the_cli(tmp_path):
-    from tests.test_convert_hdf5 import write_robomimic
+    from tests.data_tools.test_convert_hdf5 import write_robomimic
 
     src, out = tmp_path / "image.hdf5", tmp_path / "out"
     arrays = write_robomimic(src, {"demo_0": 5, "demo_1": 3, "demo_2": 4})
@@ -94,7 +94,7 @@ def _smooth_frames(n: int, h: int, w: int) -> np.ndarray:
 
 
 def test_convert_zarr_through_the_cli_with_the_default_h264_codec(tmp_path, capsys):
-    from tests.test_convert_zarr import ENDS, write_replay
+    from tests.data_tools.test_convert_zarr import ENDS, write_replay
 
     src, out = tmp_path / "pusht_replay.zarr", tmp_path / "out"
     frames = _smooth_frames(ENDS[-1], 16, 12)
@@ -115,7 +115,7 @@ def test_convert_zarr_through_the_cli_with_the_default_h264_codec(tmp_path, caps
 
 
 def test_convert_calvin_through_the_cli(tmp_path, capsys):
-    from tests.test_convert_calvin import RECORDINGS, TEXTS, write_calvin
+    from tests.data_tools.test_convert_calvin import RECORDINGS, TEXTS, write_calvin
 
     src, out = tmp_path / "task_D_D" / "training", tmp_path / "out"
     arrays = write_calvin(src)

@@ -17,7 +17,7 @@ from dit_policy.models.policy import Policy
 from dit_policy.training.checkpoint import latest_checkpoint
 from dit_policy.training.loop import train
 from tests.conftest import REPO
-from tests.test_models import A, _batch, _obs, _perturb, _policy
+from tests.models.test_models import A, _batch, _obs, _perturb, _policy
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 DEBUG = REPO / "configs" / "debug.yaml"

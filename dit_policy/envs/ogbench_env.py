@@ -422,7 +422,7 @@ def set_subtask_target(env, subtask: str, rng: np.random.Generator) -> dict:
 
 # task_id -> (OGBench task name, what the goal asks, our subtask chain from the task's initial scene).
 # Every chain was checked by driving our oracles from the task's initial state and scoring the final state
-# with OGBench's own success rule (all objects within tolerance of the goal), see tests/test_ogbench.py.
+# with OGBench's own success rule (all objects within tolerance of the goal), see tests/envs/test_ogbench.py.
 EVAL_TASKS: dict[int, tuple[str, str, tuple[str, ...] | None]] = {
     1: (
         "task1_open",

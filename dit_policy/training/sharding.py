@@ -23,7 +23,7 @@ def enable_cpu_fsdp(accelerator: Accelerator) -> None:
 
     accelerate 1.16 switches to FSDP only when its process group sits on an accelerator device; with cpu=True it
     builds a gloo MULTI_CPU state, drops the FSDP plugin, and `prepare` then wraps the model in DDP: an FSDP
-    launch silently trains as DDP (measured; tests/test_scale.py asserts the DTensor parameters). FSDP2 runs on
+    launch silently trains as DDP (measured; tests/training/test_scale.py asserts the DTensor parameters). FSDP2 runs on
     gloo, so this puts the state back to FSDP with the plugin that `accelerate launch` described in its FSDP_*
     variables; `prepare`, `clip_grad_norm_`, `save_state`/`load_state` (sharded, torch.distributed.checkpoint)
     then take accelerate's own FSDP2 paths, as on GPUs."""

@@ -15,7 +15,7 @@ import torch
 from data_tools.shards import load_manifest
 from dit_policy.data.global_order import global_part, part_batches
 from dit_policy.data.mixture import build_stream, embodiments_and_normalizers
-from tests.test_mixture import _dataset
+from tests.data.test_mixture import _dataset
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,7 @@ from dit_policy.models.dit import DiT
 from dit_policy.models.moe import MoEFFN, expert_hidden, load_balancing_loss, route, router_z_loss
 from dit_policy.models.policy import Policy
 from tests.conftest import REPO
-from tests.test_models import EMB, TO, _batch, _obs, _perturb, _stats
+from tests.models.test_models import EMB, TO, _batch, _obs, _perturb, _stats
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 DEBUG = REPO / "configs" / "debug.yaml"
@@ -364,7 +364,7 @@ FT_MOE = ["policy.dit.moe.experts=4", "policy.dit.moe.top_k=2", "policy.dit.moe.
 
 
 def _ft(moe_ckpt, debug_data, tmp_path, name: str, *extra: str):
-    from tests.test_finetune import _robot
+    from tests.models.test_finetune import _robot
 
     data = tmp_path / "arm_b_7x2"  # a new robot (7-D state, 2-D action), written once per test
     data = data if data.is_dir() else _robot(tmp_path, "arm_b", 7, 2)

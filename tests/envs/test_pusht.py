@@ -14,7 +14,7 @@ pytest.importorskip("gym_pusht")
 from dit_policy.envs import pusht_env as pe  # noqa: E402
 from dit_policy.envs import pusht_expert as px  # noqa: E402
 
-REPO_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+REPO_CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
 
 def _wander(env, seed: int, steps: int, layout: str):

@@ -22,7 +22,7 @@ from dit_policy.envs import metaworld_env as mw
 
 TASKS = ["reach-v3", "drawer-close-v3"]
 EPISODES = 2
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

@@ -160,7 +160,7 @@ def test_two_processes_at_half_batch_match_one_process(debug_overrides, tmp_path
 @pytest.mark.slow
 def test_two_process_ddp_on_a_mixture_whose_batches_miss_a_robot(tmp_path):
     """A rare robot is absent from most 2-sample batches, so its adapter gets no gradient there; DDP must expect it."""
-    from tests.test_mixture import _dataset
+    from tests.data.test_mixture import _dataset
 
     a, b = _dataset(tmp_path, "arm_a", 8, 0), _dataset(tmp_path, "arm_b", 4, 1)
     proc = _run([*LAUNCH_2, "-m", "tests.ddp_probe", "train", "--config", str(DEBUG), f"run_root={tmp_path / 'runs'}",
@@ -249,7 +249,7 @@ def test_debug_with_cameras_generates_and_trains(tmp_path):
 
 
 def test_two_robot_mixture_trains_one_checkpoint(debug_data, tmp_path):
-    from tests.test_mixture import _dataset
+    from tests.data.test_mixture import _dataset
 
     other = _dataset(tmp_path, "arm_b", 6, seed=3)
     cfg = load_config(DEBUG, [f"run_root={tmp_path / 'runs'}", "name=mix", "data.generate.enabled=false",

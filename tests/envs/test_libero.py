@@ -16,7 +16,7 @@ from data_tools.convert import ConvertOptions, convert
 from data_tools.shards import read_dataset
 from dit_policy.envs import libero_env as le
 from dit_policy.eval.suites import get_suite, list_suites
-from tests.test_convert_hdf5 import write_libero
+from tests.data_tools.test_convert_hdf5 import write_libero
 
 EXTRA = "needs pip install -e '.[libero]'"
 SUITE = "libero-object"

@@ -191,7 +191,7 @@ def test_multimodal_config_loads_and_names_the_suite() -> None:
     from dit_policy.eval.expert import MultimodalExpertPolicy
     from dit_policy.eval.suites import available_suites, get_suite
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     cfg = load_config(root / "configs" / "multimodal.yaml")
     assert cfg.data.generate.enabled and cfg.data.generate.suite == "wall3"
     assert cfg.eval.suite == "metaworld-wall3" in available_suites()
