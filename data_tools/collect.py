@@ -28,7 +28,7 @@ K = TypeVar("K", bound=Hashable)
 def collect_until(keys: Sequence[K], needed: int, cap: int, chunk: int, chunk_work: Callable[[K, int, int], Any],
                   run_chunk: Callable[[Any], list[R]], index: Callable[[R], tuple[K, int]],
                   is_kept: Callable[[R], bool], shortfall: Callable[[K, int, int], str], pool: Any = None,
-                  bar: Any = None, on_chunk: Callable[[list[R]], None] | None = None) -> dict[K, list[R]]:
+                  bar: Any = None, tally: tuple[str, Callable[[R], bool]] | None = None) -> dict[K, list[R]]:
     """Every attempted rollout of each key, in index order, once each key has `needed` kept ones.
 
     Args:
@@ -43,10 +43,12 @@ def collect_until(keys: Sequence[K], needed: int, cap: int, chunk: int, chunk_wo
         is_kept: whether a rollout is kept (succeeded).
         pool: a `data_tools.shards.worker_pool` (None: run in this process).
         bar: a tqdm bar whose total grows by each round's attempts and which advances per rollout.
-        on_chunk: called with each finished chunk's rollouts (e.g. to update the bar's postfix).
+        tally: (name, predicate): the bar's postfix shows `name=` the count of rollouts so far for which
+            the predicate holds (e.g. the failures).
     """
     done: dict[K, dict[int, R]] = {k: {} for k in keys}
     next_index = dict.fromkeys(keys, 0)
+    tallied = 0
 
     def kept(key: K) -> int:
         return sum(is_kept(r) for r in done[key].values())
@@ -71,8 +73,10 @@ def collect_until(keys: Sequence[K], needed: int, cap: int, chunk: int, chunk_wo
                 done[key][i] = r
             if bar is not None:
                 bar.update(len(rollouts))
-            if on_chunk is not None:
-                on_chunk(rollouts)
+            if tally is not None:
+                tallied += sum(map(tally[1], rollouts))
+                if bar is not None:
+                    bar.set_postfix({tally[0]: tallied})
     return {k: [done[k][i] for i in sorted(done[k])] for k in keys}
 
 

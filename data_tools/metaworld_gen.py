@@ -192,13 +192,6 @@ def collect_rollouts(
     cams = tuple(cameras or ())
     first_round_chunks = len(tasks) * math.ceil(math.ceil(1.05 * episodes_per_task) / CHUNK_EPISODES)
     workers = min(workers, first_round_chunks)
-    failed = 0
-
-    def count_failures(chunk: list[Rollout]) -> None:
-        nonlocal failed
-        failed += sum(not r.success for r in chunk)
-        bar.set_postfix(failed=failed)
-
     bar = tqdm(total=0, unit="ep", desc="metaworld episodes", disable=not progress, dynamic_ncols=True)
     pool = worker_pool(workers, ["metaworld", "metaworld.policies", "data_tools.metaworld_gen"]) if workers > 1 else None
     try:
@@ -208,7 +201,7 @@ def collect_rollouts(
             _run_chunk, lambda r: (r.task, r.episode), lambda r: r.success,
             lambda task, have, tried: f"the {task} expert succeeded only {have} times in {tried} episodes; "
                                       f"need {episodes_per_task}",
-            pool, bar, count_failures)
+            pool, bar, ("failed", lambda r: not r.success))
     finally:
         bar.close()
         if pool is not None:

@@ -214,13 +214,6 @@ def collect_chains(
     """
     cap = min(MAX_EPISODE_INDEX, 3 * episodes + 20)
     workers = min(workers, math.ceil(math.ceil(1.05 * episodes) / CHUNK_EPISODES))
-    failed = 0
-
-    def count_failures(chunk: list[ChainRollout]) -> None:
-        nonlocal failed
-        failed += sum(r.failed is not None for r in chunk)
-        bar.set_postfix(failed_subtasks=failed)
-
     bar = tqdm(total=0, unit="ep", desc=f"ogbench {env} episodes", disable=not progress, dynamic_ncols=True)
     # triton before OGBench: dm_control opens EGL at import (MUJOCO_GL=egl), see ogbench_env.make_env
     preload = ["triton", "ogbench.manipspace.envs.scene_env", "data_tools.ogbench_gen"]
@@ -233,7 +226,7 @@ def collect_chains(
             _run_chunk, lambda r: (None, r.episode), lambda r: bool(r.segments),
             lambda _, have, tried: f"only {have} of {tried} OGBench {env} chains had a successful first subtask; "
                                    f"need {episodes}",
-            pool, bar, count_failures)
+            pool, bar, ("failed_subtasks", lambda r: r.failed is not None))
     finally:
         bar.close()
         if pool is not None:

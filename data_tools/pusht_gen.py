@@ -101,13 +101,6 @@ def generate_pusht(out_dir: str | Path, episodes: int = 200, workers: int = 2, s
     check_output_dir(out_dir, overwrite)
     cap = min(2 * episodes + 50, pe.TRAIN_SEEDS_PER_SLOT)
     start_time = time.perf_counter()
-    failed_count = 0
-
-    def count_failures(chunk: list[dict]) -> None:
-        nonlocal failed_count
-        failed_count += sum(r["success_step"] is None for r in chunk)
-        bar.set_postfix(failed=failed_count)
-
     succeeded = lambda r: r["success_step"] is not None  # noqa: E731
     pool = worker_pool(workers, ["data_tools.pusht_gen"]) if workers > 1 else None
     try:
@@ -119,7 +112,7 @@ def generate_pusht(out_dir: str | Path, episodes: int = 200, workers: int = 2, s
                 _run_chunk, lambda r: (None, r["attempt"]), succeeded,
                 lambda _, have, tried: f"the PushT expert succeeded only {have} times in {tried} attempts; "
                                        f"need {episodes}",
-                pool, bar, count_failures)
+                pool, bar, ("failed", lambda r: not succeeded(r)))
     finally:
         if pool is not None:
             pool.terminate()

@@ -128,6 +128,11 @@ def main_first(accelerator: Accelerator, work) -> None:
         raise error
 
 
+def eval_dir(cfg: Config) -> Path:
+    """Where the training job's evaluation writes: `eval.out_dir`, else the run's own eval/ folder."""
+    return Path(cfg.eval.out_dir) if cfg.eval.out_dir is not None else cfg.run_dir / "eval"
+
+
 def check_eval(cfg: Config) -> None:
     """Refuse an unknown `eval.suite` or `eval.tasks` before training, not after the last step."""
     if not cfg.eval.after_train:
@@ -142,7 +147,7 @@ def check_eval(cfg: Config) -> None:
         suite.resolve_tasks(cfg.eval.tasks)
     except ValueError as err:
         raise ConfigError(f"config key 'eval.tasks': {err}") from None
-    options = dataclasses.replace(cfg.eval, out_dir=cfg.eval.out_dir or str(cfg.run_dir / "eval"))
+    options = dataclasses.replace(cfg.eval, out_dir=str(eval_dir(cfg)))
     try:
         suite.check_options(options)
     except ValueError as err:
@@ -510,17 +515,16 @@ def next_batch(batches, step: int) -> dict:
 
 
 def evaluate_run(cfg: Config, run_dir: Path) -> dict:
-    """Evaluate the newest checkpoint of `run_dir` into run_dir/eval and print the per-task table."""
+    """Evaluate the newest checkpoint of `run_dir` into `eval_dir(cfg)` and print the per-task table."""
     from dit_policy.eval.suites import evaluate, format_table
 
     ckpt = latest_checkpoint(run_dir)
     policy = Policy.from_pretrained(ckpt)
-    options = {f.name: getattr(cfg.eval, f.name) for f in dataclasses.fields(EvalOptions)}
+    out = eval_dir(cfg)
     if cfg.eval.out_dir is None:  # the run's own eval/ folder is replaced; a folder the user names is not
-        options["out_dir"] = run_dir / "eval"
-        shutil.rmtree(options["out_dir"], ignore_errors=True)
-    out = Path(options["out_dir"])
-    options["checkpoint"] = cfg.eval.checkpoint or str(ckpt)
+        shutil.rmtree(out, ignore_errors=True)
+    options = {f.name: getattr(cfg.eval, f.name) for f in dataclasses.fields(EvalOptions)}
+    options |= {"out_dir": out, "checkpoint": cfg.eval.checkpoint or str(ckpt)}
     report = evaluate(policy, suite=cfg.eval.suite, **options)
     print(format_table(report), flush=True)
     print(f"Evaluation report: {out / 'report.json'}", flush=True)

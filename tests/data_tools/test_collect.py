@@ -33,7 +33,7 @@ def test_the_first_successes_whatever_the_chunking(chunk: int) -> None:
 
 def test_a_short_key_is_named_and_the_bar_counts_attempts() -> None:
     class Bar:
-        total, n = 0, 0
+        total, n, postfix = 0, 0, None
 
         def refresh(self) -> None:
             pass
@@ -41,10 +41,14 @@ def test_a_short_key_is_named_and_the_bar_counts_attempts() -> None:
         def update(self, k: int) -> None:
             self.n += k
 
+        def set_postfix(self, values: dict) -> None:
+            self.postfix = values
+
     bar, seen = Bar(), []
     with pytest.raises(GenerationError, match=r"^b: 2 of 8$"):
-        _collect(["a", "b"], 3, 8, 2, bar=bar, on_chunk=seen.append)
-    assert bar.n == bar.total == sum(len(c) for c in seen) > 0
+        _collect(["a", "b"], 3, 8, 2, bar=bar, tally=("failed", lambda r: seen.append(r) or not r[2]))
+    assert bar.n == bar.total == len(seen) > 0
+    assert bar.postfix == {"failed": sum(not r[2] for r in seen)} and bar.postfix["failed"] > 0
     done = _collect(["a"], 2, 8, 2)
     assert first_kept(done["a"], 2, lambda r: r[2])[0][-1][1] == 2
     assert first_kept([], 2, lambda r: r) == ([], [])
