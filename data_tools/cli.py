@@ -6,6 +6,9 @@
         [--cameras front --image-size 128 --codec h264]
     dit-data generate SUITE ...      a registered suite's generator with the suite's options fixed, e.g.
                                      dit-data generate metaworld-mt10 --episodes-per-task 50 --out data/mt10
+    dit-data generate from-config --config configs/ogbench_scene.yaml [--out DIR] [data.generate.KEY=VALUE ...]
+                                     what train.py would generate for that config (its data.generate, the same
+                                     dataclass, overrides and checks; --out defaults to its data.root)
     dit-data convert lerobot path/to/lerobot_dataset --out data/mine [--key state=observation.state]
         [--embodiment NAME --instruction TEXT --codec h264|jpeg|png --limit N]   (also hdf5, zarr, calvin, rlds)
     dit-data inspect data/mt10
@@ -44,13 +47,18 @@ def build_parser() -> argparse.ArgumentParser:
     from dit_policy.eval.suites import get_suite, list_suites
 
     suites = [n for n in list_suites() if get_suite(n).generator is not None and n not in GENERATORS]  # pusht: both
-    sources = gen.add_subparsers(dest="source", required=True, metavar="{" + ",".join([*GENERATORS, *suites]) + "}")
+    names = [*GENERATORS, *suites, "from-config"]
+    sources = gen.add_subparsers(dest="source", required=True, metavar="{" + ",".join(names) + "}")
     for name in GENERATORS:
         module = generator(name)
         module.add_arguments(sources.add_parser(name, help=module.HELP), {})
     for name in suites:
         module, fixed = generator_of(name)
         module.add_arguments(sources.add_parser(name, help=f"suite {name}: {module.HELP}"), fixed)
+    cfg = sources.add_parser("from-config", help="what train.py generates for a training config (data.generate)")
+    cfg.add_argument("--config", required=True, help="training config (YAML) whose data.generate to run")
+    cfg.add_argument("--out", default=None, help="output dataset directory (default: the config's data.root)")
+    cfg.add_argument("overrides", nargs="*", help="config overrides key=value, as for train.py")
 
     conv = sub.add_parser("convert", help="convert a LeRobot, HDF5, zarr, CALVIN or RLDS (Open X-Embodiment) dataset to shards")
     conv.add_argument("format", choices=FORMATS, help="source format")
@@ -85,8 +93,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _generate(args: argparse.Namespace) -> int:
+    if args.source == "from-config":
+        return _generate_from_config(args)
     module, _ = generator_of(args.source)
     return module.run(args)
+
+
+def _generate_from_config(args: argparse.Namespace) -> int:
+    """The training job's own generation (`ensure_datasets`): the config's GenerateConfig, built and checked
+    by `load_config` with the overrides, into --out (default data.root), which must not hold a dataset yet."""
+    from pathlib import Path
+
+    from dit_policy.config import load_config
+
+    cfg = load_config(args.config, args.overrides)
+    gen, out = cfg.data.generate, Path(args.out or cfg.data.root)
+    if (out / "manifest.json").exists():
+        raise ValueError(f"{out} already holds a dataset (manifest.json): pass another --out")
+    start = time.perf_counter()
+    manifest = generator(gen.source).from_config(out, gen)
+    print(f"wrote {manifest['num_episodes']} {gen.source} episodes ({manifest['num_frames']} frames) in "
+          f"{len(manifest['shards'])} shards to {out} in {time.perf_counter() - start:.1f} s")
+    return 0
 
 
 def _convert(args: argparse.Namespace) -> int:
@@ -145,7 +173,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `dit-data` console script."""
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
-    if args.command == "embed" and all("=" in x and not x.startswith("-") for x in extra):
+    takes_overrides = args.command == "embed" or getattr(args, "source", None) == "from-config"
+    if takes_overrides and all("=" in x and not x.startswith("-") for x in extra):
         args.overrides += extra  # key=value overrides after the options
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")

@@ -93,6 +93,8 @@ class GenerateConfig:
                "is an ogbench option")
         _check(self.source in GENERATORS, "data.generate.source", f"must be one of {GENERATORS.names()}")
         _check(self.episodes >= 1, "data.generate.episodes", "must be >= 1")
+        _check(self.episodes_per_task >= 1, "data.generate.episodes_per_task", "must be >= 1")
+        _check(self.workers >= 1, "data.generate.workers", "must be >= 1")
         _check(self.subtasks_per_episode >= 1, "data.generate.subtasks_per_episode", "must be >= 1")
 
 
@@ -304,6 +306,10 @@ class TrainConfig:
         log_every: steps between logged metrics.
         ckpt_every: steps between checkpoints (a checkpoint is always written at the end).
         keep_checkpoints: newest checkpoints kept on disk (0 = all).
+        checkpoint_format: how train_state/ holds the model, optimizer and EMA: `sharded` (each rank writes its
+            own rows with torch.distributed.checkpoint as safetensors; no rank gathers the optimizer state; all
+            ranks must see one filesystem), `full` (the main process writes gathered tensors), or `auto` (the
+            default: sharded under FSDP, full otherwise). Resume reads either, at any world size.
         compile: torch.compile the denoiser.
         threads: torch intra-op threads per process (0 = CPU cores / local processes on CPU, torch's default on GPU).
     """
@@ -323,6 +329,7 @@ class TrainConfig:
     log_every: int = 50
     ckpt_every: int = 1000
     keep_checkpoints: int = 3
+    checkpoint_format: str = "auto"
     compile: bool = False
     threads: int = 0
 
@@ -343,6 +350,8 @@ class TrainConfig:
                f"must be in [0, 1]: outside it the cosine ends below zero or rises (got {self.min_lr_ratio})")
         _check(self.keep_checkpoints >= 0, "train.keep_checkpoints",
                f"must be >= 0 (0 keeps all; got {self.keep_checkpoints})")
+        _check(self.checkpoint_format in ("auto", "full", "sharded"), "train.checkpoint_format",
+               f"auto | full | sharded (got {self.checkpoint_format!r})")
         _check(self.warmup_steps >= 0, "train.warmup_steps", f"must be >= 0 (got {self.warmup_steps})")
         _check(self.log_every >= 1, "train.log_every", "must be >= 1")
 

@@ -321,3 +321,11 @@ def test_pusht_benchmark(tmp_path):
         assert run["trained_here"] and run["steps"] == 2 and run["samples_per_s"] > 0
         assert 0.0 <= run["avg_max_coverage"] <= 1.0 and run["batch1_chunk_latency_ms"] > 0
         assert set(run["routes_successful"]) == {"left", "right", "none"}
+
+
+def test_checkpoint_memory_benchmark(debug_data):
+    out = _bench("checkpoint_memory.py", "--data", str(debug_data), "--width", "64", "--depth", "2")
+    assert out["params"] > 0 and out["processes"] == 2
+    for fmt in ("full", "sharded"):
+        assert [r["rank"] for r in out[fmt]["ranks"]] == [0, 1], out[fmt]
+        assert out[fmt]["train_state_mb"] > 0 and all(r["save_s"] > 0 for r in out[fmt]["ranks"])

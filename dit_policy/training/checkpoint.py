@@ -5,8 +5,11 @@
         train_state/                                          resume only
             model.safetensors        raw (trained) weights, full state dict (FSDP: gathered on the main process)
             optimizer.safetensors    optimizer state tensors, keyed "state/<param name>/<field>"
+            ema.safetensors          EMA shadow params ("shadow/<i>")
+            sharded/shard-0000<r>-model-00001-of-00001.safetensors    instead of the three above (sharded format)
+                                     rank r's own rows of "model/<fqn>", "optim/state/<fqn>/<field>", "ema/<fqn>"
             optimizer.json           param groups and the non-tensor state entries
-            ema.safetensors/.json    EMA shadow params ("shadow/<i>") and the EMA scalars
+            ema.json                 the EMA scalars
             scheduler.json           lr schedule state
             rng_rank<r>.json         python, numpy, torch CPU (and CUDA) generator states of rank r
             scaler.json              fp16 grad-scaler state (only with one)
@@ -21,8 +24,14 @@ checksum, so `latest_checkpoint` never picks it (it falls back to the newest int
 `load_checkpoint` stops with one line naming the file. Resume reads safetensors and JSON only, and only the
 files the manifest lists: a pickle planted in train_state/ is never opened.
 
-The model and optimizer states go through torch.distributed.checkpoint's get/set_*_state_dict with full state
-dicts, which work for a plain module, DDP and FSDP alike (parameter names as keys, not positions).
+The model and optimizer states go through torch.distributed.checkpoint's get/set_*_state_dict, which work for
+a plain module, DDP and FSDP alike (parameter names as keys, not positions). Two formats (train.checkpoint_format):
+  - full: the state dicts gathered whole onto the main process, which writes them (the optimizer's 2x the model
+    on one rank);
+  - sharded (the default under FSDP): `dcp.save` with the safetensors storage writer, each rank writing its own
+    DTensor rows and the offsets of each chunk in its file's header; nothing is gathered. `dcp.load` with the
+    safetensors reader reads those headers (no pickled .metadata file) and copies the overlapping chunks into
+    this run's own layout, so a sharded checkpoint resumes at any world size, with or without FSDP.
 """
 
 from __future__ import annotations
@@ -31,14 +40,21 @@ import json
 import os
 import random
 import shutil
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
+import torch.distributed.checkpoint as dcp
 from accelerate import Accelerator
+from diffusers.training_utils import EMAModel
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
+from torch.distributed.checkpoint import HuggingFaceStorageReader, HuggingFaceStorageWriter
+from torch.distributed.checkpoint._hf_utils import CUSTOM_METADATA_KEY, _gen_file_name
+from torch.distributed.checkpoint.api import CheckpointException
 from torch.distributed.checkpoint.state_dict import (
     StateDictOptions,
     get_model_state_dict,
@@ -46,11 +62,14 @@ from torch.distributed.checkpoint.state_dict import (
     set_model_state_dict,
     set_optimizer_state_dict,
 )
+from torch.distributed.checkpoint.storage import WriteResult
+from torch.futures import Future
 
 from dit_policy.checksums import MANIFEST, CheckpointError, sha256, verify
 from dit_policy.training import faults
 
 FORMAT = "dit-policy-checkpoint/2"
+SHARDED = "train_state/sharded"  # the sharded format's folder: one safetensors file per rank
 
 
 @dataclass
@@ -139,12 +158,12 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all([torch.tensor(s, dtype=torch.uint8) for s in state["cuda"]])
 
 
-def _flatten_optimizer(osd: dict) -> tuple[dict[str, torch.Tensor], dict]:
+def _flatten_optimizer(osd: dict, to_cpu: bool = True) -> tuple[dict[str, torch.Tensor], dict]:
     tensors, scalars = {}, {}
     for name, fields in osd["state"].items():
         for field, value in fields.items():
             if torch.is_tensor(value):
-                tensors[f"state/{name}/{field}"] = value.detach().cpu().contiguous()
+                tensors[f"state/{name}/{field}"] = value.detach().cpu().contiguous() if to_cpu else value
             else:
                 scalars.setdefault(str(name), {})[field] = value
     return tensors, {"param_groups": osd["param_groups"], "scalar_state": scalars}
@@ -166,17 +185,125 @@ def _base_optimizer(optimizer):
     return getattr(optimizer, "optimizer", optimizer)  # accelerate's AcceleratedOptimizer wraps the real one
 
 
+def local_state(state: TrainState) -> tuple[dict[str, torch.Tensor], dict, dict | None]:
+    """This rank's own rows of the model, optimizer and EMA, with no collective (DTensor shards under FSDP, whole
+    tensors otherwise), flat: {"model/<fqn>", "optim/state/<fqn>/<field>", "ema/<param fqn>": tensor}; plus the
+    optimizer's param groups and non-tensor entries, and the EMA's scalars (None without an EMA)."""
+    opts = StateDictOptions(full_state_dict=False)
+    flat = {f"model/{k}": v for k, v in get_model_state_dict(state.model, options=opts).items()}
+    osd = get_optimizer_state_dict(state.model, _base_optimizer(state.optimizer), options=opts)
+    tensors, optim_meta = _flatten_optimizer(osd, to_cpu=False)
+    flat |= {f"optim/{k}": v for k, v in tensors.items()}
+    ema_meta = None
+    if state.ema is not None:
+        ema_meta = {k: v for k, v in EMAModel.state_dict(state.ema).items() if k != "shadow_params"}  # no gather
+        names = [n.removeprefix("module.") for n, _ in state.model.named_parameters()]  # DDP's prefix
+        flat |= {f"ema/{n}": p for n, p in zip(names, state.ema.shadow_params, strict=True)}
+    return flat, optim_meta, ema_meta
+
+
+def _no_dist() -> bool:
+    """True in a single process without a process group (dcp then warns that it assumes so: silenced)."""
+    single = not (dist.is_available() and dist.is_initialized())
+    if single:
+        warnings.filterwarnings("ignore", message="torch.distributed is disabled, unavailable or uninitialized")
+    return single
+
+
+class _StreamingShardWriter(HuggingFaceStorageWriter):
+    """DCP's sharded safetensors writer (the same files, names and chunk offsets in the header, which
+    HuggingFaceStorageReader reads back), but each rank's file is written straight from its tensors by
+    `safetensors.torch.save_file`. The stock writer first builds the whole file in memory with
+    `safetensors.torch.save`, twice over (the serialized buffer, then its bytes copy): measured 2.4 GB above
+    resident per rank for a 123M-parameter state (benchmarks/checkpoint_memory.py), more than the gathered save."""
+
+    def write_data(self, plan, planner):
+        tensors, offsets, results = {}, {}, []
+        for item in plan.items:  # this rank's chunks; a replicated tensor is planned on one rank only
+            tensor = planner.resolve_data(item).detach()
+            tensor = tensor if tensor.is_cpu and tensor.is_contiguous() else tensor.cpu().contiguous()
+            fqn = item.index.fqn
+            tensors[fqn] = tensor
+            offsets[fqn] = {"saved_offsets": list(item.tensor_data.chunk.offsets)}
+            results.append(WriteResult(index=item.index, size_in_bytes=tensor.numel() * tensor.element_size(),
+                                       storage_data=fqn))
+        if tensors:
+            name = _gen_file_name(1, 1, plan.storage_data.get("shard_index"))
+            save_file(tensors, str(Path(self.path) / name), metadata={CUSTOM_METADATA_KEY: json.dumps(offsets)})
+        fut: Future = Future()
+        fut.set_result(results)
+        return fut
+
+
+def _save_sharded(flat: dict[str, torch.Tensor], folder: Path) -> None:
+    """Collective: every rank writes its rows of `flat` into its own safetensors file under `folder`."""
+    try:
+        dcp.save(flat, storage_writer=_StreamingShardWriter(str(folder), save_distributed=True),
+                 no_dist=_no_dist())
+    except CheckpointException as err:  # raised on every rank when any rank's write failed
+        cause = next((e for e in getattr(err, "failures", {}).values() if isinstance(e, OSError)), None)
+        raise cause or OSError(str(err).splitlines()[0]) from None
+
+
+def check_fits(ckpt: Path, saved: dict[str, tuple], live: dict[str, tuple]) -> None:
+    """One line naming the first tensor this run has and the checkpoint lacks, or holds in another shape, or
+    that the checkpoint holds and this run has not (a deeper model's blocks must not be dropped silently)."""
+    first = lambda keys: sorted(keys, key=lambda k: not k.startswith("model/"))  # noqa: E731 (weights first)
+    missing = first(k for k in live if k not in saved)
+    extra = first(k for k in saved if k not in live)
+    wrong = first(k for k in live if k in saved and tuple(saved[k]) != live[k])
+    if missing or extra or wrong:
+        more = len(missing) + len(extra) + len(wrong) - 1
+        why = (f"it has no {missing[0]}" if missing else f"it holds {extra[0]}, which this run has not" if extra
+               else f"{wrong[0]} is {list(saved[wrong[0]])} there and {list(live[wrong[0]])} here")
+        raise CheckpointError(f"checkpoint {ckpt}: its train_state does not fit this run's model: {why}"
+                              + (f" (and {more} more)" if more else ""))
+
+
+def _load_sharded(ckpt: Path, listed: set[str], state: TrainState) -> None:
+    """Collective: fill `state` from the sharded train_state of `ckpt`, at this run's world size and layout."""
+    folder = ckpt / SHARDED
+    on_disk = sorted(str(p.relative_to(ckpt)) for p in folder.iterdir())
+    stray = [f for f in on_disk if f not in listed]
+    if stray:  # the reader opens every *.safetensors in the folder: only manifest-checked files may be there
+        raise CheckpointError(f"checkpoint {ckpt} holds {stray[0]}, which its manifest does not list; not "
+                              "reading it")
+    flat, _, _ = local_state(state)  # the targets: this run's own rows, loaded in place
+    reader = HuggingFaceStorageReader(str(folder))
+    try:
+        saved = {k: tuple(m.size) for k, m in reader.read_metadata().state_dict_metadata.items()}  # headers only
+        kinds = {k.split("/", 1)[0] for k in flat}  # an EMA the run no longer keeps is not a mismatch
+        saved = {k: v for k, v in saved.items() if k.split("/", 1)[0] in kinds}
+    except (OSError, SafetensorError, ValueError, KeyError) as err:
+        raise CheckpointError(f"checkpoint {ckpt}: its sharded train_state is unreadable: {err}") from None
+    check_fits(ckpt, saved, {k: tuple(v.shape) for k, v in flat.items()})
+    dcp.load(flat, storage_reader=reader, no_dist=_no_dist())
+    opts = StateDictOptions(full_state_dict=False)
+    set_model_state_dict(state.model, {k[6:]: v for k, v in flat.items() if k.startswith("model/")}, options=opts)
+    osd = _unflatten_optimizer({k[6:]: v for k, v in flat.items() if k.startswith("optim/")},
+                               _read_json(ckpt / "train_state" / "optimizer.json"))
+    set_optimizer_state_dict(state.model, _base_optimizer(state.optimizer), osd, options=opts)
+    if state.ema is not None:
+        shadow = [v for k, v in flat.items() if k.startswith("ema/")]  # in parameter order, as local_state made it
+        state.ema.load_state_dict({**_read_json(ckpt / "train_state" / "ema.json"), "shadow_params": shadow})
+
+
 def save_checkpoint(accelerator: Accelerator, run_dir: str | Path, step: int, write_inference, state: TrainState,
-                    trainer: dict | None = None, keep: int = 0) -> Path:
+                    trainer: dict | None = None, keep: int = 0, sharded: bool = False) -> Path:
     """Collective: every process calls it. `write_inference(dir)` writes the EMA policy (main process only);
-    `trainer` (JSON) joins {"step", "world_size"} in trainer.json. A failing write (e.g. a full disk) raises
-    CheckpointError naming the file and leaves every earlier checkpoint and `last` as they were."""
+    `trainer` (JSON) joins {"step", "world_size"} in trainer.json; `sharded` picks the format (module doc).
+    A failing write (e.g. a full disk) raises CheckpointError naming the file and leaves every earlier checkpoint
+    and `last` as they were."""
     root = checkpoints_dir(run_dir)
     final, tmp = root / f"step_{step}", root / f".tmp-step_{step}"
-    opts = StateDictOptions(full_state_dict=True, cpu_offload=True)
-    model_sd = get_model_state_dict(state.model, options=opts)  # collective under FSDP
-    optim_sd = get_optimizer_state_dict(state.model, _base_optimizer(state.optimizer), options=opts)
-    esd = state.ema.state_dict() if state.ema is not None else None  # collective too: FSDP shadows are gathered
+    if sharded:  # this rank's rows only: nothing is gathered
+        flat, optim_meta, ema_meta = local_state(state)
+    else:
+        opts = StateDictOptions(full_state_dict=True, cpu_offload=True)
+        model_sd = get_model_state_dict(state.model, options=opts)  # collective under FSDP
+        optim_sd = get_optimizer_state_dict(state.model, _base_optimizer(state.optimizer), options=opts)
+        esd = state.ema.state_dict() if state.ema is not None else None  # collective: FSDP shadows are gathered
+        ema_meta = {k: v for k, v in esd.items() if k != "shadow_params"} if esd is not None else None
     ts = tmp / "train_state"
 
     def prepare() -> None:
@@ -187,23 +314,31 @@ def save_checkpoint(accelerator: Accelerator, run_dir: str | Path, step: int, wr
 
     def write_files() -> None:
         _write_json(ts / f"rng_rank{accelerator.process_index}.json", rng_state())
+        if sharded:
+            _save_sharded(flat, tmp / SHARDED)  # collective: every rank writes its own file
         if not accelerator.is_main_process:
             return
-        save_file({k: v.contiguous() for k, v in model_sd.items()}, str(ts / "model.safetensors"))
+        if not sharded:
+            save_file({k: v.contiguous() for k, v in model_sd.items()}, str(ts / "model.safetensors"))
         faults.point(f"ckpt_{step}_files")  # a kill or failing write half-way through the files
-        tensors, meta = _flatten_optimizer(optim_sd)
-        save_file(tensors, str(ts / "optimizer.safetensors"))
+        if sharded:
+            meta = optim_meta
+        else:  # the full state dicts are on the main process only (cpu_offload)
+            tensors, meta = _flatten_optimizer(optim_sd)
+            save_file(tensors, str(ts / "optimizer.safetensors"))
+            if esd is not None:
+                save_file({f"shadow/{i}": p.detach().cpu().contiguous() for i, p in enumerate(esd["shadow_params"])},
+                          str(ts / "ema.safetensors"))
         _write_json(ts / "optimizer.json", meta)
         _write_json(ts / "scheduler.json", state.scheduler.state_dict())
-        if esd is not None:
-            save_file({f"shadow/{i}": p.detach().cpu().contiguous() for i, p in enumerate(esd["shadow_params"])},
-                      str(ts / "ema.safetensors"))
-            _write_json(ts / "ema.json", {k: v for k, v in esd.items() if k != "shadow_params"})
+        if ema_meta is not None:
+            _write_json(ts / "ema.json", ema_meta)
         if accelerator.scaler is not None:
             _write_json(ts / "scaler.json", accelerator.scaler.state_dict())
         write_inference(tmp)
         _write_json(tmp / "trainer.json", {"step": step, "world_size": accelerator.num_processes,
-                                           "format": FORMAT, **(trainer or {})})
+                                           "format": FORMAT, "state": "sharded" if sharded else "full",
+                                           **(trainer or {})})
 
     def commit() -> None:
         if accelerator.is_main_process:
@@ -292,21 +427,31 @@ def load_checkpoint(accelerator: Accelerator, ckpt: Path, state: TrainState) -> 
     manifest = verify_checkpoint(ckpt)
     ts = ckpt / "train_state"
     listed = set(manifest["files"])
-    for name in ("model.safetensors", "optimizer.safetensors", "optimizer.json", "scheduler.json"):
+    sharded = any(f.startswith(SHARDED + "/") for f in listed)
+    tensors = () if sharded else ("model.safetensors", "optimizer.safetensors")
+    for name in (*tensors, "optimizer.json", "scheduler.json"):
         if f"train_state/{name}" not in listed:
             raise CheckpointError(f"checkpoint {ckpt} has no train_state/{name} to resume from")
+    if state.ema is not None and "train_state/ema.json" not in listed:
+        raise CheckpointError(f"checkpoint {ckpt} has no train_state/ema.json but the run has an EMA")
     info = read_trainer(ckpt)
-    opts = StateDictOptions(full_state_dict=True)
-    set_model_state_dict(state.model, _read_tensors(ts / "model.safetensors"), options=opts)
-    osd = _unflatten_optimizer(_read_tensors(ts / "optimizer.safetensors"), _read_json(ts / "optimizer.json"))
-    set_optimizer_state_dict(state.model, _base_optimizer(state.optimizer), osd, options=opts)
+    if sharded:
+        _load_sharded(ckpt, listed, state)
+    else:
+        opts = StateDictOptions(full_state_dict=True)
+        model_sd = _read_tensors(ts / "model.safetensors")
+        live = get_model_state_dict(state.model, options=StateDictOptions(full_state_dict=False))  # no gather
+        check_fits(ckpt, {k: tuple(v.shape) for k, v in model_sd.items()}, {k: tuple(v.shape) for k, v in live.items()})
+        set_model_state_dict(state.model, model_sd, options=opts)
+        osd = _unflatten_optimizer(_read_tensors(ts / "optimizer.safetensors"), _read_json(ts / "optimizer.json"))
+        set_optimizer_state_dict(state.model, _base_optimizer(state.optimizer), osd, options=opts)
+        if state.ema is not None:
+            if "train_state/ema.safetensors" not in listed:
+                raise CheckpointError(f"checkpoint {ckpt} has no train_state/ema.safetensors but the run has an EMA")
+            shadow = _read_tensors(ts / "ema.safetensors")
+            params = [shadow[f"shadow/{i}"].to(accelerator.device) for i in range(len(shadow))]
+            state.ema.load_state_dict({**_read_json(ts / "ema.json"), "shadow_params": params})
     state.scheduler.load_state_dict(_read_json(ts / "scheduler.json"))
-    if state.ema is not None:
-        if "train_state/ema.safetensors" not in listed:
-            raise CheckpointError(f"checkpoint {ckpt} has no train_state/ema.safetensors but the run has an EMA")
-        shadow = _read_tensors(ts / "ema.safetensors")
-        params = [shadow[f"shadow/{i}"].to(accelerator.device) for i in range(len(shadow))]
-        state.ema.load_state_dict({**_read_json(ts / "ema.json"), "shadow_params": params})
     if accelerator.scaler is not None and "train_state/scaler.json" in listed:
         accelerator.scaler.load_state_dict(_read_json(ts / "scaler.json"))
     rng = f"train_state/rng_rank{accelerator.process_index}.json"

@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 from accelerate import Accelerator
 from accelerate.utils import DistributedDataParallelKwargs, set_seed
+from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
 from torch.optim.lr_scheduler import LambdaLR
 from tqdm.auto import tqdm
 
@@ -431,23 +432,31 @@ def train_step(cfg: Config, accelerator: Accelerator, state: TrainState, batches
 
 def save_step(cfg: Config, accelerator: Accelerator, state: TrainState, run_dir: Path, done: int) -> None:
     """Checkpoint step `done` atomically: the inference weights (the EMA's when on; gathered under FSDP, a
-    collective every rank joins) as model.safetensors, plus the training state for resume."""
+    collective every rank joins) as model.safetensors, plus the training state for resume (sharded under FSDP
+    unless train.checkpoint_format says otherwise)."""
     raw = accelerator.unwrap_model(state.model)
     sd = inference_weights(raw, state.ema, accelerator) if accelerator.is_fsdp2 or accelerator.is_main_process \
         else None
+    fmt = cfg.train.checkpoint_format
+    sharded = fmt == "sharded" or (fmt == "auto" and accelerator.is_fsdp2)
     save_checkpoint(accelerator, run_dir, done, lambda path, sd=sd: raw.save_pretrained(path, state_dict=sd),
-                    state, keep=cfg.train.keep_checkpoints, trainer=trainer_record(cfg, accelerator.num_processes, done))
+                    state, keep=cfg.train.keep_checkpoints, trainer=trainer_record(cfg, accelerator.num_processes, done),
+                    sharded=sharded)
 
 
 def inference_weights(raw: Policy, ema, accelerator: Accelerator) -> dict | None:
     """The full weights model.safetensors holds (the EMA's when on); None = raw's own state dict.
-    Under FSDP a collective (shards gathered), so every rank computes it before save_checkpoint."""
+    Under FSDP a collective (shards gathered onto the main process), so every rank calls it before
+    save_checkpoint."""
     if ema is None and not accelerator.is_fsdp2:
         return None
     if ema is not None:
         ema.store(raw.parameters())
         ema.copy_to(raw.parameters())
-    sd = full_state_dict(raw)
+    if accelerator.is_fsdp2:  # gathered onto the main process only (the others get {}): new tensors, not views
+        sd = get_model_state_dict(raw, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
+    else:
+        sd = full_state_dict(raw)  # copies: restore() below puts the raw weights back into these parameters
     if ema is not None:
         ema.restore(raw.parameters())
     return sd

@@ -297,3 +297,27 @@ def test_cli_generate_rejects_bad_args(tmp_path: Path, capsys) -> None:
         main(["generate", "metaworld", "--episodes-per-task", "0", "--out", str(tmp_path / "x")])
     assert exc.value.code == 2 and "must be >= 1" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_cli_generate_from_config_runs_the_training_jobs_generation(tmp_path: Path, capsys) -> None:
+    """`dit-data generate from-config` builds the same GenerateConfig train.py does (the config, then dotlist
+    overrides, checked once) and writes what ensure_datasets would: here 1 episode of each of debug.yaml's
+    2 tasks, like generate_metaworld with those options."""
+    config = str(Path(__file__).resolve().parents[2] / "configs" / "debug.yaml")
+    out = tmp_path / "gen"
+    main(["generate", "from-config", "--config", config, "--out", str(out), "data.generate.episodes_per_task=1",
+          "data.generate.workers=1"])
+    assert "wrote 2 metaworld episodes" in capsys.readouterr().out
+    made = load_manifest(out)
+    same = generate_metaworld(tmp_path / "direct", suite="mt10", episodes_per_task=1, workers=1, seed=0,
+                              tasks=["reach-v3", "drawer-close-v3"], progress=False)
+    assert made["num_episodes"] == same["num_episodes"] == 2 and made["num_frames"] == same["num_frames"]
+    assert made["stats"] == same["stats"]
+    for bad, message in (([], "already holds a dataset"),
+                         (["data.generate.episodes_per_task=0"], "'data.generate.episodes_per_task': must be >= 1"),
+                         (["data.generate.nope=1"], "'data.generate.nope'")):
+        target = out if not bad else tmp_path / "bad"
+        with pytest.raises(SystemExit) as exc:
+            main(["generate", "from-config", "--config", config, "--out", str(target), *bad])
+        assert str(exc.value.code).startswith("dit-data: error:") and message in str(exc.value.code), exc.value.code
+    assert not (tmp_path / "bad").exists()

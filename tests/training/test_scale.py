@@ -134,18 +134,30 @@ def test_fsdp_trains_like_ddp_and_exports_a_full_policy(fsdp_run, ddp_run):
 @pytest.mark.slow
 def test_fsdp_checkpoint_resumes_bit_identically(fsdp_run, scale_root):
     """2 steps, stop, resume=true to 4 under FSDP: the same ops in the same order as the uninterrupted run, so
-    the gathered weights and the exported EMA policy are equal bit for bit. The checkpoint holds full tensors
-    (dit_policy/training/checkpoint.py: gathered from the shards, and split again on load), the EMA's too: saving
-    rank 0's EMA shards alone would break this."""
+    the gathered weights and the exported EMA policy are equal bit for bit. The checkpoint is sharded (the
+    default under FSDP: each rank's rows of the weights, optimizer and EMA in its own file, none gathered), so
+    every rank's part, the EMA's too, must come back: losing one would break this. The gathered format
+    (train.checkpoint_format=full) resumes bit for bit as well."""
     root, data = scale_root
     launch = _launch("launch/fsdp_cpu_2proc.yaml")
-    _probe(launch, root, "fsdp_cut", *data, "train.stop_at=2")
-    state = root / "fsdp_cut" / "checkpoints" / "step_2" / "train_state"
     full = _reports(fsdp_run)[0]["full_numel"]
-    assert sum(v.numel() for v in load_file(str(state / "model.safetensors")).values()) >= full  # not a shard
-    shadow = load_file(str(state / "ema.safetensors"))
-    assert sum(v.numel() for v in shadow.values()) == full
-    cut = _probe(launch, root, "fsdp_cut", *data, "resume=true")
+    for name, fmt in (("fsdp_cut", "auto"), ("fsdp_cut_full", "full")):
+        _probe(launch, root, name, *data, "train.stop_at=2", f"train.checkpoint_format={fmt}")
+        state = root / name / "checkpoints" / "step_2" / "train_state"
+        if fmt == "full":  # gathered onto the main process
+            assert sum(v.numel() for v in load_file(str(state / "model.safetensors")).values()) >= full
+            assert sum(v.numel() for v in load_file(str(state / "ema.safetensors")).values()) == full
+        else:
+            shards = [load_file(str(f)) for f in sorted((state / "sharded").iterdir())]
+            ema = [sum(v.numel() for k, v in shard.items() if k.startswith("ema/")) for shard in shards]
+            assert len(shards) == 2 and sum(ema) == full and max(ema) < full  # each rank: its rows only
+            assert not (state / "model.safetensors").exists()
+    for name in ("fsdp_cut_full", "fsdp_cut"):
+        cut = _probe(launch, root, name, *data, "resume=true")
+        _assert_resumed_like(cut, fsdp_run)
+
+
+def _assert_resumed_like(cut: Path, fsdp_run: Path) -> None:
     summary = json.loads((cut / "summary.json").read_text())
     assert (summary["start_step"], summary["end_step"], summary["num_processes"]) == (2, STEPS, 2)
     assert [len(r["losses"]) for r in _reports(cut)] == [2, 2] and _reports(cut)[0]["distributed_type"] == "FSDP"
