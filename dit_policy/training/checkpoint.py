@@ -241,8 +241,9 @@ def _save_sharded(flat: dict[str, torch.Tensor], folder: Path) -> None:
         dcp.save(flat, storage_writer=_StreamingShardWriter(str(folder), save_distributed=True),
                  no_dist=_no_dist())
     except CheckpointException as err:  # raised on every rank when any rank's write failed
-        cause = next((e for e in getattr(err, "failures", {}).values() if isinstance(e, OSError)), None)
-        raise cause or OSError(str(err).splitlines()[0]) from None
+        causes = [f[0] if isinstance(f, tuple) else f for f in err.failures.values()]  # (exception, traceback)
+        raise next((c for c in causes if isinstance(c, OSError)), None) or OSError(
+            f"a rank failed to write its shard: {causes[0] if causes else err}") from None
 
 
 def check_fits(ckpt: Path, saved: dict[str, tuple], live: dict[str, tuple]) -> None:

@@ -281,3 +281,29 @@ def test_a_killed_ddp_rank_ends_the_other_and_the_run_resumes(debug_overrides):
     assert json.loads((run / "summary.json").read_text())["start_step"] == 2
     verify_checkpoint(run / "checkpoints" / "step_4")
 
+
+
+def test_a_failing_shard_write_keeps_earlier_checkpoints(debug_overrides, monkeypatch):
+    """The sharded format's own write (inside dcp.save) failing is the same one line naming the file, with
+    step_2 and `last` untouched."""
+    import errno
+
+    import dit_policy.training.checkpoint as checkpoint
+
+    real = checkpoint.save_file
+
+    def full_disk(tensors, path, **kw):
+        if ".tmp-step_4" in path and "sharded" in path:
+            raise OSError(errno.ENOSPC, "No space left on device", path)
+        return real(tensors, path, **kw)
+
+    monkeypatch.setattr(checkpoint, "save_file", full_disk)
+    cfg = load_config(DEBUG, debug_overrides + ["name=disk_sharded", "train.checkpoint_format=sharded"])
+    with pytest.raises(CheckpointError) as err:
+        train(cfg)
+    assert "No space left on device" in str(err.value) and "shard-00001" in str(err.value), err.value
+    ckpts = cfg.run_dir / "checkpoints"
+    assert [c.name for c in list_checkpoints(cfg.run_dir)] == ["step_2"]
+    verify_checkpoint(ckpts / "step_2")
+    assert (ckpts / "step_2" / "train_state" / "sharded").is_dir()  # step_2 itself was written sharded
+    assert (ckpts / "last").resolve().name == "step_2" and not list(ckpts.glob(".tmp*"))
