@@ -33,6 +33,7 @@ from dit_policy.training import loop
 from dit_policy.training.checkpoint import (
     _base_optimizer,
     _flatten_optimizer,
+    is_sharded,
     latest_checkpoint,
     load_checkpoint,
     save_checkpoint,
@@ -69,9 +70,8 @@ def main() -> int:
             state.scheduler.step()
             state.optimizer.zero_grad()
             state.ema.step(raw.parameters())
-        fmt = cfg.train.checkpoint_format
-        sharded = fmt == "sharded" or (fmt == "auto" and accelerator.is_fsdp2)
-        save_checkpoint(accelerator, run_dir, 2, lambda path: None, state, sharded=sharded)
+        save_checkpoint(accelerator, run_dir, 2, lambda path: None, state,
+                        sharded=is_sharded(cfg.train.checkpoint_format, accelerator.is_fsdp2))
     else:
         ckpt = latest_checkpoint(run_dir)
         load_checkpoint(accelerator, ckpt, state)

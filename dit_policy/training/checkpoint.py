@@ -185,6 +185,11 @@ def _base_optimizer(optimizer):
     return getattr(optimizer, "optimizer", optimizer)  # accelerate's AcceleratedOptimizer wraps the real one
 
 
+def is_sharded(checkpoint_format: str, fsdp: bool) -> bool:
+    """train.checkpoint_format resolved: `auto` is sharded under FSDP, full otherwise."""
+    return checkpoint_format == "sharded" or (checkpoint_format == "auto" and fsdp)
+
+
 def local_state(state: TrainState) -> tuple[dict[str, torch.Tensor], dict, dict | None]:
     """This rank's own rows of the model, optimizer and EMA, with no collective (DTensor shards under FSDP, whole
     tensors otherwise), flat: {"model/<fqn>", "optim/state/<fqn>/<field>", "ema/<param fqn>": tensor}; plus the

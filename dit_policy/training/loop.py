@@ -37,6 +37,7 @@ from dit_policy.models.policy import Policy
 from dit_policy.training import faults
 from dit_policy.training.checkpoint import (
     TrainState,
+    is_sharded,
     latest_checkpoint,
     list_checkpoints,
     load_checkpoint,
@@ -437,11 +438,9 @@ def save_step(cfg: Config, accelerator: Accelerator, state: TrainState, run_dir:
     raw = accelerator.unwrap_model(state.model)
     sd = inference_weights(raw, state.ema, accelerator) if accelerator.is_fsdp2 or accelerator.is_main_process \
         else None
-    fmt = cfg.train.checkpoint_format
-    sharded = fmt == "sharded" or (fmt == "auto" and accelerator.is_fsdp2)
     save_checkpoint(accelerator, run_dir, done, lambda path, sd=sd: raw.save_pretrained(path, state_dict=sd),
                     state, keep=cfg.train.keep_checkpoints, trainer=trainer_record(cfg, accelerator.num_processes, done),
-                    sharded=sharded)
+                    sharded=is_sharded(cfg.train.checkpoint_format, accelerator.is_fsdp2))
 
 
 def inference_weights(raw: Policy, ema, accelerator: Accelerator) -> dict | None:
