@@ -37,7 +37,8 @@ def _state(run: Path, name: str) -> tuple[dict, dict]:
 
 def _assert_same(a: dict, b: dict) -> None:
     assert a.keys() == b.keys()
-    for k in a:  # exact: loading copies the saved values, whatever the layout
+    for k in a:  # exact on any CPU: no arithmetic between the two sides, loading copies the saved bytes into
+        # another layout (the same values gathered the same way)
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
 
 
