@@ -213,7 +213,9 @@ class PolicyConfig:
             linear map of that token and its q/k weights never get gradient.
         action_exec: Ta, actions executed before replanning.
         dit: denoiser trunk.
-        text_encoder: transformers model name or path; "minilm" = the packaged all-MiniLM-L6-v2.
+        text_encoder: a packaged offline encoder, minilm (all-MiniLM-L6-v2, the default) or mpnet
+            (all-mpnet-base-v2; `dit_policy.models.text_models` says how to install it), or any transformers
+            model name or local folder.
         max_tokens: language tokens kept per instruction.
         text_pooling: what the trunk cross-attends to: tokens (the encoder's token embeddings) | sentence (its
             one pooled, normalized sentence embedding, as sentence-transformers computes it: close for

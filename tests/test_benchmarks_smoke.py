@@ -93,6 +93,17 @@ def test_goal_probe_benchmark(tmp_path):
     assert row["mean_predictor_m"] > 0 and all(v > 0 for v in row["probe_m"].values())
 
 
+def test_text_encoders_benchmark():
+    out = _bench("text_encoders.py", "--encoders", "minilm,dit-policy-no-such-encoder", "--suites", "metaworld-mt10",
+                 "--rephrase", "2", "--repeats", "1")
+    row = out["encoders"]["minilm"]
+    assert out["suites"] == ["metaworld-mt10"] and row["dim"] == 384 and row["encode_ms_per_instruction"] > 0
+    probe = row["suites"]["metaworld-mt10"]
+    assert probe["queries"] == 20 and probe["references"] == 30 and 0 <= probe["heldout_top1"] <= 1
+    assert probe["with_rephrase"]["references"] > 30  # the rewrites widen the references
+    assert "cannot load text encoder" in out["encoders"]["dit-policy-no-such-encoder"]["error"]
+
+
 def test_convert_lerobot_benchmark():
     out = _bench("convert_lerobot.py", "--episodes", "4", "--frames", "5", "--repeats", "1", "--video",
                  "--size", "16", "--episodes-per-video", "2")

@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from dit_policy.envs import layouts
 from dit_policy.envs import libero_pro as lp
 
 SUITES: dict[str, str] = {
@@ -115,9 +116,7 @@ EMBODIMENT: dict = {
 
 
 def check_layout(layout: str) -> str:
-    if layout not in STATE_LAYOUTS:
-        raise ValueError(f"unknown LIBERO state layout '{layout}', expected one of {list(STATE_LAYOUTS)}")
-    return layout
+    return layouts.check_layout(layout, STATE_LAYOUTS, "LIBERO")
 
 
 def embodiment(layout: str = "proprio") -> dict:

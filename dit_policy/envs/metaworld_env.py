@@ -20,6 +20,7 @@ import warnings
 
 import numpy as np
 
+from dit_policy.envs import layouts
 from dit_policy.envs.metaworld_mt50 import MT50_INSTRUCTIONS, MT50_TASKS
 from dit_policy.envs.metaworld_wall import WALL_TASKS, RandomRouteExpert, classify_route
 from dit_policy.envs.render import CameraRenderer, model_camera_names
@@ -136,9 +137,7 @@ PROPRIO_INDEX: tuple[int, ...] = (0, 1, 2, 3, 18, 19, 20, 21)
 
 
 def check_layout(layout: str) -> str:
-    if layout not in STATE_LAYOUTS:
-        raise ValueError(f"unknown MetaWorld state layout '{layout}', expected one of {list(STATE_LAYOUTS)}")
-    return layout
+    return layouts.check_layout(layout, STATE_LAYOUTS, "MetaWorld")
 
 
 def embodiment(layout: str = "full") -> dict:
@@ -151,11 +150,7 @@ def embodiment(layout: str = "full") -> dict:
 
 def layout_of(name: str) -> str:
     """The state layout of embodiment `name`; ValueError for another robot's."""
-    for layout in STATE_LAYOUTS:
-        if embodiment(layout)["name"] == name:
-            return layout
-    raise ValueError(f"'{name}' is not a MetaWorld embodiment, expected one of "
-                     f"{[embodiment(x)['name'] for x in STATE_LAYOUTS]}")
+    return layouts.layout_of(name, STATE_LAYOUTS, embodiment, "MetaWorld")
 
 
 def layout_state(layout: str, state: np.ndarray) -> np.ndarray:

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from dit_policy.envs import layouts
+
 STATE_NAMES: list[str] = (
     [f"joint_pos_{i}" for i in range(6)]  # UR5e joint angles (rad)
     + [f"joint_vel_{i}" for i in range(6)]  # rad/s
@@ -58,9 +60,7 @@ _WINDOW_HANDLE = (0.286, 0.225, 0.237)
 
 def embodiment(layout: str = "scene") -> dict:
     """The embodiment spec of a state layout: "ur5e_ogbench_scene" (40-d) or "ur5e_ogbench_scene_relative"."""
-    if layout not in STATE_LAYOUTS:
-        raise ValueError(f"unknown OGBench state layout '{layout}', expected one of {list(STATE_LAYOUTS)}")
-    if layout == "scene":
+    if layouts.check_layout(layout, STATE_LAYOUTS, "OGBench") == "scene":
         return dict(EMBODIMENT)
     names = STATE_NAMES + RELATIVE_NAMES
     return {**EMBODIMENT, "name": f"{EMBODIMENT['name']}_relative", "state_dim": len(names), "state_names": names}
@@ -68,11 +68,7 @@ def embodiment(layout: str = "scene") -> dict:
 
 def layout_of(name: str) -> str:
     """The state layout whose embodiment is named `name`; ValueError for another name."""
-    for layout in STATE_LAYOUTS:
-        if embodiment(layout)["name"] == name:
-            return layout
-    raise ValueError(f"'{name}' is not an OGBench scene embodiment, expected one of "
-                     f"{[embodiment(x)['name'] for x in STATE_LAYOUTS]}")
+    return layouts.layout_of(name, STATE_LAYOUTS, embodiment, "OGBench scene")
 
 
 def relative_state(state: np.ndarray) -> np.ndarray:

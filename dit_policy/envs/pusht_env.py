@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from dit_policy.envs import layouts
+
 TASK = "push_t"
 GOAL_POSE = np.array([256.0, 256.0, math.pi / 4])  # x, y, angle of the target pose
 SUCCESS_COVERAGE = 0.95
@@ -56,9 +58,7 @@ EVAL_SEED_BASE = 100 * TRAIN_SEEDS_PER_SLOT  # 10,000,000: every demo seed is be
 
 
 def check_layout(layout: str) -> str:
-    if layout not in STATE_LAYOUTS:
-        raise ValueError(f"unknown PushT state layout '{layout}', expected one of {list(STATE_LAYOUTS)}")
-    return layout
+    return layouts.check_layout(layout, STATE_LAYOUTS, "PushT")
 
 
 def embodiment(layout: str = DEFAULT_LAYOUT) -> dict[str, Any]:
@@ -70,10 +70,7 @@ def embodiment(layout: str = DEFAULT_LAYOUT) -> dict[str, Any]:
 
 def layout_of(name: str) -> str:
     """The state layout of embodiment `name`; ValueError for another robot's."""
-    for layout, (emb, _) in _NAMES.items():
-        if emb == name:
-            return layout
-    raise ValueError(f"'{name}' is not a PushT embodiment, expected one of {[n for n, _ in _NAMES.values()]}")
+    return layouts.layout_of(name, STATE_LAYOUTS, embodiment, "PushT")
 
 
 def episode_seed(split: str, seed: int, episode: int) -> int:
