@@ -77,6 +77,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="actions executed per predicted chunk before replanning (sets policy.action_exec; "
         "1..policy.action_horizon; default: the checkpoint's)",
     )
+    p.add_argument(
+        "--guidance-scale",
+        type=float,
+        default=None,
+        help="classifier-free guidance weight on the instruction (sets policy.guidance_scale; 1.0 = off; needs a "
+        "policy trained with lang_dropout > 0; default: the checkpoint's)",
+    )
     p.add_argument("--device", default=None, help="torch device for the policy (default: cuda if available)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.add_argument(
@@ -209,6 +216,8 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         raise _error(f"--action-exec must be >= 1, got {args.action_exec}")
     if args.action_exec is not None and args.policy == "expert":
         raise _error("--action-exec needs a checkpoint policy (the scripted experts act step by step)")
+    if args.guidance_scale is not None and args.policy == "expert":
+        raise _error("--guidance-scale needs a checkpoint policy")
     if args.out and os.path.exists(args.out) and not os.path.isdir(args.out):
         raise _error(f"--out '{args.out}' exists and is not a directory")
     options = options_from_args(args, suite)
@@ -233,6 +242,11 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
             policy.action_exec = args.action_exec
         except ValueError as e:
             raise _error(f"--action-exec: {e}") from None
+    if args.guidance_scale is not None:
+        try:
+            policy.guidance_scale = args.guidance_scale
+        except (ValueError, AttributeError) as e:
+            raise _error(f"--guidance-scale: {e}") from None
     from dit_policy.eval.embodiment import use_embodiment
 
     try:

@@ -205,6 +205,18 @@ class Policy(nn.Module):
     def num_inference_steps(self, k: int) -> None:
         self.cfg.num_inference_steps = int(k)
 
+    @property
+    def guidance_scale(self) -> float:
+        return self.cfg.guidance_scale
+
+    @guidance_scale.setter
+    def guidance_scale(self, w: float) -> None:
+        """Classifier-free guidance weight at inference (test-time; 1.0 = off, else needs lang_dropout > 0)."""
+        if float(w) != 1.0 and (self.cfg.type != "dit" or self.null_lang is None):
+            raise ValueError(f"guidance_scale {w} needs a DiT policy trained with lang_dropout > 0 (this one has "
+                             f"type={self.cfg.type}, lang_dropout={self.cfg.lang_dropout})")
+        self.cfg.guidance_scale = float(w)
+
     def initialize_weights(self) -> None:
         """Init outside the trunk (the trunk inits itself, AdaLN-Zero)."""
         for adapter in self.adapters.values():

@@ -214,6 +214,7 @@ def test_cli_missing_checkpoint_one_line_error() -> None:
         (["--policy", "expert", "--seed", "200"], "--seed"),
         (["--policy", "expert", "--action-exec", "2"], "--action-exec needs a checkpoint"),
         (["--policy", "expert", "--action-exec", "0"], "--action-exec must be >= 1"),
+        (["--policy", "expert", "--guidance-scale", "2"], "--guidance-scale needs a checkpoint"),
     ],
 )
 def test_cli_bad_input(argv: list[str], match: str) -> None:

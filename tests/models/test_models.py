@@ -503,6 +503,13 @@ def test_guidance_needs_lang_dropout() -> None:
     policy.cfg.guidance_scale = 2.0  # e.g. set at eval time
     with pytest.raises(ValueError, match="lang_dropout"):
         policy.predict_action_chunk(_obs(), ["reach the goal"] * 3)
+    with pytest.raises(ValueError, match="guidance_scale 1.5 needs a DiT policy trained with lang_dropout"):
+        policy.guidance_scale = 1.5  # the setter dit-eval --guidance-scale uses refuses it up front
+    policy.guidance_scale = 1.0
+    assert policy.cfg.guidance_scale == 1.0
+    guided = _policy("dit", 4, lang_dropout=0.2)
+    guided.guidance_scale = 2.5
+    assert guided.cfg.guidance_scale == 2.5
 
 
 def test_text_encoder_caches_instructions() -> None:
