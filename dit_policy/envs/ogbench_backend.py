@@ -2,7 +2,8 @@
 and chains of subtasks in one persistent scene.
 
 Env tasks: a subtask name (one goal, its prerequisites `ogbench_env.PREREQUISITES` set after the reset),
-"task<k>" (the chain of OGBench eval task k, from its initial scene `set_eval_task_scene`), or
+"<told>@<layout>" (the instruction-swap check, `swap_env_task`: subtask `layout`'s prerequisites set, the
+goal subtask `told`), "task<k>" (the chain of OGBench eval task k, from its initial scene `set_eval_task_scene`), or
 "calvin:<subtask>,<subtask>,..." (a CALVIN-protocol chain, `dit_policy.eval.chains`: those goals in turn
 from the reset's own random scene, `reset_chain_env_task`). A goal before a
 chain's last counts once its check has held for `HOLD_STEPS` steps in a row (a drawer pushed to within
@@ -37,6 +38,25 @@ def reset_chain_env_task(subtasks: Sequence[str]) -> str:
     return RESET_CHAIN_PREFIX + ",".join(subtasks)
 
 
+def swap_env_task(told: str, layout: str) -> str:
+    """Env task of the instruction-swap check: the scene of subtask `layout` (its prerequisites set after the
+    reset), the goal subtask `told`: "<told>@<layout>"."""
+    return f"{told}@{layout}"
+
+
+def scene_subtask(env_task: str) -> str | None:
+    """The subtask whose prerequisites the reset sets for a single-goal env task (a swap's layout subtask),
+    None for a chain."""
+    if "@" in env_task:
+        told, layout = env_task.split("@", 1)
+        bad = [t for t in (told, layout) if t not in og.SUBTASKS]
+        if bad:
+            raise ValueError(f"swap env task '{env_task}' has unknown subtask(s) {bad}, expected some of "
+                             f"{list(og.SUBTASKS)}")
+        return layout
+    return env_task if env_task in og.SUBTASKS else None
+
+
 def parse_reset_chain(env_task: str) -> list[str] | None:
     """The subtasks of a `reset_chain_env_task`, None for another env task; ValueError if malformed."""
     if not env_task.startswith(RESET_CHAIN_PREFIX):
@@ -57,6 +77,8 @@ def goals(env_task: str) -> tuple[list[str], int | None]:
         return chain, None
     if env_task in og.SUBTASKS:
         return [env_task], None
+    if scene_subtask(env_task) is not None:  # "<told>@<layout>": validated there
+        return [env_task.split("@", 1)[0]], None
     if env_task.startswith("task") and env_task[4:].isdigit() and int(env_task[4:]) in og.EVAL_TASKS:
         task_id = int(env_task[4:])
         chain = og.eval_task_subtasks(task_id)
@@ -78,6 +100,7 @@ class SceneSlot:
     def aim(self, env_task: str) -> None:
         """Give the slot the goals of `env_task` (a subtask or a chain); the next reset starts it."""
         self.goals, self.task_id = goals(env_task)
+        self.scene = scene_subtask(env_task)  # whose prerequisites the reset sets (None for a chain)
         self.from_reset = env_task.startswith(RESET_CHAIN_PREFIX)  # the reset's own scene, no prerequisites
         self.stage = 0
         self.held = 0  # consecutive steps the current goal's check has held
@@ -110,7 +133,7 @@ class SceneBackend:
         if slot.task_id is not None:
             state, _ = og.set_eval_task_scene(slot.env, slot.task_id)
         elif not slot.from_reset:
-            state, _ = og.set_scene(slot.env, **og.PREREQUISITES[slot.goals[0]])
+            state, _ = og.set_scene(slot.env, **og.PREREQUISITES[slot.scene])
         return og.layout_state(self.layout, state)
 
     def step(self, slot: SceneSlot, action: np.ndarray) -> tuple[np.ndarray, bool]:

@@ -52,8 +52,8 @@ def format_table(report: dict[str, Any]) -> str:
     from dit_policy.eval.chains import format_calvin
 
     lines = _chain_lines(report, markdown=False) + format_calvin(report.get("calvin"), markdown=False)
-    return "\n".join(out + lines + _route_lines(report, markdown=False) + _failure_lines(report, markdown=False)
-                     + _perturbation_lines(report, markdown=False))
+    return "\n".join(out + lines + _swap_lines(report, markdown=False) + _route_lines(report, markdown=False)
+                     + _failure_lines(report, markdown=False) + _perturbation_lines(report, markdown=False))
 
 
 def _chain_lines(report: dict[str, Any], markdown: bool) -> list[str]:
@@ -123,6 +123,23 @@ def _failure_lines(report: dict[str, Any], markdown: bool) -> list[str]:
     return out
 
 
+def _swap_lines(report: dict[str, Any], markdown: bool) -> list[str]:
+    """The shared-scene instruction swap (suites whose swap also checks the told task, e.g. ogbench-scene):
+    per scene task A, the task B it was told, how often B was done and how often A was done anyway."""
+    swap = report.get("instruction_swap") or {}
+    if "followed" not in swap:
+        return []
+    rows = [(a, b, _fmt(swap["followed_per_task"][a]), _fmt(swap["per_task"][a])) for a, b in swap["told"].items()]
+    rows.append(("mean", "", _fmt(swap["followed"]), _fmt(swap["still_does_scene_task"])))
+    if markdown:
+        return ["", "## Instruction swap in the shared scene", "",
+                "Task A's scenes (its prerequisites set), task B's instruction: followed = B's success condition "
+                "reached; still does A = A's reached instead (the same scenes, run again).", "",
+                "| scene of A | told B | followed | still does A |", "|---|---|---:|---:|",
+                *(f"| {' | '.join(r)} |" for r in rows)]
+    return ["", f"instruction swap (A's scene, B's instruction): followed {rows[-1][2]}, still does A {rows[-1][3]}"]
+
+
 def _perturbation_lines(report: dict[str, Any], markdown: bool) -> list[str]:
     """Robustness (suites with perturbed variants, e.g. LIBERO-PRO): success per perturbation with its CI and
     ratio to the unperturbed evaluation, then per task."""
@@ -161,6 +178,7 @@ def format_markdown(report: dict[str, Any]) -> str:
         lines.append(f"| {t} | {_fmt(s)} | {_fmt(h)} | {_fmt(w)} |")
     _, s, h, w = _mean_row(report)
     lines.append(f"| **mean** | **{_fmt(s)}** | **{_fmt(h)}** | **{_fmt(w)}** |")
+    lines += _swap_lines(report, markdown=True)
     lines += _chain_lines(report, markdown=True)
     from dit_policy.eval.chains import format_calvin
 

@@ -5,6 +5,10 @@ Two evaluations share one pool of OGBench env workers (`dit_policy.envs.ogbench_
             ...)`, disjoint from every training demo) with the subtask's prerequisites set (`PREREQUISITES`),
             a train paraphrase (round-robin); success = the subtask's check within `max_steps` env steps ->
             per-subtask success, Wilson 95% CI (and the same episodes with held-out paraphrases)
+  swap      the instruction-swap check in the shared scene: subtask A's scenes (its prerequisites set, the same
+            eval seeds), the instruction of another subtask B feasible there (`SWAP_TOLD[A]`, train
+            paraphrases) -> "followed": B's check within `max_steps` (env task "B@A"); and the same episodes
+            again with A's check ("still_does_scene_task": the task the layout usually goes with)
   chains    OGBench's five evaluation tasks: the task's initial scene (`set_eval_task_scene`), then the
             instructions of `eval_task_subtasks(task_id)` (train paraphrases) one after the other; each
             subtask gets `max_steps` steps, the chain stops at the first failure (CALVIN-style; the backend's
@@ -31,7 +35,7 @@ import numpy as np
 
 from dit_policy.envs import ogbench_env as og
 from dit_policy.envs import ogbench_oracle as oracle_mod
-from dit_policy.envs.ogbench_backend import HOLD_STEPS, SceneBackend, chain_env_task
+from dit_policy.envs.ogbench_backend import HOLD_STEPS, SceneBackend, chain_env_task, swap_env_task
 from dit_policy.eval.embodiment import use_embodiment
 from dit_policy.eval.metrics import base_report, mean
 from dit_policy.eval.report import write_report
@@ -50,6 +54,23 @@ CHAIN_TASK_IDS: tuple[int, ...] = tuple(sorted(og.EVAL_TASKS))
 _CHAIN_SEED_OFFSET = 5_000_000  # chain episodes draw eval seeds far from the subtask episodes
 
 PREREQUISITES = og.PREREQUISITES
+# The instruction-swap check: subtask A's scene (PREREQUISITES[A]) -> the subtask B the policy is told instead.
+# Each B is possible in A's scene and not yet done there (the oracle follows every pair:
+# tests/eval/test_ogbench_swap.py); the drawer and window stay unlocked, so the lock tasks press a button.
+SWAP_TOLD: dict[str, str] = {
+    "open_drawer": "lock_drawer",
+    "close_drawer": "put_cube_in_drawer",
+    "open_window": "lock_window",
+    "close_window": "lock_drawer",
+    "unlock_drawer": "unlock_window",
+    "unlock_window": "unlock_drawer",
+    "lock_drawer": "lock_window",
+    "lock_window": "lock_drawer",
+    "put_cube_in_drawer": "move_cube_left",
+    "move_cube_left": "move_cube_right",
+    "move_cube_middle": "move_cube_left",
+    "move_cube_right": "move_cube_middle",
+}
 __all__ = ["HOLD_STEPS", "SUITE", "OGBenchOraclePolicy", "OGBenchSceneSuite", "evaluate_ogbench"]
 
 
@@ -160,6 +181,38 @@ def build_subtask_episodes(subtasks: Sequence[str], episodes_per_task: int, seed
     return episodes
 
 
+def build_swap_episodes(subtasks: Sequence[str], episodes_per_task: int, seed: int, check: str):
+    """Instruction-swap episodes: subtask A's eval seeds and scene, `SWAP_TOLD[A]`'s train paraphrases
+    (round-robin). `check` "told": success is the told subtask's check (task = B, env task "B@A"); "scene":
+    A's own check (task = A, env task A)."""
+    episodes = []
+    for a in subtasks:
+        b = SWAP_TOLD[a]
+        texts = og.instructions(b, "train")
+        for i, s in enumerate(subtask_seeds("eval", a, episodes_per_task, seed)):
+            if check == "told":
+                episodes.append(Episode(b, s, texts[i % len(texts)], swap_env_task(b, a)))
+            else:
+                episodes.append(Episode(a, s, texts[i % len(texts)], a))
+    return episodes
+
+
+def swap_report(subtasks: Sequence[str], told: Sequence[Any], scene: Sequence[Any]) -> dict[str, Any]:
+    """The "instruction_swap" report section from the two swap runs (results in `build_swap_episodes` order)."""
+    per_followed = {a: mean([r.success for r in told if r.env_task == swap_env_task(SWAP_TOLD[a], a)])
+                    for a in subtasks}
+    per_scene = {a: mean([r.success for r in scene if r.env_task == a]) for a in subtasks}
+    return {
+        "followed": mean([r.success for r in told]),
+        "still_does_scene_task": mean([r.success for r in scene]),
+        "told": {a: SWAP_TOLD[a] for a in subtasks},
+        "followed_per_task": per_followed,
+        "per_task": per_scene,
+        "pairs": {f"{a}<-{SWAP_TOLD[a]}": {"followed": per_followed[a], "still_does_scene_task": per_scene[a]}
+                  for a in subtasks},
+    }
+
+
 def subtask_seeds(split: str, subtask: str, episodes: int, seed: int) -> list[int]:
     """Reset seeds of the first `episodes` single-subtask episodes of `subtask` ("eval") or of the first
     `episodes` demo episodes ("train": the generator's episode index i, which chains several subtasks)."""
@@ -244,10 +297,10 @@ class OGBenchSceneSuite(Suite):
         return og.CAMERAS
 
     def evaluate(self, policy: Any, options: EvalOptions, chain_tasks: Sequence[int] | None = None) -> dict[str, Any]:
-        """Run the suite (see the module doc); return (and optionally write) the report. `swap` does not apply.
+        """Run the suite (see the module doc); return (and optionally write) the report.
 
         Returns the MetaWorld report format (`suites.metaworld`) with "suite": "ogbench-scene", the subtasks
-        as "tasks", "instruction_swap": None, "embodiment", and "chains": {"episodes_per_task", "avg_len",
+        as "tasks", "instruction_swap": `swap_report` | None, "embodiment", and "chains": {"episodes_per_task", "avg_len",
         "success", "per_task": {"task<k>": {"subtasks", "completed": [per episode], "avg_len", "success"}}}
         | None (`chain_tasks`: the OGBench eval task ids, default all five), and "calvin": the CALVIN-protocol
         section (`dit_policy.eval.chains.run_chains`) | None.
@@ -272,7 +325,8 @@ class OGBenchSceneSuite(Suite):
             views = policy_views(policy)
         video_view = (o.video_camera or (views[0][0] if views else VIDEO_CAMERA),
                       int(o.video_size or (views[0][1] if views else DEFAULT_VIDEO_SIZE)))
-        kinds = ["main"] + (["heldout"] if o.heldout else []) + (["chains"] if o.chains and task_ids else [])
+        kinds = ["main"] + (["heldout"] if o.heldout else []) + (["swap", "swap_scene"] if o.swap else [])
+        kinds += ["chains"] if o.chains and task_ids else []
         kinds += ["calvin"] if o.calvin_chains else []
         calvin = None
         t_start = time.perf_counter()
@@ -291,6 +345,9 @@ class OGBenchSceneSuite(Suite):
                     continue
                 if kind == "chains":
                     episodes = build_chain_episodes(task_ids, episodes_per_task, seed)
+                elif kind in ("swap", "swap_scene"):
+                    check = "told" if kind == "swap" else "scene"
+                    episodes = build_swap_episodes(subtasks, episodes_per_task, seed, check)
                 else:
                     split = "heldout" if kind == "heldout" else "train"
                     episodes = build_subtask_episodes(subtasks, episodes_per_task, seed, split)
@@ -311,6 +368,8 @@ class OGBenchSceneSuite(Suite):
 
         report = base_report(self.name, subtasks, runs, episodes_per_task, o.checkpoint, seed, max_steps)
         report["embodiment"] = robot
+        if "swap" in runs:
+            report["instruction_swap"] = swap_report(subtasks, runs["swap"], runs["swap_scene"])
         report["chains"] = None
         if "chains" in runs:
             per_task: dict[str, Any] = {}
