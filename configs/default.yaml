@@ -8,6 +8,8 @@ data:
   root: data/mt10
   num_workers: 1
   shuffle_buffer: 20000
+  rephrase: 8   # each instruction drawn from itself and 8 rewrites (never an eval phrasing): held-out
+                #   paraphrases 0.822 -> 0.906 on eval seed 1 (README); 0 = the demos' phrasings only
   generate:
     enabled: true
     suite: mt10
