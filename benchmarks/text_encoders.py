@@ -35,7 +35,7 @@ import torch  # noqa: E402
 
 from dit_policy.data.rephrase import Rephraser  # noqa: E402
 from dit_policy.eval.suites import evaluation_phrasings, get_suite  # noqa: E402
-from dit_policy.models.encoders import TextEncoder  # noqa: E402
+from dit_policy.models.encoders import TextEncoder, sentence_embedding  # noqa: E402
 
 DEFAULT_SUITES = "metaworld-mt10,metaworld-mt50,libero-object,libero-spatial,ogbench-scene"
 
@@ -45,8 +45,7 @@ def sentence_embeddings(encoder: TextEncoder, texts: list[str]) -> torch.Tensor:
     """texts [N] -> (N, Dt) masked-mean token embeddings, L2-normalized (fresh: the encoder's cache unused)."""
     enc = encoder.tokenizer(texts, padding=True, truncation=True, max_length=encoder.max_tokens, return_tensors="pt")
     tokens = encoder.model(**enc).last_hidden_state.float()  # (N, L, Dt)
-    weights = enc["attention_mask"].unsqueeze(-1).float()  # (N, L, 1)
-    return torch.nn.functional.normalize((tokens * weights).sum(1) / weights.sum(1), dim=-1)  # (N, Dt)
+    return sentence_embedding(tokens, enc["attention_mask"].bool())  # (N, Dt)
 
 
 def probe(encoder: TextEncoder, references: dict[str, list[str]], heldout: dict[str, list[str]]) -> dict:

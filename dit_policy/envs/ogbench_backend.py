@@ -44,16 +44,24 @@ def swap_env_task(told: str, layout: str) -> str:
     return f"{told}@{layout}"
 
 
+def parse_swap(env_task: str) -> tuple[str, str] | None:
+    """(told, layout) of a `swap_env_task`, None for another env task; ValueError if malformed."""
+    if "@" not in env_task:
+        return None
+    told, layout = env_task.split("@", 1)
+    bad = [t for t in (told, layout) if t not in og.SUBTASKS]
+    if bad:
+        raise ValueError(f"swap env task '{env_task}' has unknown subtask(s) {bad}, expected some of "
+                         f"{list(og.SUBTASKS)}")
+    return told, layout
+
+
 def scene_subtask(env_task: str) -> str | None:
     """The subtask whose prerequisites the reset sets for a single-goal env task (a swap's layout subtask),
     None for a chain."""
-    if "@" in env_task:
-        told, layout = env_task.split("@", 1)
-        bad = [t for t in (told, layout) if t not in og.SUBTASKS]
-        if bad:
-            raise ValueError(f"swap env task '{env_task}' has unknown subtask(s) {bad}, expected some of "
-                             f"{list(og.SUBTASKS)}")
-        return layout
+    swap = parse_swap(env_task)
+    if swap is not None:
+        return swap[1]
     return env_task if env_task in og.SUBTASKS else None
 
 
@@ -77,8 +85,9 @@ def goals(env_task: str) -> tuple[list[str], int | None]:
         return chain, None
     if env_task in og.SUBTASKS:
         return [env_task], None
-    if scene_subtask(env_task) is not None:  # "<told>@<layout>": validated there
-        return [env_task.split("@", 1)[0]], None
+    swap = parse_swap(env_task)
+    if swap is not None:
+        return [swap[0]], None
     if env_task.startswith("task") and env_task[4:].isdigit() and int(env_task[4:]) in og.EVAL_TASKS:
         task_id = int(env_task[4:])
         chain = og.eval_task_subtasks(task_id)

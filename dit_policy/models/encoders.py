@@ -19,6 +19,14 @@ from dit_policy.models.text_models import PACKAGED, resolve_text_encoder
 log = logging.getLogger(__name__)
 
 
+def sentence_embedding(tokens: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """tokens (N, L, Dt), mask (N, L) bool -> (N, Dt): sentence-transformers' embedding, the masked mean of the
+    token embeddings, L2-normalized."""
+    weights = mask.unsqueeze(-1).float()  # (N, L, 1)
+    pooled = (tokens * weights).sum(1) / weights.sum(1).clamp(min=1.0)  # (N, Dt)
+    return torch.nn.functional.normalize(pooled, dim=-1)
+
+
 class TextEncoder:
     """Frozen transformers text encoder with a per-instruction cache of token embeddings.
 
@@ -58,10 +66,8 @@ class TextEncoder:
         enc = {k: v.to(self.model.device) for k, v in enc.items()}
         tokens = self.model(**enc).last_hidden_state.float()  # (U', L, Dt)
         mask = enc["attention_mask"].bool()  # (U', L)
-        if self.pooling == "sentence":  # sentence-transformers' embedding: masked mean, L2-normalized
-            weights = mask.unsqueeze(-1).float()  # (U', L, 1)
-            pooled = (tokens * weights).sum(1) / weights.sum(1).clamp(min=1.0)  # (U', Dt)
-            tokens = torch.nn.functional.normalize(pooled, dim=-1).unsqueeze(1)  # (U', 1, Dt)
+        if self.pooling == "sentence":
+            tokens = sentence_embedding(tokens, mask).unsqueeze(1)  # (U', 1, Dt)
             mask = torch.ones(len(texts), 1, dtype=torch.bool, device=mask.device)  # (U', 1)
         device = self._table.device
         self._table = torch.cat([self._table, tokens.to(device)])

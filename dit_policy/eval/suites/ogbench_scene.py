@@ -208,8 +208,7 @@ def swap_report(subtasks: Sequence[str], told: Sequence[Any], scene: Sequence[An
         "told": {a: SWAP_TOLD[a] for a in subtasks},
         "followed_per_task": per_followed,
         "per_task": per_scene,
-        "pairs": {f"{a}<-{SWAP_TOLD[a]}": {"followed": per_followed[a], "still_does_scene_task": per_scene[a]}
-                  for a in subtasks},
+        "pairs": {f"{a}<-{SWAP_TOLD[a]}": per_scene[a] for a in subtasks},  # as MetaWorld's: still does A
     }
 
 
