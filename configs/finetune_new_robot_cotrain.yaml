@@ -20,7 +20,8 @@ data:
     enabled: true
     source: ogbench
     episodes: 30
-    subtasks_per_episode: 4
+    options:
+      subtasks_per_episode: 4
     workers: 2
     seed: 0
 policy:

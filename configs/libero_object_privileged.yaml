@@ -15,7 +15,8 @@ data:
     source: libero
     suite: libero-object
     episodes_per_task: 30
-    state_layout: privileged
+    options:
+      state_layout: privileged
     workers: 2
 policy:
   type: dit

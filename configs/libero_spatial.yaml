@@ -17,7 +17,8 @@ data:
     source: libero
     suite: libero-spatial
     episodes_per_task: 30
-    state_layout: scene
+    options:
+      state_layout: scene
     workers: 2
 policy:
   type: dit

@@ -18,7 +18,8 @@ data:
     cameras: [corner, gripperPOV]
     image_size: 128
     codec: h264
-    state_layout: proprio
+    options:
+      state_layout: proprio
   augment:
     default: {enabled: false}
 policy:

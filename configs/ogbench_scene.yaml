@@ -16,14 +16,15 @@ data:
     enabled: true
     source: ogbench
     episodes: 500
-    subtasks_per_episode: 4
     workers: 2
-    # OGBench's closed-loop (Markov) oracles with DART-style noise: the env executes each oracle action plus
-    # N(0, 0.2), the demos record the oracle's own action, so they show its corrections. Against the default
-    # keyframe-plan oracle (same 3000 steps, eval seed 0, 20 per subtask): in isolation 0.688 vs 0.567-0.592,
-    # held-out paraphrases 0.40 vs 0.28, OGBench's chains 1.91 vs 1.33; CALVIN chains no better (1.51 vs 1.49).
-    oracle: markov
-    action_noise: 0.2
+    options:  # data_tools.ogbench_gen.Options
+      subtasks_per_episode: 4
+      # OGBench's closed-loop (Markov) oracles with DART-style noise: the env executes each oracle action plus
+      # N(0, 0.2), the demos record the oracle's own action, so they show its corrections. Against the default
+      # keyframe-plan oracle (same 3000 steps, eval seed 0, 20 per subtask): in isolation 0.688 vs 0.567-0.592,
+      # held-out paraphrases 0.40 vs 0.28, OGBench's chains 1.91 vs 1.33; CALVIN chains no better (1.51 vs 1.49).
+      oracle: markov
+      action_noise: 0.2
 policy:
   type: dit
   obs_horizon: 1

@@ -3,7 +3,9 @@
     dit-data generate metaworld --suite mt10 --episodes-per-task 50 --out data/mt10 [--workers 4]
     dit-data generate metaworld ... [--cameras corner2,gripperPOV --image-size 128 --codec h264]
     dit-data generate ogbench --env scene --episodes 500 --out data/scene [--workers 4]
-        [--cameras front --image-size 128 --codec h264]
+        [--cameras front --image-size 128 --codec h264] [KEY=VALUE ...]
+                                     KEY=VALUE: the generator's own options (its Options dataclass, e.g.
+                                     oracle=markov action_noise=0.2), as data.generate.options in a config
     dit-data generate SUITE ...      a registered suite's generator with the suite's options fixed, e.g.
                                      dit-data generate metaworld-mt10 --episodes-per-task 50 --out data/mt10
     dit-data generate from-config --config configs/ogbench_scene.yaml [--out DIR] [data.generate.KEY=VALUE ...]
@@ -38,6 +40,11 @@ def _positive_float(text: str) -> float:
     return value
 
 
+OPTIONS_EPILOG = ("The generator's own options (its Options dataclass: the flags above, and any others) can also "
+                  "be given as KEY=VALUE after the flags, e.g. oracle=markov; they are data.generate.options.KEY in "
+                  "a training config.")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser of `dit-data` with its subcommands."""
     parser = argparse.ArgumentParser(prog="dit-data", description=__doc__.split("\n\n")[0])
@@ -51,10 +58,11 @@ def build_parser() -> argparse.ArgumentParser:
     sources = gen.add_subparsers(dest="source", required=True, metavar="{" + ",".join(names) + "}")
     for name in GENERATORS:
         module = generator(name)
-        module.add_arguments(sources.add_parser(name, help=module.HELP), {})
+        module.add_arguments(sources.add_parser(name, help=module.HELP, epilog=OPTIONS_EPILOG), {})
     for name in suites:
         module, fixed = generator_of(name)
-        module.add_arguments(sources.add_parser(name, help=f"suite {name}: {module.HELP}"), fixed)
+        module.add_arguments(sources.add_parser(name, help=f"suite {name}: {module.HELP}", epilog=OPTIONS_EPILOG),
+                             fixed)
     cfg = sources.add_parser("from-config", help="what train.py generates for a training config (data.generate)")
     cfg.add_argument("--config", required=True, help="training config (YAML) whose data.generate to run")
     cfg.add_argument("--out", default=None, help="output dataset directory (default: the config's data.root)")
@@ -178,9 +186,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `dit-data` console script."""
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
-    takes_overrides = args.command == "embed" or getattr(args, "source", None) == "from-config"
+    takes_overrides = args.command in ("embed", "generate")
     if takes_overrides and all("=" in x and not x.startswith("-") for x in extra):
-        args.overrides += extra  # key=value overrides after the options
+        args.overrides = [*getattr(args, "overrides", []), *extra]  # key=value overrides after the options
     elif extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     handlers = {"generate": _generate, "convert": _convert, "inspect": _inspect, "validate": _validate,

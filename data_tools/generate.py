@@ -12,7 +12,10 @@ Sources (one module each, imported only when asked for):
 
 Every module defines `NAME`, `HELP`, `add_arguments(parser, fixed)` (its CLI options, leaving out the dests
 in `fixed`, which become the parser's defaults), `run(args) -> exit code` and
-`from_config(root, gen: GenerateConfig) -> manifest` (the training job's `data.generate`). A suite names its
+`from_config(root, gen: GenerateConfig) -> manifest` (the training job's `data.generate`). Its own options
+are one `Options` dataclass (checked in `__post_init__`): `data.generate.options` of a training config, and
+flags of `dit-data generate SOURCE` through `add_options` / `options_from_args`, so both take the same
+options, defaults and checks. A suite names its
 source (or its own generator module's dotted path) in `Suite.generator` and fixes some of its options in `Suite.generate_defaults` (e.g. its task list),
 so `dit-data generate SUITE` is that source with the suite's options fixed. `dit-data`'s parser imports every
 generator module, so they import their simulators lazily.
@@ -21,6 +24,7 @@ generator module, so they import their simulators lazily.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 from collections.abc import Mapping, Sequence
 from types import ModuleType
@@ -28,7 +32,8 @@ from typing import Any
 
 from dit_policy.data.generators import GENERATORS  # the sources: entry points declared in pyproject.toml
 
-__all__ = ["GENERATORS", "add_option", "camera_list", "generator", "generator_of", "non_negative", "positive"]
+__all__ = ["GENERATORS", "add_option", "add_options", "camera_list", "generator", "generator_of", "non_negative",
+           "options_from_args", "positive"]
 
 
 def generator(source: str) -> ModuleType:
@@ -88,6 +93,32 @@ def add_option(parser: argparse.ArgumentParser, fixed: Mapping[str, Any], flag: 
     dest = kwargs.get("dest") or flag.lstrip("-").replace("-", "_")
     if dest not in fixed:
         parser.add_argument(flag, **kwargs)
+
+
+def add_options(parser: argparse.ArgumentParser, fixed: Mapping[str, Any], schema: type) -> None:
+    """One flag per field of a generator's `Options` dataclass `schema` (leaving out the `fixed` dests): the
+    field's metadata gives its help, its choices and its flag (default: --the-field-name); the field's type
+    is its default's."""
+    for f in dataclasses.fields(schema):
+        meta = f.metadata
+        kwargs: dict[str, Any] = {"dest": f.name, "default": f.default,
+                                  "help": f"{meta.get('help', f.name)} (default: {f.default})"}
+        if "choices" in meta:
+            kwargs["choices"] = list(meta["choices"])
+        else:
+            kwargs["type"] = type(f.default)
+        add_option(parser, fixed, meta.get("flag", "--" + f.name.replace("_", "-")), **kwargs)
+
+
+def options_from_args(schema: type, args: argparse.Namespace) -> Any:
+    """`schema` (a generator's `Options`) from the parsed flags of `add_options`, then the command line's
+    `KEY=VALUE` overrides (`args.overrides`, e.g. `oracle=markov`: every option, flag or not), checked once by
+    `schema.build` and its __post_init__; a ConfigError names `data.generate.options.KEY`."""
+    from dit_policy.data.generators import OPTIONS_KEY
+    from dit_policy.schema import build
+
+    flags = {f.name: getattr(args, f.name) for f in dataclasses.fields(schema)}
+    return build(schema, flags, overrides=list(getattr(args, "overrides", [])), prefix=f"{OPTIONS_KEY}.")
 
 
 def add_output_options(parser: argparse.ArgumentParser, fixed: Mapping[str, Any], cameras: Sequence[str],

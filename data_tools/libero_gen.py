@@ -42,8 +42,10 @@ from data_tools.shards import (
     write_dataset,
 )
 from dit_policy.data import codecs
+from dit_policy.data.generators import OPTIONS_KEY
 from dit_policy.envs import libero_env as le
 from dit_policy.errors import GenerationError  # noqa: F401 - also <module>.GenerationError
+from dit_policy.schema import check
 
 NAME = "libero"
 HELP = "LIBERO scripted experts (Panda; libero-object pick-and-place; state, optional cameras)"
@@ -207,9 +209,26 @@ def generate_libero(out_dir: str | Path, suite: str = "libero-object", episodes_
 # --- dit-data generate (data_tools.generate) ------------------------------------------------------------
 
 
+@dataclass
+class Options:
+    """LIBERO's own generation options: `data.generate.options` of a training config, and the flags of
+    `dit-data generate libero` (each field's metadata gives its flag and help)."""
+
+    state_layout: str = field(default="proprio", metadata={
+        "flag": "--state", "choices": tuple(le.STATE_LAYOUTS),
+        "help": "state layout: proprio (8-D, as LIBERO's datasets), scene (+ every object and fixture, "
+                "task-independent), privileged (+ the task's goal objects; comparison only)"})
+    extra_steps: int = field(default=5, metadata={"help": "steps recorded after the first success"})
+
+    def __post_init__(self) -> None:
+        check(self.state_layout in le.STATE_LAYOUTS, f"{OPTIONS_KEY}.state_layout",
+              f"must be one of {list(le.STATE_LAYOUTS)} for libero (got {self.state_layout!r})")
+        check(self.extra_steps >= 0, f"{OPTIONS_KEY}.extra_steps", f"must be >= 0 (got {self.extra_steps})")
+
+
 def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
     """The options of `dit-data generate libero` (or of a LIBERO suite: `fixed` gives its suite)."""
-    from data_tools.generate import add_option, add_output_options, non_negative, positive
+    from data_tools.generate import add_option, add_options, add_output_options, non_negative, positive
 
     add_option(p, fixed, "--suite", default="libero-object", choices=list(SUITES_WITH_EXPERT),
                help="LIBERO suite (default: libero-object)")
@@ -219,26 +238,27 @@ def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
     add_option(p, fixed, "--workers", type=positive, default=1, help="worker processes, one task each (default: 1)")
     add_option(p, fixed, "--seed", type=non_negative, default=0, help="dataset seed in [0, 100) (default: 0)")
     add_option(p, fixed, "--episodes-per-shard", type=positive, default=100, help="episodes per tar shard")
-    add_option(p, fixed, "--extra-steps", type=non_negative, default=5, help="steps recorded after success")
-    add_option(p, fixed, "--state", default="proprio", choices=list(le.STATE_LAYOUTS),
-               help="state layout: proprio (8-D, as LIBERO's datasets), scene (+ every object and fixture, "
-                    "task-independent), privileged (+ the task's goal objects; comparison only)")
+    add_options(p, fixed, Options)
     add_output_options(p, fixed, le.CAMERAS)
 
 
 def run(args: Any) -> int:
     """`dit-data generate libero ...`: generate, then print one summary line."""
+    from data_tools.generate import options_from_args
+
+    opts = options_from_args(Options, args)
     return collect.run_cli(
         args, generate_libero, lambda prov: f"{sum(prov['failed_episodes'].values())} failed rollouts dropped",
         suite=args.suite, episodes_per_task=args.episodes_per_task, workers=args.workers, seed=args.seed,
-        tasks=args.tasks, extra_steps=args.extra_steps, state=args.state, episodes_per_shard=args.episodes_per_shard)
+        tasks=args.tasks, extra_steps=opts.extra_steps, state=opts.state_layout,
+        episodes_per_shard=args.episodes_per_shard)
 
 
 def from_config(root: str | Path, gen: Any) -> dict:
     """The training job's `data.generate` (a GenerateConfig): LIBERO demos of `gen.suite` into `root`."""
-    suite = gen.suite or "libero-object"
+    suite, opts = gen.suite or "libero-object", Options(**gen.options)
     print(f"No dataset at {root}: generating {suite} demos ({gen.episodes_per_task} episodes per task) ...",
           flush=True)
     return generate_libero(root, suite=suite, episodes_per_task=gen.episodes_per_task, workers=gen.workers,
                            seed=gen.seed, tasks=gen.tasks, cameras=gen.cameras or None, image_size=gen.image_size,
-                           codec=gen.codec, state=gen.state_layout or "proprio")
+                           codec=gen.codec, state=opts.state_layout, extra_steps=opts.extra_steps)

@@ -35,7 +35,7 @@ import importlib.metadata
 import math
 import multiprocessing as mp
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -54,9 +54,11 @@ from data_tools.shards import (
     write_dataset,
 )
 from dit_policy.data import codecs
+from dit_policy.data.generators import OPTIONS_KEY
 from dit_policy.envs import metaworld_env as mw
 from dit_policy.envs.metaworld_wall import MODES, classify_route, normalized_entropy
 from dit_policy.errors import GenerationError  # noqa: F401 - also <module>.GenerationError
+from dit_policy.schema import check
 
 CHUNK_EPISODES = 10  # episodes per work item; fixed so scheduling never depends on the worker count
 MAX_EPISODE_INDEX = 10_000  # episode_seed accepts indices below this
@@ -382,9 +384,26 @@ NAME = "metaworld"
 HELP = "MetaWorld v3 scripted experts (Sawyer; state, optional cameras)"
 
 
+@dataclass
+class Options:
+    """MetaWorld's own generation options: `data.generate.options` of a training config, and the flags of
+    `dit-data generate metaworld` (each field's metadata gives its flag and help)."""
+
+    state_layout: str = field(default="full", metadata={
+        "flag": "--state", "choices": tuple(mw.STATE_LAYOUTS),
+        "help": "state layout: full (MetaWorld's 39-D observation) or proprio (hand and gripper only, 8-D: with "
+                "cameras, a policy that sees objects and goals in the images only)"})
+    extra_steps: int = field(default=5, metadata={"help": "steps recorded after the first success"})
+
+    def __post_init__(self) -> None:
+        check(self.state_layout in mw.STATE_LAYOUTS, f"{OPTIONS_KEY}.state_layout",
+              f"must be one of {list(mw.STATE_LAYOUTS)} for metaworld (got {self.state_layout!r})")
+        check(self.extra_steps >= 0, f"{OPTIONS_KEY}.extra_steps", f"must be >= 0 (got {self.extra_steps})")
+
+
 def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
     """The options of `dit-data generate metaworld` (or of a MetaWorld suite: `fixed` gives its suite)."""
-    from data_tools.generate import add_option, add_output_options, non_negative, positive
+    from data_tools.generate import add_option, add_options, add_output_options, non_negative, positive
 
     add_option(p, fixed, "--suite", default=None,
                help="MetaWorld suite: a registered suite or its short name (default: the default suite)")
@@ -394,21 +413,19 @@ def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
     add_option(p, fixed, "--workers", type=positive, default=None, help="worker processes (default: CPUs, <= 8)")
     add_option(p, fixed, "--seed", type=non_negative, default=0, help="dataset seed in [0, 99) (default: 0)")
     add_option(p, fixed, "--episodes-per-shard", type=positive, default=100, help="episodes per tar shard")
-    add_option(p, fixed, "--extra-steps", type=non_negative, default=5, help="steps recorded after success")
-    add_option(p, fixed, "--state", default="full", choices=list(mw.STATE_LAYOUTS),
-               help="state layout: full (MetaWorld's 39-D observation, default) or proprio (hand and gripper "
-                    "only, 8-D: with --cameras, a policy that sees objects and goals in the images only)")
+    add_options(p, fixed, Options)
     add_output_options(p, fixed, mw.CAMERAS, example="corner2,gripperPOV")
 
 
 def run(args: Any) -> int:
     """`dit-data generate metaworld ...`: generate, then print one summary line."""
+    from data_tools.generate import options_from_args
+
     return collect.run_cli(
         args, generate_metaworld,
         lambda prov: f"{sum(prov['failed_episodes'].values())} failed rollouts dropped",
         suite=args.suite, episodes_per_task=args.episodes_per_task, workers=args.workers, seed=args.seed,
-        episodes_per_shard=args.episodes_per_shard, extra_steps=args.extra_steps, tasks=args.tasks,
-        state_layout=args.state)
+        episodes_per_shard=args.episodes_per_shard, tasks=args.tasks, **asdict(options_from_args(Options, args)))
 
 
 def from_config(root: str | Path, gen: Any) -> dict:
@@ -417,4 +434,4 @@ def from_config(root: str | Path, gen: Any) -> dict:
           f"({gen.episodes_per_task} episodes per task, {gen.workers} workers) ...", flush=True)
     return generate_metaworld(root, suite=gen.suite, episodes_per_task=gen.episodes_per_task,
                               workers=gen.workers, seed=gen.seed, tasks=gen.tasks, cameras=gen.cameras or None,
-                              image_size=gen.image_size, codec=gen.codec, state_layout=gen.state_layout or "full")
+                              image_size=gen.image_size, codec=gen.codec, **asdict(Options(**gen.options)))

@@ -35,7 +35,7 @@ import multiprocessing as mp
 import time
 from collections import Counter
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -54,9 +54,11 @@ from data_tools.shards import (
     write_dataset,
 )
 from dit_policy.data import codecs
+from dit_policy.data.generators import OPTIONS_KEY
 from dit_policy.envs import ogbench_env as og
 from dit_policy.envs import ogbench_oracle as oracle_mod
 from dit_policy.errors import GenerationError  # noqa: F401 - also <module>.GenerationError
+from dit_policy.schema import check
 
 CHUNK_EPISODES = 4  # episode indices per work item; fixed so scheduling never depends on the worker count
 MAX_EPISODE_INDEX = 1_000_000
@@ -387,30 +389,49 @@ NAME = "ogbench"
 HELP = "OGBench scene-v0 play data: chains of oracle subtasks (UR5e)"
 
 
+@dataclass
+class Options:
+    """OGBench's own generation options: `data.generate.options` of a training config, and the flags of
+    `dit-data generate ogbench` (each field's metadata gives its flag and help)."""
+
+    env: str = field(default="scene", metadata={"choices": tuple(og.ENV_NAMES), "help": "OGBench env"})
+    state_layout: str = field(default="scene", metadata={
+        "flag": "--state", "choices": tuple(og.STATE_LAYOUTS),
+        "help": "state layout: scene (OGBench's 40-d observation) or relative (+ the cube and the drawer and "
+                "window handles relative to the gripper, 51-d)"})
+    subtasks_per_episode: int = field(default=4, metadata={"help": "subtasks chained per episode"})
+    oracle: str = field(default="plan", metadata={
+        "choices": ("plan", "markov"),
+        "help": "OGBench oracles: plan (its keyframe plans, smooth 'play' data) or markov (closed-loop)"})
+    action_noise: float = field(default=0.0, metadata={
+        "help": "std of Gaussian noise added to the executed actions, in [0, 1]; the demos record the oracle's "
+                "own action, so they show its corrections (DART-style)"})
+
+    def __post_init__(self) -> None:
+        check(self.env in og.ENV_NAMES, f"{OPTIONS_KEY}.env", f"must be one of {list(og.ENV_NAMES)}")
+        check(self.state_layout in og.STATE_LAYOUTS, f"{OPTIONS_KEY}.state_layout",
+              f"must be one of {list(og.STATE_LAYOUTS)} for ogbench (got {self.state_layout!r})")
+        check(self.subtasks_per_episode >= 1, f"{OPTIONS_KEY}.subtasks_per_episode", "must be >= 1")
+        check(self.oracle in ("plan", "markov"), f"{OPTIONS_KEY}.oracle", "must be plan or markov")
+        check(0.0 <= self.action_noise <= 1.0, f"{OPTIONS_KEY}.action_noise", "must be in [0, 1]")
+
+
 def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
     """The options of `dit-data generate ogbench` (or of an OGBench suite: `fixed` gives its env)."""
-    from data_tools.generate import add_option, add_output_options, non_negative, positive
+    from data_tools.generate import add_option, add_options, add_output_options, non_negative, positive
 
-    add_option(p, fixed, "--env", default="scene", choices=list(og.ENV_NAMES), help="OGBench env (default: scene)")
     add_option(p, fixed, "--episodes", type=positive, required=True, help="episodes (subtask chains) to write")
     add_option(p, fixed, "--out", required=True, help="output dataset directory")
     add_option(p, fixed, "--workers", type=positive, default=None, help="worker processes (default: CPUs, <= 8)")
     add_option(p, fixed, "--seed", type=non_negative, default=0, help="dataset seed in [0, 99) (default: 0)")
-    add_option(p, fixed, "--subtasks-per-episode", type=positive, default=4, help="subtasks chained per episode")
     add_option(p, fixed, "--episodes-per-shard", type=positive, default=100, help="episodes per tar shard")
-    add_option(p, fixed, "--oracle", choices=["plan", "markov"], default="plan",
-               help="OGBench oracles: plan (smooth 'play' data, default) or markov (closed-loop)")
-    add_option(p, fixed, "--action-noise", type=float, default=0.0,
-               help="std of Gaussian noise added to the executed actions; the demos record the oracle's own "
-                    "action, so they show its corrections (DART-style; default: 0)")
-    add_option(p, fixed, "--state", default="scene", choices=list(og.STATE_LAYOUTS),
-               help="state layout: scene (OGBench's 40-d observation, default) or relative (+ the cube and the "
-                    "drawer/window handles relative to the gripper, 51-d)")
+    add_options(p, fixed, Options)
     add_output_options(p, fixed, og.CAMERAS)
 
 
 def run(args: Any) -> int:
     """`dit-data generate ogbench ...`: generate, then print one summary line."""
+    from data_tools.generate import options_from_args
 
     def summary(prov: dict) -> str:
         return (f"{sum(prov['subtask_failures'].values())} failed subtasks: {prov['episodes_truncated']} episodes "
@@ -418,17 +439,14 @@ def run(args: Any) -> int:
                 f"steps/s/worker")
 
     return collect.run_cli(
-        args, generate_ogbench, summary, env=args.env, episodes=args.episodes, workers=args.workers,
-        seed=args.seed, subtasks_per_episode=args.subtasks_per_episode, episodes_per_shard=args.episodes_per_shard,
-        oracle=args.oracle, state_layout=args.state, action_noise=args.action_noise)
+        args, generate_ogbench, summary, episodes=args.episodes, workers=args.workers, seed=args.seed,
+        episodes_per_shard=args.episodes_per_shard, **asdict(options_from_args(Options, args)))
 
 
 def from_config(root: str | Path, gen: Any) -> dict:
-    """The training job's `data.generate` (a GenerateConfig): OGBench scene play data into `root`."""
-    print(f"No dataset at {root}: generating OGBench scene play data ({gen.episodes} episodes of "
-          f"{gen.subtasks_per_episode} subtasks, {gen.workers} workers) ...", flush=True)
-    return generate_ogbench(root, env="scene", episodes=gen.episodes, workers=gen.workers, seed=gen.seed,
-                            subtasks_per_episode=gen.subtasks_per_episode, cameras=gen.cameras or None,
-                            image_size=gen.image_size, codec=gen.codec,
-                            state_layout=gen.state_layout or "scene", oracle=gen.oracle,
-                            action_noise=gen.action_noise)
+    """The training job's `data.generate` (a GenerateConfig): OGBench play data into `root`."""
+    opts = Options(**gen.options)
+    print(f"No dataset at {root}: generating OGBench {opts.env} play data ({gen.episodes} episodes of "
+          f"{opts.subtasks_per_episode} subtasks, {gen.workers} workers) ...", flush=True)
+    return generate_ogbench(root, episodes=gen.episodes, workers=gen.workers, seed=gen.seed,
+                            cameras=gen.cameras or None, image_size=gen.image_size, codec=gen.codec, **asdict(opts))

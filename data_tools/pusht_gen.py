@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +31,9 @@ from data_tools import collect
 from data_tools.collect import collect_until, first_kept
 from data_tools.shards import Episode, camera_entries, check_output_dir, worker_pool, write_dataset
 from dit_policy.data import codecs
+from dit_policy.data.generators import OPTIONS_KEY
 from dit_policy.envs import pusht_env as pe
+from dit_policy.schema import check
 
 NAME = "pusht"
 HELP = "PushT push-planner expert (gym-pusht; state, optional top camera)"
@@ -143,36 +146,54 @@ def generate_pusht(out_dir: str | Path, episodes: int = 200, workers: int = 2, s
 # --- dit-data generate (data_tools.generate) ------------------------------------------------------------
 
 
+@dataclass
+class Options:
+    """PushT's own generation options: `data.generate.options` of a training config, and the flags of
+    `dit-data generate pusht` (each field's metadata gives its flag and help)."""
+
+    state_layout: str = field(default=pe.DEFAULT_LAYOUT, metadata={
+        "flag": "--state", "choices": tuple(pe.STATE_LAYOUTS),
+        "help": "state layout: keypoints (agent + the T's 8 corners, 18-D) or pose (5-D, as Diffusion "
+                "Policy's zarr)"})
+    extra_steps: int = field(default=EXTRA_STEPS, metadata={
+        "help": "steps recorded after the first success, the expert refining on"})
+
+    def __post_init__(self) -> None:
+        check(self.state_layout in pe.STATE_LAYOUTS, f"{OPTIONS_KEY}.state_layout",
+              f"must be one of {list(pe.STATE_LAYOUTS)} for pusht (got {self.state_layout!r})")
+        check(self.extra_steps >= 0, f"{OPTIONS_KEY}.extra_steps", f"must be >= 0 (got {self.extra_steps})")
+
+
 def add_arguments(p: Any, fixed: dict[str, Any]) -> None:
     """The options of `dit-data generate pusht`."""
-    from data_tools.generate import add_option, add_output_options, non_negative, positive
+    from data_tools.generate import add_option, add_options, add_output_options, non_negative, positive
 
     add_option(p, fixed, "--episodes", type=positive, required=True, help="successful demos to write")
     add_option(p, fixed, "--out", required=True, help="output dataset directory")
     add_option(p, fixed, "--workers", type=positive, default=2, help="worker processes (default: 2)")
     add_option(p, fixed, "--seed", type=non_negative, default=0, help="dataset seed in [0, 100) (default: 0)")
     add_option(p, fixed, "--episodes-per-shard", type=positive, default=100, help="episodes per tar shard")
-    add_option(p, fixed, "--extra-steps", type=non_negative, default=EXTRA_STEPS,
-               help=f"steps recorded after the first success, the expert refining on (default: {EXTRA_STEPS})")
-    add_option(p, fixed, "--state", default=pe.DEFAULT_LAYOUT, choices=list(pe.STATE_LAYOUTS),
-               help="state layout: keypoints (agent + the T's 8 corners, 18-D; default) or pose (5-D, as "
-                    "Diffusion Policy's zarr)")
+    add_options(p, fixed, Options)
     add_output_options(p, fixed, pe.CAMERAS, example="top")
 
 
 def run(args: Any) -> int:
     """`dit-data generate pusht ...`: generate, then print one summary line."""
+    from data_tools.generate import options_from_args
+
+    opts = options_from_args(Options, args)
     return collect.run_cli(
         args, generate_pusht,
         lambda prov: f"{prov['failed_episodes'][pe.TASK]} failed rollouts dropped; routes {prov['routes']}, "
                      f"entropy {prov['route_entropy']:.2f}",
-        episodes=args.episodes, workers=args.workers, seed=args.seed, state=args.state,
-        extra_steps=args.extra_steps, episodes_per_shard=args.episodes_per_shard)
+        episodes=args.episodes, workers=args.workers, seed=args.seed, state=opts.state_layout,
+        extra_steps=opts.extra_steps, episodes_per_shard=args.episodes_per_shard)
 
 
 def from_config(root: str | Path, gen: Any) -> dict:
     """The training job's `data.generate` (a GenerateConfig): `gen.episodes` PushT demos into `root`."""
+    opts = Options(**gen.options)
     print(f"No dataset at {root}: generating {gen.episodes} PushT demos ...", flush=True)
     return generate_pusht(root, episodes=gen.episodes, workers=gen.workers, seed=gen.seed,
-                          state=gen.state_layout or pe.DEFAULT_LAYOUT, cameras=gen.cameras or None,
+                          state=opts.state_layout, extra_steps=opts.extra_steps, cameras=gen.cameras or None,
                           image_size=gen.image_size, codec=gen.codec)

@@ -12,7 +12,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from dit_policy.data.generators import GENERATORS
+from dit_policy.data.config import NORM_MODES, AugmentConfig, DataConfig, GenerateConfig, SourceConfig
 from dit_policy.diffusion import OBJECTIVES, FlowConfig
 from dit_policy.eval.suite import EvalOptions
 from dit_policy.eval.suites import DEFAULT_SUITE
@@ -23,182 +23,12 @@ from dit_policy.schema import ConfigError, build, check, one_line
 
 __all__ = ["AugmentConfig", "Config", "ConfigError", "DataConfig", "DiTConfig", "EvalConfig", "FinetuneConfig",
            "FlowConfig", "GenerateConfig", "MoEConfig", "PolicyConfig", "SourceConfig", "TrainConfig",
-           "VisionConfig", "config_from_dict", "load_config", "to_yaml"]
+           "VisionConfig", "NORM_MODES", "config_from_dict", "load_config", "to_yaml"]
 
-NORM_MODES = ("mean_std", "min_max", "quantile", "identity")
 FINETUNE_MODES = ("full", "adapters", "adapters_and_head", "lora")
 
 
 _check = check
-
-
-@dataclass
-class GenerateConfig:
-    """How the default job generates demonstrations when `data.root` has none.
-
-    Args:
-        enabled: generate demos into `data.root` if it holds no manifest.json.
-        source: metaworld (scripted experts per task) | ogbench (scene-v0 chains of oracle subtasks) | libero
-            (libero-object pick-and-place experts; needs the libero extra).
-        suite: the suite whose demos to generate (metaworld: a registered suite or its short name, e.g. mt10;
-            null = the default suite); `dit_policy.eval.suites`.
-        episodes_per_task: successful expert episodes per task.
-        workers: parallel generator processes.
-        seed: generation seed (reset seeds are disjoint from evaluation's).
-        tasks: a subset of the suite's tasks (null = all).
-        cameras: cameras to render into the demos (empty = state only), e.g. [corner2, gripperPOV] (metaworld)
-            or [front] (ogbench).
-        image_size: rendered square image side.
-        codec: frame codec of the cameras (h264 | jpeg | png).
-        episodes: ogbench: play episodes (chains of `subtasks_per_episode` subtasks) to write; pusht: demos.
-        subtasks_per_episode: ogbench: subtasks chained per episode.
-        state_layout: metaworld: full (MetaWorld's 39-D observation; its default) | proprio (hand and gripper,
-            8-D, "sawyer_metaworld_proprio": with cameras, objects and goals are seen only in the images).
-            libero: proprio (8-D, as LIBERO's own datasets; its default) | scene (+ every object and
-            fixture of the scene in a task-independent order, "panda_libero_scene": what a state-only policy
-            needs) | privileged (+ the task's goal objects, "panda_libero_privileged"; for comparison only).
-            ogbench: scene (OGBench's 40-d observation; its default) | relative (+ the cube and the drawer and
-            window handles relative to the gripper, "ur5e_ogbench_scene_relative"). pusht: keypoints (the agent
-            and the T's 8 corners, 18-D; its default) | pose (5-D, Diffusion Policy's zarr). null = the default.
-        oracle: ogbench: plan (OGBench's "play" keyframe plans, default) | markov (closed-loop, state-driven).
-        action_noise: ogbench: std of Gaussian noise on the executed actions; the demos record the oracle's own
-            action, so they show its corrections (DART-style). 0 = off.
-    """
-
-    enabled: bool = False
-    source: str = "metaworld"
-    suite: str | None = None
-    episodes_per_task: int = 50
-    workers: int = 2
-    seed: int = 0
-    tasks: list[str] | None = None
-    cameras: list[str] = field(default_factory=list)
-    image_size: int = 128
-    codec: str = "h264"
-    episodes: int = 100
-    subtasks_per_episode: int = 4
-    state_layout: str | None = None
-    oracle: str = "plan"
-    action_noise: float = 0.0
-
-    def __post_init__(self) -> None:
-        layouts = {"metaworld": ("full", "proprio"), "libero": ("proprio", "scene", "privileged"),
-                   "ogbench": ("scene", "relative"),
-                   "pusht": ("keypoints", "pose")}
-        _check(self.state_layout is None or self.source in layouts, "data.generate.state_layout",
-               "is a metaworld, libero, ogbench or pusht option")
-        _check(self.state_layout is None or self.state_layout in layouts.get(self.source, ()),
-               "data.generate.state_layout", f"must be one of {layouts.get(self.source)} for {self.source}")
-        _check(self.oracle in ("plan", "markov"), "data.generate.oracle", "must be plan or markov")
-        _check(self.oracle == "plan" or self.source == "ogbench", "data.generate.oracle", "is an ogbench option")
-        _check(0.0 <= self.action_noise <= 1.0, "data.generate.action_noise", "must be in [0, 1]")
-        _check(self.action_noise == 0.0 or self.source == "ogbench", "data.generate.action_noise",
-               "is an ogbench option")
-        _check(self.source in GENERATORS, "data.generate.source", f"must be one of {GENERATORS.names()}")
-        _check(self.episodes >= 1, "data.generate.episodes", "must be >= 1")
-        _check(self.episodes_per_task >= 1, "data.generate.episodes_per_task", "must be >= 1")
-        _check(self.workers >= 1, "data.generate.workers", "must be >= 1")
-        _check(self.subtasks_per_episode >= 1, "data.generate.subtasks_per_episode", "must be >= 1")
-
-
-@dataclass
-class AugmentConfig:
-    """Training-only image augmentation of one camera (never applied in evaluation).
-
-    Args:
-        enabled: augment this camera.
-        crop_scale: min area fraction of the random crop, resized back to full size (1 = no crop).
-        brightness, contrast, saturation, hue: colour-jitter strengths (0 = off).
-    """
-
-    enabled: bool = True
-    crop_scale: float = 0.85
-    brightness: float = 0.2
-    contrast: float = 0.2
-    saturation: float = 0.2
-    hue: float = 0.02
-
-    def __post_init__(self) -> None:
-        _check(0.1 <= self.crop_scale <= 1.0, "data.augment.crop_scale", "must be in [0.1, 1]")
-        _check(0.0 <= self.hue <= 0.5, "data.augment.hue", "must be in [0, 0.5]")
-
-
-@dataclass
-class SourceConfig:
-    """One dataset of a mixture.
-
-    Args:
-        path: dataset directory (manifest.json + shards).
-        weight: relative sampling weight.
-    """
-
-    path: str = ""
-    weight: float = 1.0
-
-
-@dataclass
-class DataConfig:
-    """The training data stream.
-
-    Args:
-        root: dataset directory holding manifest.json and WebDataset shards, or a URL of one (http(s)://,
-            s3://, gs://, pipe:CMD; `dit_policy.data.remote`), as is every `sources[*].path`.
-        num_workers: DataLoader worker processes (0 decodes in the training process).
-        shuffle_buffer: windows held in the shuffle buffer.
-        state_norm: normalization of states: mean_std | min_max | quantile | identity.
-        action_norm: normalization of actions (min_max and quantile map to [-1, 1]).
-        generate: demo generation used by the default job when `root` is empty.
-        sources: a mixture of datasets (possibly of different robots); when set, `root` is not read.
-        balance: weights | size (multiply each source's weight by its frame count).
-        augment: per-camera training augmentation; the "default" entry covers cameras without their own.
-        features: a feature cache dir made by `dit-data embed` (cached frozen-encoder tokens; needs
-            policy.vision.freeze=all; bypassed, with a log line, while any augmentation is on). null = off.
-        order: part (each rank and DataLoader worker streams its own shards) | global (one global sample
-            order, a function of the seed and the global sample index only, so a resume at another world
-            size or worker count sees exactly the samples an uninterrupted run would; every part reads every
-            shard's index and decodes the episodes its batches need). Both give one process the same order.
-        max_corrupt_fraction: corrupt records (episodes, or whole unreadable shards) are skipped and counted
-            until they are more than this fraction of the records read (per source and data part, checked after
-            20 records and at the end of every pass); then the run stops with an error naming the shards.
-        rephrase: training-time rephrasings per instruction (`dit_policy.data.rephrase`): each window's
-            instruction is drawn from itself and this many rewrites, none of them (or one word from) any
-            evaluation phrasing; 0 = the demos' instructions only.
-        cache_dir: a local directory keeping a copy of every remote shard read (null: stream them).
-        segment_start_weight: each language segment's first `policy.action_horizon` windows (the chunks that
-            start a subtask: where the arm heads first) are cut this many times; 1 = every window once.
-    """
-
-    root: str = "data/mt10"
-    sources: list[SourceConfig] = field(default_factory=list)
-    balance: str = "weights"
-    augment: dict[str, AugmentConfig] = field(default_factory=lambda: {"default": AugmentConfig()})
-    num_workers: int = 1
-    shuffle_buffer: int = 20000
-    state_norm: str = "mean_std"
-    action_norm: str = "min_max"
-    generate: GenerateConfig = field(default_factory=GenerateConfig)
-    features: str | None = None
-    order: str = "part"
-    max_corrupt_fraction: float = 0.25
-    rephrase: int = 0
-    cache_dir: str | None = None
-    segment_start_weight: int = 1
-
-    def __post_init__(self) -> None:
-        _check(1 <= self.segment_start_weight <= 100, "data.segment_start_weight", "must be in [1, 100]")
-        _check(0 <= self.rephrase <= 1000, "data.rephrase", "must be in [0, 1000]")
-        _check(self.order in ("part", "global"), "data.order", "must be 'part' or 'global'")
-        _check(self.state_norm in NORM_MODES, "data.state_norm", f"must be one of {NORM_MODES}")
-        _check(self.action_norm in NORM_MODES, "data.action_norm", f"must be one of {NORM_MODES}")
-        _check(self.num_workers >= 0, "data.num_workers", "must be >= 0")
-        _check(self.shuffle_buffer >= 1, "data.shuffle_buffer", "must be >= 1")
-        _check(self.balance in ("weights", "size"), "data.balance", "must be 'weights' or 'size'")
-        _check(0.0 <= self.max_corrupt_fraction <= 1.0, "data.max_corrupt_fraction", "must be in [0, 1]")
-        for i, src in enumerate(self.sources):
-            _check(bool(src.path), f"data.sources[{i}].path", "must be a dataset directory")
-            _check(src.weight >= 0, f"data.sources[{i}].weight", "must be >= 0")
-        _check(not self.sources or sum(s.weight for s in self.sources) > 0, "data.sources",
-               "weights must have a positive sum")
 
 
 @dataclass
@@ -457,6 +287,19 @@ class Config:
         return Path(self.run_root) / self.name
 
 
+MOVED = {f"data.generate.{key}": f"data.generate.options.{key}"
+         for key in ("state_layout", "oracle", "action_noise", "subtasks_per_episode")}
+"""Keys that moved (old -> new): the sources' own options live in their generators' `Options`."""
+
+
+def _check_moved(parts: list, overrides: list[str]) -> None:
+    """A ConfigError naming the new key for a key of MOVED in a YAML part or an override."""
+    given = {item.split("=", 1)[0].lstrip("+") for item in overrides}
+    for old, new in MOVED.items():
+        in_parts = any(OmegaConf.select(part, old, default=None) is not None for part in parts)
+        _check(not in_parts and old not in given, old, f"has moved to {new} (the generator's own options)")
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
     """Merge schema defaults, the YAML file at `path` and `key=value` overrides into a validated Config."""
     parts = []
@@ -467,11 +310,13 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             parts.append(OmegaConf.load(path))
         except OmegaConfBaseException as err:
             raise ConfigError(one_line(err)) from None
+    _check_moved(parts, list(overrides or []))
     return build(Config, *parts, overrides=list(overrides or []))
 
 
 def config_from_dict(data: dict) -> Config:
     """A Config from a plain dict (e.g. a checkpoint's config.yaml), validated against the schema."""
+    _check_moved([OmegaConf.create(data)], [])
     return build(Config, data)
 
 

@@ -127,11 +127,18 @@ def test_action_exec_beyond_horizon() -> None:
         ("train.warmup_steps=-1", "train.warmup_steps"),
         ("data.max_corrupt_fraction=1.5", "data.max_corrupt_fraction"),
         ("data.max_corrupt_fraction=-0.1", "data.max_corrupt_fraction"),
-        ("data.generate.state_layout=objects", "data.generate.state_layout"),
-        ("data.generate.state_layout=relative", "data.generate.state_layout"),  # an ogbench layout, not metaworld
+        ("data.generate.options.state_layout=objects", "data.generate.options.state_layout"),
+        # an ogbench layout, not metaworld's
+        ("data.generate.options.state_layout=relative", "data.generate.options.state_layout"),
         ("data.segment_start_weight=0", "data.segment_start_weight"),
-        ("data.generate.oracle=markov", "data.generate.oracle"),  # an ogbench option (debug.yaml is metaworld)
-        ("data.generate.action_noise=0.1", "data.generate.action_noise"),
+        # ogbench options (debug.yaml is metaworld)
+        ("data.generate.options.oracle=markov", "data.generate.options.oracle"),
+        ("data.generate.options.action_noise=0.1", "data.generate.options.action_noise"),
+        ("data.generate.options.extra_steps=-1", "data.generate.options.extra_steps"),
+        ("data.generate.options.extra_steps=two", "data.generate.options.extra_steps"),  # a type error
+        # keys that moved into the generators' options name their new place
+        ("data.generate.oracle=markov", "data.generate.oracle"),
+        ("data.generate.state_layout=proprio", "data.generate.state_layout"),
         ("logger=tensorboard", "logger"),
         ("name=a/b", "name"),
     ],
@@ -173,6 +180,41 @@ def test_yaml_round_trip() -> None:
     back = config_from_dict(yaml.safe_load(to_yaml(cfg)))
     assert back == cfg
     _assert_all_dataclasses(back)
+
+
+def test_generate_options_are_the_generators_own() -> None:
+    """data.generate.options is the source's own Options dataclass (defaults filled in, the YAML's values kept),
+    and the same dataclass gives `dit-data generate SOURCE` its flags, defaults and checks."""
+    from data_tools import metaworld_gen, ogbench_gen
+    from data_tools.cli import build_parser
+    from data_tools.generate import options_from_args
+    from dit_policy.data.generators import generator_options
+
+    scene = load_config(REPO / "configs" / "ogbench_scene.yaml")
+    assert scene.data.generate.options == {"subtasks_per_episode": 4, "oracle": "markov", "action_noise": 0.2}
+    assert generator_options("ogbench", scene.data.generate.options) == ogbench_gen.Options(
+        oracle="markov", action_noise=0.2)
+    assert load_config(DEBUG_YAML).data.generate.options == {}  # no metaworld default leaks into other sources
+    assert generator_options("metaworld", {}) == metaworld_gen.Options()
+    back = config_from_dict(yaml.safe_load(to_yaml(scene)))
+    assert back.data.generate.options == scene.data.generate.options
+
+    parser = build_parser()
+    args = parser.parse_args(["generate", "ogbench", "--episodes", "1", "--out", "x", "--oracle", "markov",
+                              "--action-noise", "0.2", "--state", "relative"])
+    assert options_from_args(ogbench_gen.Options, args) == ogbench_gen.Options(
+        oracle="markov", action_noise=0.2, state_layout="relative")
+    suite_args = parser.parse_args(["generate", "ogbench-scene", "--episodes", "1", "--out", "x"])
+    assert options_from_args(ogbench_gen.Options, suite_args).env == "scene"  # fixed by the suite, no flag
+    bad = parser.parse_args(["generate", "ogbench", "--episodes", "1", "--out", "x", "--action-noise", "2"])
+    with pytest.raises(ConfigError, match=r"^config key 'data\.generate\.options\.action_noise': must be in"):
+        options_from_args(ogbench_gen.Options, bad)
+    args.overrides = ["subtasks_per_episode=2", "oracle=plan"]  # KEY=VALUE after the flags beat them
+    assert options_from_args(ogbench_gen.Options, args) == ogbench_gen.Options(
+        oracle="plan", action_noise=0.2, state_layout="relative", subtasks_per_episode=2)
+    args.overrides = ["oracel=plan"]
+    with pytest.raises(ConfigError, match=r"^config key 'data\.generate\.options\.oracel'"):
+        options_from_args(ogbench_gen.Options, args)
 
 
 def test_config_from_dict_rejects_unknown_key() -> None:

@@ -81,8 +81,8 @@ def _recipe(name: str, request, tmp_path: Path) -> tuple[list[str], list[str]]:
         return [f"data.root={tmp_path / 'mt50'}", "data.generate.episodes_per_task=1",
                 "data.generate.tasks=[assembly-v3]", "data.generate.workers=1"], [SAWYER]
     if name == "ogbench_scene.yaml":  # its own generate block (source ogbench), 1 episode of 1 subtask
-        return [f"data.root={tmp_path / 'scene'}", "data.generate.episodes=1", "data.generate.subtasks_per_episode=1",
-                "data.generate.workers=1"], [UR5E]
+        return [f"data.root={tmp_path / 'scene'}", "data.generate.episodes=1",
+                "data.generate.options.subtasks_per_episode=1", "data.generate.workers=1"], [UR5E]
     if name in ("libero_object.yaml", "libero_object_privileged.yaml", "libero_spatial.yaml"):  # 1 demo
         pytest.importorskip("libero", reason="needs pip install -e '.[libero]'")
         from dit_policy.eval.suites import get_suite

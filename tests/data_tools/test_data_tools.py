@@ -296,6 +296,12 @@ def test_cli_generate_rejects_bad_args(tmp_path: Path, capsys) -> None:
     with pytest.raises(SystemExit) as exc:
         main(["generate", "metaworld", "--episodes-per-task", "0", "--out", str(tmp_path / "x")])
     assert exc.value.code == 2 and "must be >= 1" in capsys.readouterr().err
+    # the generator's own options: flags and KEY=VALUE both go through its Options dataclass, one line each
+    for extra, key in ((["--extra-steps", "-1"], "extra_steps"), (["extra_steps=-1"], "extra_steps"),
+                       (["oracle=markov"], "oracle")):  # oracle is an ogbench option, not a metaworld one
+        with pytest.raises(SystemExit) as exc:
+            main(["generate", "metaworld", "--episodes-per-task", "1", "--out", str(tmp_path / "x"), *extra])
+        assert str(exc.value.code).startswith(f"dit-data: error: config key 'data.generate.options.{key}'")
     assert not (tmp_path / "x").exists()
 
 

@@ -179,9 +179,9 @@ def test_suite_evaluates_a_pose_policy_on_pose_states():
 def test_config_accepts_pusht_layouts_only():
     from dit_policy.config import GenerateConfig
 
-    assert GenerateConfig(source="pusht", state_layout="pose").state_layout == "pose"
-    with pytest.raises(ValueError, match="state_layout"):
-        GenerateConfig(source="pusht", state_layout="scene")
+    assert GenerateConfig(source="pusht", options={"state_layout": "pose"}).options["state_layout"] == "pose"
+    with pytest.raises(ValueError, match="data.generate.options.state_layout"):
+        GenerateConfig(source="pusht", options={"state_layout": "scene"})
 
 
 def test_human_zarr_data_trains_and_evaluates_on_the_suite(tmp_path):

@@ -386,7 +386,7 @@ def _tiny_repo_config(name: str, setup, scene, tmp_path, *extra: str):
     meta = yaml.safe_load((setup["ckpt"] / "config.yaml").read_text())["policy"]
     return load_config(REPO / "configs" / name, [
         f"init_from={setup['ckpt']}", f"data.root={scene}", "data.generate.episodes=1",
-        "data.generate.subtasks_per_episode=1", "data.generate.workers=1", f"run_root={tmp_path / 'runs'}",
+        "data.generate.options.subtasks_per_episode=1", "data.generate.workers=1", f"run_root={tmp_path / 'runs'}",
         "logger=none", "eval.after_train=false", "train.steps=1", "data.num_workers=0", "data.shuffle_buffer=50",
         "train.warmup_steps=1", f"policy.obs_horizon={meta['obs_horizon']}",
         f"policy.action_horizon={meta['action_horizon']}", f"policy.action_exec={meta['action_exec']}",
