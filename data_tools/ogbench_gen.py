@@ -311,7 +311,8 @@ def generate_ogbench(
     """Generate `episodes` OGBench play episodes of `env` into `out_dir`; return the written manifest.
 
     `state_layout` ("scene": OGBench's 40-d observation; "relative": + the cube and handles relative to the
-    gripper, `ogbench_env.relative_state`) sets the states written and the embodiment they are named by.
+    gripper, `ogbench_env.relative_state`; "proprio": the arm and gripper only) sets the states written and the
+    embodiment they are named by.
     `action_noise` > 0: the env executes each oracle action plus Gaussian noise of that std, and the demos
     record the oracle's own action (DART-style, `ogbench_oracle.run_subtask`).
 
@@ -397,8 +398,9 @@ class Options:
     env: str = field(default="scene", metadata={"choices": tuple(og.ENV_NAMES), "help": "OGBench env"})
     state_layout: str = field(default="scene", metadata={
         "flag": "--state", "choices": tuple(og.STATE_LAYOUTS),
-        "help": "state layout: scene (OGBench's 40-d observation) or relative (+ the cube and the drawer and "
-                "window handles relative to the gripper, 51-d)"})
+        "help": "state layout: scene (OGBench's 40-d observation), relative (+ the cube and the drawer and "
+                "window handles relative to the gripper, 51-d) or proprio (the arm and gripper only, 19-d: with "
+                "--cameras, the scene is seen in the images only)"})
     subtasks_per_episode: int = field(default=4, metadata={"help": "subtasks chained per episode"})
     oracle: str = field(default="plan", metadata={
         "choices": ("plan", "markov"),

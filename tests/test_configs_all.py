@@ -27,7 +27,8 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 CONFIGS = sorted((REPO / "configs").glob("*.yaml"))
 LAUNCH = sorted((REPO / "launch").glob("*.yaml"))
 RENDERED = {"metaworld_mt10_image.yaml", "metaworld_mt10_pixels.yaml", "libero_object.yaml",
-            "libero_object_privileged.yaml", "libero_spatial.yaml"}  # generate camera / LIBERO demos first: slow
+            "libero_object_privileged.yaml", "libero_spatial.yaml",
+            "ogbench_scene_pixels.yaml"}  # generate camera / LIBERO demos first: slow
 SAWYER, UR5E = "sawyer_metaworld", "ur5e_ogbench_scene"
 # What every shrunk run changes: one step of 4 samples, a tiny trunk, a small shuffle buffer, no logger/eval.
 SHRINK = ["logger=none", "eval.after_train=false", "train.steps=1", "train.ckpt_every=1", "train.warmup_steps=1",
@@ -83,6 +84,10 @@ def _recipe(name: str, request, tmp_path: Path) -> tuple[list[str], list[str]]:
     if name == "ogbench_scene.yaml":  # its own generate block (source ogbench), 1 episode of 1 subtask
         return [f"data.root={tmp_path / 'scene'}", "data.generate.episodes=1",
                 "data.generate.options.subtasks_per_episode=1", "data.generate.workers=1"], [UR5E]
+    if name == "ogbench_scene_pixels.yaml":  # front camera + proprio, 1 episode of 1 subtask at 32 px
+        return [f"data.root={tmp_path / 'scene_pix'}", "data.generate.episodes=1",
+                "data.generate.options.subtasks_per_episode=1", "data.generate.workers=1",
+                "data.generate.image_size=32", "policy.vision.image_size=32"], ["ur5e_ogbench_scene_proprio"]
     if name in ("libero_object.yaml", "libero_object_privileged.yaml", "libero_spatial.yaml"):  # 1 demo
         pytest.importorskip("libero", reason="needs pip install -e '.[libero]'")
         from dit_policy.eval.suites import get_suite

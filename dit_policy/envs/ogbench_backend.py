@@ -118,7 +118,8 @@ class SceneSlot:
 class SceneBackend:
     """The OGBench scene backend (see the module doc). Stateless, so it pickles into env workers.
 
-    `layout` (`ogbench_env.STATE_LAYOUTS`) is the state layout it returns: "scene" (40-d) or "relative" (51-d).
+    `layout` (`ogbench_env.STATE_LAYOUTS`) is the state layout it returns: "scene" (40-d), "relative" (51-d) or
+    "proprio" (19-d: the arm and gripper only, for camera policies).
     """
 
     def __init__(self, layout: str = "scene") -> None:

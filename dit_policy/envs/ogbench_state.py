@@ -1,7 +1,8 @@
 """The UR5e of OGBench `scene-v0` as a dit-policy embodiment, and its state layouts.
 
 STATE_NAMES / ACTION_NAMES / EMBODIMENT   OGBench's own 40-d observation and 5-d action ("ur5e_ogbench_scene").
-STATE_LAYOUTS, embodiment(layout)        "scene" (that observation) | "relative" (+ `RELATIVE_NAMES`, 51-d).
+STATE_LAYOUTS, embodiment(layout)        "scene" (that observation) | "relative" (+ `RELATIVE_NAMES`, 51-d) |
+                                         "proprio" (the arm and gripper only, `PROPRIO_NAMES`, 19-d).
 relative_state, layout_state             the layouts computed from the 40-d state (no simulator needed).
 """
 
@@ -45,7 +46,12 @@ assert len(STATE_NAMES) == EMBODIMENT["state_dim"]
 # State layouts: "scene" is OGBench's own 40-d observation (arm, cube, buttons, drawer, window; task-independent).
 # "relative" appends where the cube and the two handles are relative to the gripper (`relative_state`): the
 # same information, but the reach a subtask starts with becomes one input instead of a difference of two.
-STATE_LAYOUTS: tuple[str, ...] = ("scene", "relative")
+# "proprio" keeps the robot's own 19 dims (joints, effector, gripper): with a camera, the cube, buttons, drawer
+# and window reach the policy only through the images, as on a real robot without object tracking.
+STATE_LAYOUTS: tuple[str, ...] = ("scene", "relative", "proprio")
+PROPRIO_DIM = 19
+PROPRIO_NAMES: list[str] = STATE_NAMES[:PROPRIO_DIM]
+assert PROPRIO_NAMES[-1] == "gripper_contact" and not any(n.startswith("cube") for n in PROPRIO_NAMES)
 RELATIVE_NAMES: list[str] = (
     [f"cube_minus_eef_{a}_x10" for a in "xyz"]
     + ["cube_eef_yaw_cos4", "cube_eef_yaw_sin4"]  # 4 x (cube yaw - gripper yaw): the cube is 4-fold symmetric
@@ -59,11 +65,12 @@ _WINDOW_HANDLE = (0.286, 0.225, 0.237)
 
 
 def embodiment(layout: str = "scene") -> dict:
-    """The embodiment spec of a state layout: "ur5e_ogbench_scene" (40-d) or "ur5e_ogbench_scene_relative"."""
+    """The embodiment spec of a state layout: "ur5e_ogbench_scene" (40-d), "ur5e_ogbench_scene_relative" (51-d)
+    or "ur5e_ogbench_scene_proprio" (19-d)."""
     if layouts.check_layout(layout, STATE_LAYOUTS, "OGBench") == "scene":
         return dict(EMBODIMENT)
-    names = STATE_NAMES + RELATIVE_NAMES
-    return {**EMBODIMENT, "name": f"{EMBODIMENT['name']}_relative", "state_dim": len(names), "state_names": names}
+    names = PROPRIO_NAMES if layout == "proprio" else STATE_NAMES + RELATIVE_NAMES
+    return {**EMBODIMENT, "name": f"{EMBODIMENT['name']}_{layout}", "state_dim": len(names), "state_names": names}
 
 
 def layout_of(name: str) -> str:
@@ -90,6 +97,12 @@ def relative_state(state: np.ndarray) -> np.ndarray:
 
 
 def layout_state(layout: str, state: np.ndarray) -> np.ndarray:
-    """OGBench 40-d state(s) in `layout`: unchanged for "scene", `relative_state` for "relative"."""
+    """OGBench 40-d state(s) [..., 40] in `layout`: unchanged for "scene", `relative_state` for "relative"
+    ([..., 51]), the first `PROPRIO_DIM` dims for "proprio" ([..., 19])."""
     embodiment(layout)  # validates it
-    return np.asarray(state, np.float32) if layout == "scene" else relative_state(state)
+    if layout == "relative":
+        return relative_state(state)
+    state = np.asarray(state, np.float32)
+    if state.shape[-1] != len(STATE_NAMES):
+        raise ValueError(f"expected OGBench states [..., {len(STATE_NAMES)}], got shape {tuple(state.shape)}")
+    return state[..., :PROPRIO_DIM] if layout == "proprio" else state

@@ -263,8 +263,32 @@ def test_relative_layout_dataset_extends_the_scene_states(tmp_path: Path, datase
     assert rel["meta.json"]["segments"] == base["meta.json"]["segments"]
     assert np.array_equal(rel["state.npy"], og.relative_state(base["state.npy"]))
     assert np.array_equal(rel["action.npy"], base["action.npy"])
-    with pytest.raises(ValueError, match="state layout 'proprio'"):
-        generate_ogbench(tmp_path / "bad", episodes=1, workers=1, progress=False, state_layout="proprio")
+    with pytest.raises(ValueError, match="state layout 'objects'"):
+        generate_ogbench(tmp_path / "bad", episodes=1, workers=1, progress=False, state_layout="objects")
+
+
+def test_proprio_layout_dataset_keeps_the_robots_own_dims(tmp_path: Path, dataset: Path) -> None:
+    """state_layout="proprio" writes the same episodes with only the arm's and gripper's 19 dims: no cube,
+    button, drawer or window entry, so a camera policy sees the scene in its images only."""
+    spec = og.embodiment("proprio")
+    assert spec["name"] == "ur5e_ogbench_scene_proprio" and spec["state_dim"] == 19 == len(spec["state_names"])
+    assert og.layout_of(spec["name"]) == "proprio"
+    assert not any(n.split("_")[0] in ("cube", "button0", "button1", "drawer", "window")
+                   for n in spec["state_names"])
+    out = generate_ogbench(tmp_path / "pro", episodes=1, workers=1, seed=0, subtasks_per_episode=3,
+                           progress=False, state_layout="proprio")
+    assert out["embodiment"]["name"] == "ur5e_ogbench_scene_proprio" and out["embodiment"]["state_dim"] == 19
+    first = lambda root: next(iter(wds.WebDataset(shard_paths(root), shardshuffle=False).decode()))  # noqa: E731
+    pro, base = first(tmp_path / "pro"), first(dataset)
+    assert pro["meta.json"]["segments"] == base["meta.json"]["segments"]
+    assert np.array_equal(pro["state.npy"], base["state.npy"][:, :19])
+    assert np.array_equal(pro["action.npy"], base["action.npy"])
+    with pytest.raises(ValueError, match=r"expected OGBench states \[\.\.\., 40\]"):
+        og.layout_state("proprio", pro["state.npy"])
+    from dit_policy.eval.suites.ogbench_scene import OGBenchOraclePolicy
+
+    with pytest.raises(ValueError, match="unknown embodiment 'ur5e_ogbench_scene_proprio'"):
+        OGBenchOraclePolicy().select_embodiment("ur5e_ogbench_scene_proprio")  # the oracle needs the scene
 
 
 def test_heldout_instructions_never_in_shards(dataset: Path) -> None:

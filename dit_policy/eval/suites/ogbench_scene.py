@@ -92,7 +92,8 @@ class OGBenchOraclePolicy:
     Maps each instruction to its subtask and computes the oracle's action from the latest 40-d state: a
     private scene env is set to the state's arm, cube, buttons, drawer and window, the oracle targets are
     pointed at the subtask (`set_subtask_target`), and the proprioceptive info is taken from the state.
-    Serves both state layouts' embodiments ("ur5e_ogbench_scene", "..._relative": it reads the first 40 dims).
+    Serves the state layouts that hold the whole scene ("ur5e_ogbench_scene", "..._relative": it reads the first
+    40 dims), not "..._proprio", which lacks the cube, buttons, drawer and window.
     """
 
     obs_horizon: int = 1
@@ -100,7 +101,7 @@ class OGBenchOraclePolicy:
     action_exec: int = 1
 
     def __init__(self) -> None:
-        self.embodiment_names = [og.embodiment(layout)["name"] for layout in og.STATE_LAYOUTS]
+        self.embodiment_names = [og.embodiment(layout)["name"] for layout in og.STATE_LAYOUTS if layout != "proprio"]
         self.active = EMBODIMENT_NAME
         self.action_dim = int(og.EMBODIMENT["action_dim"])
         self._subtask_of = instruction_to_subtask()
@@ -286,7 +287,7 @@ class OGBenchSceneSuite(Suite):
         return SceneBackend(layout)
 
     def policy_embodiment(self, policy: Any) -> dict[str, Any]:
-        """The spec of the first state layout (scene, relative) that `policy` serves, else the scene one."""
+        """The spec of the first state layout (scene, relative, proprio) that `policy` serves, else the scene one."""
         return self.first_served(policy, [og.embodiment(layout) for layout in og.STATE_LAYOUTS])
 
     def expert(self) -> OGBenchOraclePolicy:
