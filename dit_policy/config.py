@@ -132,6 +132,9 @@ class TrainConfig:
         min_lr_ratio: final lr / peak lr at the end of the cosine.
         warmup_steps: linear warm-up steps.
         weight_decay: AdamW weight decay.
+        weight_decay_on: all (every trainable tensor) | weights (the weight matrices only: no decay on norm
+            scales, biases and learned embeddings, `training.loop.decayed`). A resumed run must keep the setting
+            it was started with (it fixes the optimizer's parameter groups).
         grad_clip: max gradient norm (0 = off).
         mixed_precision: no | bf16 | fp16, or null (the default): the launcher decides (a launch file's
             `mixed_precision`, `accelerate launch --mixed_precision`; fp32 when neither says). Set here it
@@ -157,6 +160,7 @@ class TrainConfig:
     min_lr_ratio: float = 0.02
     warmup_steps: int = 100
     weight_decay: float = 1e-4
+    weight_decay_on: str = "all"
     grad_clip: float = 1.0
     mixed_precision: str | None = None
     ema_decay: float = 0.995
@@ -173,6 +177,9 @@ class TrainConfig:
         _check(self.batch_size >= 1, "train.batch_size", "must be >= 1")
         _check(self.grad_accum >= 1, "train.grad_accum", "must be >= 1")
         _check(self.lr > 0, "train.lr", "must be > 0")
+        _check(self.weight_decay >= 0, "train.weight_decay", f"must be >= 0 (got {self.weight_decay})")
+        _check(self.weight_decay_on in ("all", "weights"), "train.weight_decay_on",
+               f"all | weights (got {self.weight_decay_on!r})")
         if self.mixed_precision == "False":  # YAML reads a bare `no` (train.mixed_precision=no) as false
             self.mixed_precision = "no"
         _check(self.mixed_precision in (None, "no", "bf16", "fp16"), "train.mixed_precision",

@@ -13,7 +13,7 @@
             scheduler.json           lr schedule state
             rng_rank<r>.json         python, numpy, torch CPU (and CUDA) generator states of rank r
             scaler.json              fp16 grad-scaler state (only with one)
-        trainer.json                 {"step", "world_size", "grad_accum", "batch_size", "data": {...}}
+        trainer.json                 {"step", "world_size", "param_groups" (tensors per optimizer group), "grad_accum", "batch_size", "data"}
         manifest.json                sha256 and size of every file above; written LAST
     runs/<name>/checkpoints/last  ->  step_N (symlink, replaced atomically)
 
@@ -266,8 +266,9 @@ def check_fits(ckpt: Path, saved: dict[str, tuple], live: dict[str, tuple]) -> N
                               + (f" (and {more} more)" if more else ""))
 
 
-def _load_sharded(ckpt: Path, listed: set[str], state: TrainState) -> None:
-    """Collective: fill `state` from the sharded train_state of `ckpt`, at this run's world size and layout."""
+def _load_sharded(ckpt: Path, listed: set[str], state: TrainState, groups: list[int] | None = None) -> None:
+    """Collective: fill `state` from the sharded train_state of `ckpt`, at this run's world size and layout
+    (`groups`: the checkpoint's tensors per optimizer group, checked against this run's)."""
     folder = ckpt / SHARDED
     on_disk = sorted(str(p.relative_to(ckpt)) for p in folder.iterdir())
     stray = [f for f in on_disk if f not in listed]
@@ -283,6 +284,7 @@ def _load_sharded(ckpt: Path, listed: set[str], state: TrainState) -> None:
     except (OSError, SafetensorError, ValueError, KeyError) as err:
         raise CheckpointError(f"checkpoint {ckpt}: its sharded train_state is unreadable: {err}") from None
     check_fits(ckpt, saved, {k: tuple(v.shape) for k, v in flat.items()})
+    _check_groups(ckpt, groups, state.optimizer)
     dcp.load(flat, storage_reader=reader, no_dist=_no_dist())
     opts = StateDictOptions(full_state_dict=False)
     set_model_state_dict(state.model, {k[6:]: v for k, v in flat.items() if k.startswith("model/")}, options=opts)
@@ -344,7 +346,7 @@ def save_checkpoint(accelerator: Accelerator, run_dir: str | Path, step: int, wr
         write_inference(tmp)
         _write_json(tmp / "trainer.json", {"step": step, "world_size": accelerator.num_processes,
                                            "format": FORMAT, "state": "sharded" if sharded else "full",
-                                           **(trainer or {})})
+                                           "param_groups": _group_sizes(state.optimizer), **(trainer or {})})
 
     def commit() -> None:
         if accelerator.is_main_process:
@@ -426,6 +428,20 @@ def read_trainer(ckpt: str | Path) -> dict:
     return info
 
 
+def _group_sizes(optimizer) -> list[int]:
+    """Tensors per parameter group of the (accelerate-wrapped) optimizer: what a resume must rebuild."""
+    return [len(g["params"]) for g in _base_optimizer(optimizer).param_groups]
+
+
+def _check_groups(ckpt: Path, saved: list[int] | None, optimizer) -> None:
+    """CheckpointError unless the checkpoint's optimizer groups (None: not recorded) are this run's."""
+    live = _group_sizes(optimizer)
+    if saved is not None and saved != live:
+        raise CheckpointError(f"checkpoint {ckpt} holds optimizer parameter groups of {saved} tensors, this run "
+                              f"builds {live}: resume with the settings the run started with "
+                              f"(train.weight_decay_on, finetune.pretrained_lr_scale, finetune.mode)")
+
+
 def load_checkpoint(accelerator: Accelerator, ckpt: Path, state: TrainState) -> dict:
     """Verify `ckpt`, restore `state` and this rank's RNG (when the checkpoint has this rank's); returns
     trainer.json plus "rng_restored". Only manifest-listed safetensors/JSON files are read."""
@@ -442,12 +458,13 @@ def load_checkpoint(accelerator: Accelerator, ckpt: Path, state: TrainState) -> 
         raise CheckpointError(f"checkpoint {ckpt} has no train_state/ema.json but the run has an EMA")
     info = read_trainer(ckpt)
     if sharded:
-        _load_sharded(ckpt, listed, state)
+        _load_sharded(ckpt, listed, state, info.get("param_groups"))
     else:
         opts = StateDictOptions(full_state_dict=True)
         model_sd = _read_tensors(ts / "model.safetensors")
         live = get_model_state_dict(state.model, options=StateDictOptions(full_state_dict=False))  # no gather
         check_fits(ckpt, {k: tuple(v.shape) for k, v in model_sd.items()}, {k: tuple(v.shape) for k, v in live.items()})
+        _check_groups(ckpt, info.get("param_groups"), state.optimizer)
         set_model_state_dict(state.model, model_sd, options=opts)
         osd = _unflatten_optimizer(_read_tensors(ts / "optimizer.safetensors"), _read_json(ts / "optimizer.json"))
         set_optimizer_state_dict(state.model, _base_optimizer(state.optimizer), osd, options=opts)

@@ -300,15 +300,35 @@ def build_policy(cfg: Config, manifests: list[dict], run_dir: Path, resume_ckpt:
     return policy
 
 
+EMBEDDING_NAMES = ("pos", "pos_emb", "cam_emb", "time_emb")  # learned position / camera / time embeddings
+
+
+def decayed(name: str, param: torch.Tensor) -> bool:
+    """Whether train.weight_decay_on=weights decays this parameter: the weight matrices, not norm scales, biases
+    (1-D) or learned embeddings (`EMBEDDING_NAMES`, e.g. trunk.pos)."""
+    return param.ndim >= 2 and name.rsplit(".", 1)[-1] not in EMBEDDING_NAMES
+
+
+def decay_groups(policy: torch.nn.Module, groups: list[dict]) -> list[dict]:
+    """Each AdamW group split in two: its `decayed` parameters, and the rest with weight_decay 0."""
+    kept = {id(p) for n, p in policy.named_parameters() if decayed(n, p)}
+    split = [{**g, "params": [p for p in g["params"] if (id(p) in kept) == decay], **({} if decay else
+             {"weight_decay": 0.0})} for g in groups for decay in (True, False)]
+    return [g for g in split if g["params"]]
+
+
 def prepare_training(cfg: Config, policy: Policy, accelerator: Accelerator) -> TrainState:
-    """AdamW (two lr groups for a fine-tune: finetune.pretrained_lr_scale), the warmup + cosine schedule, the
-    accelerate-prepared model and optimizer, and the EMA of the raw weights."""
+    """AdamW (two lr groups for a fine-tune: finetune.pretrained_lr_scale; each split by `decay_groups` under
+    train.weight_decay_on=weights), the warmup + cosine schedule, the accelerate-prepared model and optimizer,
+    and the EMA of the raw weights."""
     if cfg.init_from:  # loaded tensors may train slower than fresh ones
         from dit_policy.models.finetune import param_groups
 
         params = param_groups(policy, cfg.train.lr, cfg.finetune.pretrained_lr_scale)
     else:
-        params = [p for p in policy.parameters() if p.requires_grad]
+        params = [{"params": [p for p in policy.parameters() if p.requires_grad]}]
+    if cfg.train.weight_decay_on == "weights":
+        params = decay_groups(policy, params)
     optimizer = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
                                   betas=(0.9, 0.95))
     scheduler = LambdaLR(optimizer, lr_lambda(cfg.train.warmup_steps, cfg.train.steps, cfg.train.min_lr_ratio))

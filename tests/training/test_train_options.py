@@ -379,3 +379,50 @@ def test_mlp_bc_trains_through_train_and_predicts_from_its_checkpoint(debug_over
     with torch.no_grad():
         trained_loss, untrained_loss = float(policy(batch)[0]), float(init.eval()(batch)[0])
     assert trained_loss < 0.7 * untrained_loss, (trained_loss, untrained_loss)
+
+
+@pytest.mark.parametrize("on", ["all", "weights"])
+def test_weight_decay_on_weights_spares_norms_biases_and_embeddings(debug_data, on):
+    """train.weight_decay_on=weights: one AdamW step with zero gradients shrinks exactly the weight matrices by
+    (1 - lr * wd) and leaves norm scales, biases and learned embeddings (trunk.pos, ...) untouched; =all
+    shrinks every tensor."""
+    from dit_policy.training.loop import decayed, prepare_training
+
+    cfg = load_config(DEBUG, [f"data.root={debug_data}", f"train.weight_decay_on={on}", "train.weight_decay=0.1",
+                              "train.warmup_steps=0", "train.ema_decay=0"])
+    specs, norms = embodiments_and_normalizers([load_manifest(debug_data)], cfg.data.state_norm,
+                                               cfg.data.action_norm)
+    policy = Policy(cfg.policy, specs, norms)
+    AcceleratorState._reset_state()
+    state = prepare_training(cfg, policy, Accelerator(cpu=True))
+    before = {n: p.detach().clone() for n, p in policy.named_parameters() if p.requires_grad}
+    for p in policy.parameters():
+        p.grad = torch.zeros_like(p)
+    state.optimizer.step()
+    factor = 1 - cfg.train.lr * cfg.train.weight_decay
+    spared = [n for n, p in policy.named_parameters() if p.requires_grad and not decayed(n, p)]
+    assert "trunk.pos" in spared and any(n.endswith(".bias") for n in spared)
+    assert not any(decayed(n, p) for n, p in policy.named_parameters() if n == "trunk.pos" or p.ndim == 1)
+    for n, p in policy.named_parameters():
+        if n not in before or not before[n].abs().max() > 0:
+            continue
+        if on == "weights" and n in spared:
+            assert torch.equal(p.detach(), before[n]), n
+        else:
+            torch.testing.assert_close(p.detach(), before[n] * factor, rtol=1e-5, atol=1e-7, msg=n)
+    with pytest.raises(ConfigError, match="train.weight_decay_on"):
+        load_config(DEBUG, ["train.weight_decay_on=norms"])
+
+
+def test_resume_refuses_other_optimizer_groups(debug_overrides):
+    """A run started with train.weight_decay_on=weights (two AdamW groups) resumed with =all (one) stops with
+    one line naming the setting, before any state is loaded; with the same setting it resumes."""
+    from dit_policy.training.checkpoint import CheckpointError
+
+    base = [*debug_overrides, "logger=none", "eval.after_train=false", "data.num_workers=0", "train.ckpt_every=2"]
+    train(load_config(DEBUG, [*base, "train.steps=2", "train.weight_decay_on=weights"]))
+    with pytest.raises(CheckpointError, match=r"optimizer parameter groups .*\(train\.weight_decay_on"):
+        train(load_config(DEBUG, [*base, "train.steps=4", "resume=true"]))
+    train(load_config(DEBUG, [*base, "train.steps=4", "resume=true", "train.weight_decay_on=weights"]))
+    assert json.loads((latest_checkpoint(Path(base[1].split("=", 1)[1]) / "debug") / "trainer.json")
+                      .read_text())["step"] == 4
