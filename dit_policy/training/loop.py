@@ -312,9 +312,13 @@ def decayed(name: str, param: torch.Tensor) -> bool:
 def decay_groups(policy: torch.nn.Module, groups: list[dict]) -> list[dict]:
     """Each AdamW group split in two: its `decayed` parameters, and the rest with weight_decay 0."""
     kept = {id(p) for n, p in policy.named_parameters() if decayed(n, p)}
-    split = [{**g, "params": [p for p in g["params"] if (id(p) in kept) == decay], **({} if decay else
-             {"weight_decay": 0.0})} for g in groups for decay in (True, False)]
-    return [g for g in split if g["params"]]
+    out = []
+    for group in groups:
+        matrices = [p for p in group["params"] if id(p) in kept]
+        rest = [p for p in group["params"] if id(p) not in kept]
+        out += [{**group, "params": matrices}] if matrices else []
+        out += [{**group, "params": rest, "weight_decay": 0.0}] if rest else []
+    return out
 
 
 def prepare_training(cfg: Config, policy: Policy, accelerator: Accelerator) -> TrainState:
