@@ -426,3 +426,26 @@ def test_resume_refuses_other_optimizer_groups(debug_overrides):
     train(load_config(DEBUG, [*base, "train.steps=4", "resume=true", "train.weight_decay_on=weights"]))
     assert json.loads((latest_checkpoint(Path(base[1].split("=", 1)[1]) / "debug") / "trainer.json")
                       .read_text())["step"] == 4
+
+
+def test_decay_groups_keep_each_groups_lr(debug_data):
+    """decay_groups on two lr groups (a fine-tune's loaded and fresh tensors): every tensor lands once, each half
+    keeps its group's lr, and only the non-matrix half gets weight_decay 0."""
+    from dit_policy.training.loop import decay_groups, decayed
+
+    cfg = load_config(DEBUG, [f"data.root={debug_data}"])
+    specs, norms = embodiments_and_normalizers([load_manifest(debug_data)], cfg.data.state_norm,
+                                               cfg.data.action_norm)
+    policy = Policy(cfg.policy, specs, norms)
+    named = list(policy.named_parameters())
+    half = len(named) // 2
+    groups = [{"params": [p for _, p in named[:half]], "lr": 1e-3}, {"params": [p for _, p in named[half:]], "lr": 5e-4}]
+    out = decay_groups(policy, groups)
+    name_of = {id(p): n for n, p in named}
+    assert sorted(id(p) for g in out for p in g["params"]) == sorted(id(p) for _, p in named)
+    assert {g["lr"] for g in out} == {1e-3, 5e-4} and len(out) == 4
+    for g in out:
+        spared = g.get("weight_decay") == 0.0
+        assert all(decayed(name_of[id(p)], p) != spared for p in g["params"])
+        source = groups[0] if g["lr"] == 1e-3 else groups[1]
+        assert {id(p) for p in g["params"]} <= {id(p) for p in source["params"]}
