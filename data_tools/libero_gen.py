@@ -42,10 +42,9 @@ from data_tools.shards import (
     write_dataset,
 )
 from dit_policy.data import codecs
-from dit_policy.data.generators import OPTIONS_KEY
+from dit_policy.data.generators import check_fields
 from dit_policy.envs import libero_env as le
 from dit_policy.errors import GenerationError  # noqa: F401 - also <module>.GenerationError
-from dit_policy.schema import check
 
 NAME = "libero"
 HELP = "LIBERO scripted experts (Panda; libero-object pick-and-place; state, optional cameras)"
@@ -218,12 +217,10 @@ class Options:
         "flag": "--state", "choices": tuple(le.STATE_LAYOUTS),
         "help": "state layout: proprio (8-D, as LIBERO's datasets), scene (+ every object and fixture, "
                 "task-independent), privileged (+ the task's goal objects; comparison only)"})
-    extra_steps: int = field(default=5, metadata={"help": "steps recorded after the first success"})
+    extra_steps: int = field(default=5, metadata={"min": 0, "help": "steps recorded after the first success"})
 
     def __post_init__(self) -> None:
-        check(self.state_layout in le.STATE_LAYOUTS, f"{OPTIONS_KEY}.state_layout",
-              f"must be one of {list(le.STATE_LAYOUTS)} for libero (got {self.state_layout!r})")
-        check(self.extra_steps >= 0, f"{OPTIONS_KEY}.extra_steps", f"must be >= 0 (got {self.extra_steps})")
+        check_fields(self, NAME)
 
 
 def add_arguments(p: Any, fixed: dict[str, Any]) -> None:

@@ -54,11 +54,10 @@ from data_tools.shards import (
     write_dataset,
 )
 from dit_policy.data import codecs
-from dit_policy.data.generators import OPTIONS_KEY
+from dit_policy.data.generators import check_fields
 from dit_policy.envs import metaworld_env as mw
 from dit_policy.envs.metaworld_wall import MODES, classify_route, normalized_entropy
 from dit_policy.errors import GenerationError  # noqa: F401 - also <module>.GenerationError
-from dit_policy.schema import check
 
 CHUNK_EPISODES = 10  # episodes per work item; fixed so scheduling never depends on the worker count
 MAX_EPISODE_INDEX = 10_000  # episode_seed accepts indices below this
@@ -393,12 +392,10 @@ class Options:
         "flag": "--state", "choices": tuple(mw.STATE_LAYOUTS),
         "help": "state layout: full (MetaWorld's 39-D observation) or proprio (hand and gripper only, 8-D: with "
                 "cameras, a policy that sees objects and goals in the images only)"})
-    extra_steps: int = field(default=5, metadata={"help": "steps recorded after the first success"})
+    extra_steps: int = field(default=5, metadata={"min": 0, "help": "steps recorded after the first success"})
 
     def __post_init__(self) -> None:
-        check(self.state_layout in mw.STATE_LAYOUTS, f"{OPTIONS_KEY}.state_layout",
-              f"must be one of {list(mw.STATE_LAYOUTS)} for metaworld (got {self.state_layout!r})")
-        check(self.extra_steps >= 0, f"{OPTIONS_KEY}.extra_steps", f"must be >= 0 (got {self.extra_steps})")
+        check_fields(self, NAME)
 
 
 def add_arguments(p: Any, fixed: dict[str, Any]) -> None:

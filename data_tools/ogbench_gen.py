@@ -54,11 +54,10 @@ from data_tools.shards import (
     write_dataset,
 )
 from dit_policy.data import codecs
-from dit_policy.data.generators import OPTIONS_KEY
+from dit_policy.data.generators import check_fields
 from dit_policy.envs import ogbench_env as og
 from dit_policy.envs import ogbench_oracle as oracle_mod
 from dit_policy.errors import GenerationError  # noqa: F401 - also <module>.GenerationError
-from dit_policy.schema import check
 
 CHUNK_EPISODES = 4  # episode indices per work item; fixed so scheduling never depends on the worker count
 MAX_EPISODE_INDEX = 1_000_000
@@ -401,21 +400,16 @@ class Options:
         "help": "state layout: scene (OGBench's 40-d observation), relative (+ the cube and the drawer and "
                 "window handles relative to the gripper, 51-d) or proprio (the arm and gripper only, 19-d: with "
                 "--cameras, the scene is seen in the images only)"})
-    subtasks_per_episode: int = field(default=4, metadata={"help": "subtasks chained per episode"})
+    subtasks_per_episode: int = field(default=4, metadata={"min": 1, "help": "subtasks chained per episode"})
     oracle: str = field(default="plan", metadata={
         "choices": ("plan", "markov"),
         "help": "OGBench oracles: plan (its keyframe plans, smooth 'play' data) or markov (closed-loop)"})
     action_noise: float = field(default=0.0, metadata={
-        "help": "std of Gaussian noise added to the executed actions, in [0, 1]; the demos record the oracle's "
+        "min": 0.0, "max": 1.0, "help": "std of Gaussian noise added to the executed actions, in [0, 1]; the demos record the oracle's "
                 "own action, so they show its corrections (DART-style)"})
 
     def __post_init__(self) -> None:
-        check(self.env in og.ENV_NAMES, f"{OPTIONS_KEY}.env", f"must be one of {list(og.ENV_NAMES)}")
-        check(self.state_layout in og.STATE_LAYOUTS, f"{OPTIONS_KEY}.state_layout",
-              f"must be one of {list(og.STATE_LAYOUTS)} for ogbench (got {self.state_layout!r})")
-        check(self.subtasks_per_episode >= 1, f"{OPTIONS_KEY}.subtasks_per_episode", "must be >= 1")
-        check(self.oracle in ("plan", "markov"), f"{OPTIONS_KEY}.oracle", "must be plan or markov")
-        check(0.0 <= self.action_noise <= 1.0, f"{OPTIONS_KEY}.action_noise", "must be in [0, 1]")
+        check_fields(self, NAME)
 
 
 def add_arguments(p: Any, fixed: dict[str, Any]) -> None:

@@ -31,9 +31,8 @@ from data_tools import collect
 from data_tools.collect import collect_until, first_kept
 from data_tools.shards import Episode, camera_entries, check_output_dir, worker_pool, write_dataset
 from dit_policy.data import codecs
-from dit_policy.data.generators import OPTIONS_KEY
+from dit_policy.data.generators import check_fields
 from dit_policy.envs import pusht_env as pe
-from dit_policy.schema import check
 
 NAME = "pusht"
 HELP = "PushT push-planner expert (gym-pusht; state, optional top camera)"
@@ -156,12 +155,10 @@ class Options:
         "help": "state layout: keypoints (agent + the T's 8 corners, 18-D) or pose (5-D, as Diffusion "
                 "Policy's zarr)"})
     extra_steps: int = field(default=EXTRA_STEPS, metadata={
-        "help": "steps recorded after the first success, the expert refining on"})
+        "min": 0, "help": "steps recorded after the first success, the expert refining on"})
 
     def __post_init__(self) -> None:
-        check(self.state_layout in pe.STATE_LAYOUTS, f"{OPTIONS_KEY}.state_layout",
-              f"must be one of {list(pe.STATE_LAYOUTS)} for pusht (got {self.state_layout!r})")
-        check(self.extra_steps >= 0, f"{OPTIONS_KEY}.extra_steps", f"must be >= 0 (got {self.extra_steps})")
+        check_fields(self, NAME)
 
 
 def add_arguments(p: Any, fixed: dict[str, Any]) -> None:

@@ -209,6 +209,11 @@ def test_generate_options_are_the_generators_own() -> None:
     bad = parser.parse_args(["generate", "ogbench", "--episodes", "1", "--out", "x", "--action-noise", "2"])
     with pytest.raises(ConfigError, match=r"^config key 'data\.generate\.options\.action_noise': must be in"):
         options_from_args(ogbench_gen.Options, bad)
+    for bad_value, message in (({"subtasks_per_episode": 0}, "subtasks_per_episode': must be >= 1"),
+                               ({"env": "cube"}, "env': must be one of"),
+                               ({"action_noise": -0.1}, r"action_noise': must be in \[0\.0, 1\.0\]")):
+        with pytest.raises(ConfigError, match=message):  # each field's metadata bounds, checked by check_fields
+            ogbench_gen.Options(**bad_value)
     args.overrides = ["subtasks_per_episode=2", "oracle=plan"]  # KEY=VALUE after the flags beat them
     assert options_from_args(ogbench_gen.Options, args) == ogbench_gen.Options(
         oracle="plan", action_noise=0.2, state_layout="relative", subtasks_per_episode=2)
