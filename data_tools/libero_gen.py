@@ -1,11 +1,12 @@
-"""Scripted-expert LIBERO demonstrations (libero-object, libero-spatial), written as episode shards (`data_tools.shards`).
+"""Scripted-expert LIBERO demonstrations (libero-object, -spatial, -goal, -10), written as episode shards (`data_tools.shards`).
 
     dit-data generate libero --suite libero-object --episodes-per-task 20 --out data/libero_object
     dit-data generate libero-object --episodes-per-task 20 --out data/libero_object [--cameras agentview]
 
 Per task, demo attempts 0, 1, 2, ... start from `libero_env.demo_seed(seed, task_index, attempt)`: fresh layouts
 of LIBERO's own placement sampler, never one of the 50 init states the evaluation uses (`reset` refuses seeds
-between them). Each attempt runs the suite's expert (`libero_expert.EXPERTS`) until `extra_steps` steps after LIBERO's
+between them). Each attempt runs the suite's expert (`libero_expert.EXPERTS`; for libero-goal and libero-10
+`libero_goal_expert.GoalExpert`, a plan read from the task's bddl goal) until `extra_steps` steps after LIBERO's
 success check first holds, or the suite's step limit; failed attempts are dropped and counted, and the first
 `episodes_per_task` successful ones are kept. A rollout depends only on its seed, so the output is the same for
 any number of workers (one task per work item).
@@ -70,16 +71,22 @@ def rollout(lenv: le.LiberoEnv, seed: int, extra_steps: int = 5, renderer: Any =
     """Run the expert from reset seed `seed`: (states [T, S], actions [T, 7], first success step or None,
     {camera: encoded frames} (only for successes))."""
     from dit_policy.envs import libero_expert as lx
+    from dit_policy.envs import libero_goal_expert as gx
 
     state = le.reset(lenv, seed)
-    obj, target = lenv.objects_of_interest
-    points, target_points = lx.object_points(lenv, obj), lx.object_points(lenv, target)
-    expert = lx.EXPERTS[lenv.suite]()
+    if lenv.suite in gx.GOAL_SUITES:
+        goal_expert = gx.expert_of(lenv)
+        act = lambda: goal_expert.act(gx.scene_now(lenv))  # noqa: E731
+    else:
+        obj, target = lenv.objects_of_interest
+        points, target_points = lx.object_points(lenv, obj), lx.object_points(lenv, target)
+        expert = lx.EXPERTS[lenv.suite]()
+        act = lambda: expert.act(lx.view_of_env(lenv, points, target_points))  # noqa: E731
     states, actions = [], []
     images: dict[str, list[np.ndarray]] = {c: [] for c in (renderer.cameras if renderer else ())}
     success_step = None
     for t in range(max_steps or le.MAX_STEPS[lenv.suite]):
-        action = expert.act(lx.view_of_env(lenv, points, target_points))
+        action = act()
         states.append(state)
         actions.append(action)
         if renderer is not None:

@@ -155,9 +155,8 @@ def suite_tasks(suite: str) -> tuple[tuple[str, str], ...]:
     return tuple((bench.get_task(i).name, bench.get_task(i).language) for i in range(bench.n_tasks))
 
 
-def goal_objects(suite: str, task: str) -> list[str]:
-    """LIBERO's `obj_of_interest` of `task` (derived from its goal), read from its bddl file without building an
-    env: for experts and failure analysis, never for a policy's observation."""
+def _problem(suite: str, task: str) -> dict:
+    """The parsed bddl problem of `task` of `suite`, without building an env."""
     from libero.libero import get_libero_path
     from libero.libero.envs.bddl_utils import robosuite_parse_problem
 
@@ -166,8 +165,19 @@ def goal_objects(suite: str, task: str) -> list[str]:
     if task not in names:
         raise ValueError(f"unknown task '{task}' of LIBERO suite '{suite}', expected one of {names}")
     info = bench.get_task(names.index(task))
-    problem = robosuite_parse_problem(os.path.join(get_libero_path("bddl_files"), info.problem_folder, info.bddl_file))
-    return list(problem["obj_of_interest"])
+    return robosuite_parse_problem(os.path.join(get_libero_path("bddl_files"), info.problem_folder, info.bddl_file))
+
+
+def goal_objects(suite: str, task: str) -> list[str]:
+    """LIBERO's `obj_of_interest` of `task` (derived from its goal), read from its bddl file without building an
+    env: for experts and failure analysis, never for a policy's observation."""
+    return list(_problem(suite, task)["obj_of_interest"])
+
+
+def goal_predicates(suite: str, task: str) -> list[list[str]]:
+    """The bddl goal of `task` as predicates, e.g. [["on", "akita_black_bowl_1", "plate_1"]]: for experts and
+    failure analysis, never for a policy's observation."""
+    return [list(p) for p in _problem(suite, task)["goal_state"]]
 
 
 def demo_seed(seed: int, task_index: int, episode: int) -> int:

@@ -709,3 +709,24 @@ class Push(Step):
             return _to(ahead, scene, 1.0, level, cap=PUSH_SPEED)
         self.done = self.t >= RELEASED
         return _to(scene.eef_pos + np.array([0.0, 0.0, 0.03]), scene, 1.0, level)
+
+
+GOAL_SUITES: tuple[str, ...] = ("libero-goal", "libero-10")  # the suites whose expert is a GoalExpert
+
+
+def task_goal(lenv: le.LiberoEnv) -> list[list[str]]:
+    """The bddl goal predicates of `lenv`'s task (what its expert is told; never a policy's input)."""
+    return [list(p) for p in lenv.env.env.parsed_problem["goal_state"]]
+
+
+def scene_now(lenv: le.LiberoEnv) -> Scene:
+    """The `Scene` of `lenv`'s latest observation, whatever its state layout."""
+    proprio = le.state_of(lenv)[:len(le.STATE_NAMES)]
+    return scene_of(np.concatenate([proprio, le.scene_state(lenv)]))
+
+
+def expert_of(lenv: le.LiberoEnv) -> GoalExpert:
+    """A fresh GoalExpert for `lenv`'s task (after a reset: the geometry is measured in the current state)."""
+    goal = task_goal(lenv)
+    geo = geometry_of(lenv, goal)
+    return GoalExpert(plan_of(goal, geo), geo)

@@ -11,6 +11,12 @@ the analysis knows the task, the policy never did) gets the first class that fit
 
 The states are `libero_env.embodiment("scene")` rows [T + 1, S] (`EpisodeResult.states`), so every object's
 pose is there whichever the task.
+
+Tasks of several goal predicates (libero-goal, libero-10: `classify_goal`) are classified by their first
+(on|in O T) predicate whose object did not end within NEAR of its receptacle (T's scene body: the object, or
+the fixture whose region T is), as above; when every such object did, or the goal has none, by the first
+articulated predicate (open, close, turnon) as "joint untouched" (its joint moved less than JOINT_MOVED) or
+"joint short" (it moved, not far enough).
 """
 
 from __future__ import annotations
@@ -20,7 +26,9 @@ from typing import Any
 
 import numpy as np
 
-CLASSES: tuple[str, ...] = ("wrong object", "grasp missed", "timed out", "placed wrong", "dropped")
+CLASSES: tuple[str, ...] = ("wrong object", "grasp missed", "timed out", "placed wrong", "dropped",
+                            "joint untouched", "joint short")
+JOINT_MOVED = 0.01  # m or rad
 MOVED = 0.03  # m
 STILL = 0.02  # m
 LIFTED = 0.03  # m
@@ -56,10 +64,52 @@ def classify(states: np.ndarray, obj: str, receptacle: str) -> str:
     return "placed wrong" if np.linalg.norm(p[-1, :2] - r[-1, :2]) < NEAR else "dropped"
 
 
+def _body_of(name: str) -> str | None:
+    """The scene object or fixture a goal argument names or whose region it is (None: a table region)."""
+    from dit_policy.envs import libero_env as le
+
+    names = [n for n in le.SCENE_OBJECTS + le.SCENE_FIXTURES if name == n or name.startswith(n + "_")]
+    return max(names, key=len) if names else None
+
+
+def _joint_of(name: str) -> str | None:
+    from dit_policy.envs import libero_env as le
+
+    base = name[:-len("_region")] if name.endswith("_region") else name
+    joints = [j for j in le.SCENE_JOINTS if j.startswith(base) or base.startswith(j.rsplit("_", 1)[0])]
+    return joints[0] if joints else None
+
+
+def classify_goal(states: np.ndarray, goal: Sequence[Sequence[str]]) -> str:
+    """The failure class of a failed episode of a task of several goal predicates (see the module doc)."""
+    from dit_policy.envs import libero_env as le
+
+    s = np.asarray(states, np.float64)
+    for pred in goal:
+        if pred[0].lower() not in ("on", "in"):
+            continue
+        obj, target = pred[1], _body_of(pred[2])
+        p = _positions(s, obj)
+        if p is None:
+            raise ValueError(f"the scene states lack '{obj}'")
+        r = _positions(s, target) if target is not None else None
+        if r is None or np.linalg.norm(p[-1, :2] - r[-1, :2]) >= NEAR or p[-1, 2] < r[-1, 2] - 0.02:
+            return classify(s, obj, target) if r is not None else classify(s, obj, obj)
+    j0 = len(le.STATE_NAMES) + len(le.SLOT) * len(le.SCENE_OBJECTS + le.SCENE_FIXTURES)
+    for pred in goal:
+        if pred[0].lower() in ("open", "close", "turnon", "turnoff"):
+            joint = _joint_of(pred[1])
+            if joint is not None:
+                q = s[:, j0 + le.SCENE_JOINTS.index(joint)]
+                return "joint untouched" if np.abs(q - q[0]).max() < JOINT_MOVED else "joint short"
+    return "placed wrong"
+
+
 def failure_report(results: Sequence[Any], tasks: Sequence[str],
-                   objects: dict[str, tuple[str, str]]) -> tuple[dict[str, Any], list[str | None]]:
+                   objects: dict[str, Any]) -> tuple[dict[str, Any], list[str | None]]:
     """({"classes", "per_task": {task: {class: count}}, "total": {class: count}}, per-episode labels (None for
-    a success)) of episode results with `states`; `objects`: task -> (object, receptacle)."""
+    a success)) of episode results with `states`; `objects`: task -> (object, receptacle), or task -> its goal
+    predicates (a list of lists: `classify_goal`)."""
     per_task = {t: dict.fromkeys(CLASSES, 0) for t in tasks}
     labels: list[str | None] = []
     for r in results:
@@ -67,7 +117,8 @@ def failure_report(results: Sequence[Any], tasks: Sequence[str],
         if not r.success:
             if r.states is None:
                 raise ValueError("failure analysis needs the episodes' states (keep_states)")
-            label = classify(r.states, *objects[r.env_task])
+            what = objects[r.env_task]
+            label = classify_goal(r.states, what) if isinstance(what, list) else classify(r.states, *what)
             per_task[r.env_task][label] += 1
         labels.append(label)
     total = {c: sum(per_task[t][c] for t in tasks) for c in CLASSES}

@@ -107,6 +107,8 @@ register_suite("metaworld-mt50", "dit_policy.eval.suites.mt50")
 register_suite("ogbench-scene", "dit_policy.eval.suites.ogbench_scene")
 register_suite("libero-object", "dit_policy.eval.suites.libero_object")
 register_suite("libero-spatial", "dit_policy.eval.suites.libero_spatial")
+register_suite("libero-goal", "dit_policy.eval.suites.libero_goal")
+register_suite("libero-10", "dit_policy.eval.suites.libero_10")
 register_suite("pusht", "dit_policy.eval.suites.pusht")
 
 DEFAULT_SUITE = list_suites()[0]

@@ -34,6 +34,7 @@ from dit_policy.envs import libero_env as le
 from dit_policy.envs import libero_pro as lp
 from dit_policy.eval.metrics import perturbation_report
 from dit_policy.eval.runner import Episode
+from dit_policy.envs.libero_goal_expert import GOAL_SUITES
 from dit_policy.eval.suite import PERTURB
 from dit_policy.eval.suites.metaworld import MetaWorldSuite
 
@@ -163,7 +164,8 @@ class LiberoSuite(MetaWorldSuite):
             return []
         from dit_policy.eval.failures import failure_report
 
-        objects = {t: tuple(le.goal_objects(self.name, t)[:2]) for t in tasks}
+        objects = {t: (le.goal_predicates(self.name, t) if self.name in GOAL_SUITES
+                       else tuple(le.goal_objects(self.name, t)[:2])) for t in tasks}
         report["failures"], labels = failure_report(runs["main"], tasks, objects)
         if "heldout" in runs:
             report["failures_heldout"] = failure_report(runs["heldout"], tasks, objects)[0]
@@ -205,7 +207,8 @@ class LiberoExpertPolicy:
         self.embodiment = le.embodiment("scene")
         self.embodiment_names = [self.embodiment["name"]]
         self._task_of = {t: task for task in suite.tasks() for split in suite.instructions(task) for t in split}
-        self._points: dict[str, tuple] = {}  # task -> (object points, receptacle points, [obj, receptacle])
+        self._points: dict[str, tuple] = {}  # task -> (object points, receptacle points, [obj, receptacle]),
+        # or for libero-goal / libero-10 (goal predicates, libero_goal_expert.Geometry)
         self._experts: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
     def _perturbed_instructions(self) -> dict[str, str]:
@@ -218,10 +221,16 @@ class LiberoExpertPolicy:
         if task not in self._points:
             from dit_policy.envs import libero_expert as lx
 
+            from dit_policy.envs import libero_goal_expert as gx
+
             lenv = le.make_env(self.suite.name, task)
             le.reset(lenv, 0)
-            names = lenv.objects_of_interest
-            self._points[task] = lx.object_points(lenv, names[0]), lx.object_points(lenv, names[1]), names
+            if self.suite.name in GOAL_SUITES:  # (goal predicates, Geometry)
+                goal = gx.task_goal(lenv)
+                self._points[task] = goal, gx.geometry_of(lenv, goal)
+            else:
+                names = lenv.objects_of_interest
+                self._points[task] = lx.object_points(lenv, names[0]), lx.object_points(lenv, names[1]), names
             lenv.env.close()
         return self._points[task]
 
@@ -230,6 +239,7 @@ class LiberoExpertPolicy:
         import torch
 
         from dit_policy.envs import libero_expert as lx
+        from dit_policy.envs import libero_goal_expert as gx
 
         state = obs["state"][:, -1].detach().cpu().numpy()  # (B, 264)
         if generator is None or len(generator) != len(instruction) or state.shape[0] != len(instruction):
@@ -240,8 +250,14 @@ class LiberoExpertPolicy:
                 self._task_of.update(self._perturbed_instructions())
             if text not in self._task_of:
                 raise ValueError(f"LiberoExpertPolicy does not know the instruction '{text}'")
+            task = self._task_of[text]
+            if self.suite.name in GOAL_SUITES:
+                goal, geo = self._task_objects(task)
+                expert = self._experts.setdefault(generator[b], gx.GoalExpert(gx.plan_of(goal, geo), geo))
+                out[b] = expert.act(gx.scene_of(state[b]))
+                continue
             expert = self._experts.setdefault(generator[b], lx.EXPERTS[self.suite.name]())
-            points, target_points, (obj, basket) = self._task_objects(self._task_of[text])
+            points, target_points, (obj, basket) = self._task_objects(task)
             out[b] = expert.act(lx.view_of_state(state[b], points, obj, basket, target_points))
         return torch.from_numpy(out)[:, None]  # (B, 1, 7)
 
