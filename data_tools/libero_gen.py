@@ -49,7 +49,7 @@ from dit_policy.errors import GenerationError  # noqa: F401 - also <module>.Gene
 
 NAME = "libero"
 HELP = "LIBERO scripted experts (Panda; libero-object pick-and-place; state, optional cameras)"
-SUITES_WITH_EXPERT = ("libero-object", "libero-spatial")
+SUITES_WITH_EXPERT = ("libero-object", "libero-spatial", "libero-goal", "libero-10")
 
 
 

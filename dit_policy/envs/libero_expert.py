@@ -156,6 +156,7 @@ class LiberoObjectExpert:
         self.grasp: np.ndarray | None = None  # where the fingers closed
         self.last: np.ndarray | None = None  # the previous eef position
         self.hang = 0.0  # m, how far the held object reaches below the end effector
+        self.clear_top: float | None = None  # m, a container's walls to carry over (None: the receptacle's top)
 
     def _begin(self, v: View) -> None:
         self.phase, self.t_phase = "above", 0
@@ -182,6 +183,10 @@ class LiberoObjectExpert:
             return np.array([v.basket_pos[0], v.basket_pos[1], max(LOWER_Z, RELEASE_CLEAR + self.hang)]), 1.0
         return eef, -1.0
 
+    def _ready(self, v: View) -> bool:
+        """Whether the hand may start down onto the object once over it (subclasses may wait for its turn)."""
+        return True
+
     def act(self, v: View) -> np.ndarray:
         """The next 7-D action (float32, in [-1, 1])."""
         if self.target_quat is None:
@@ -191,6 +196,8 @@ class LiberoObjectExpert:
             target, grip = self._waypoint(v)
             err = target - eef
             done_wp = np.linalg.norm(err) < REACHED or self.phase == "lift" and eef[2] > target[2] - 0.02
+            if self.phase == "above":
+                done_wp = done_wp and self._ready(v)
             if self.phase == "close":
                 done_wp = self.t_phase >= CLOSE_STEPS
             if self.phase == "descend" and self.t_phase > 8 and self.last is not None:
@@ -228,6 +235,9 @@ class PlaceOnExpert(LiberoObjectExpert):
     relative to the bowl and the receptacle (`View.target_top`), not to a fixed table.
     """
 
+    radius: float | None = None  # m, the wall's outer radius (None: the object's widest corner)
+    track: bool = False  # re-measure the object's offset from the hand while lifting it (it slips on grasping)
+
     def _begin(self, v: View) -> None:
         self.phase, self.t_phase = "above", 0
         self.grasp = self.last = None
@@ -238,7 +248,7 @@ class PlaceOnExpert(LiberoObjectExpert):
         finger = _rotate(self.target_quat, np.array([0.0, 1.0, 0.0]))
         finger[2] = 0.0
         finger /= max(np.linalg.norm(finger), 1e-9)
-        radius = float(np.abs(v.obj_points[:, :2]).max()) if len(v.obj_points) else 0.05
+        radius = self.radius or (float(np.abs(v.obj_points[:, :2]).max()) if len(v.obj_points) else 0.05)
         side = 1.0 if float(np.dot(v.eef_pos[:2] - v.obj_pos[:2], finger[:2])) >= 0 else -1.0
         self.offset = side * (radius - RIM_INSET) * finger  # (3,) grasp point minus bowl centre
         top = max(_rotate(v.obj_quat, p)[2] for p in v.obj_points) if len(v.obj_points) else 0.05
@@ -255,7 +265,10 @@ class PlaceOnExpert(LiberoObjectExpert):
             return np.array([g[0], g[1], self.rim_z - RIM_DEPTH]), -1.0
         if ph == "close":
             return self.grasp if self.grasp is not None else eef, 1.0
-        carry_z = max(self.rim_z - RIM_DEPTH + LIFT, v.target_top + PLACE_CLEAR + self.hang)
+        over = v.target_top if self.clear_top is None else max(v.target_top, self.clear_top)
+        carry_z = max(self.rim_z - RIM_DEPTH + LIFT, over + PLACE_CLEAR + self.hang)
+        if ph == "lift" and self.track:  # where the object really sits in the hand, once held
+            self.offset = np.array([*(eef[:2] - v.obj_pos[:2]), 0.0])
         spot = v.basket_pos + self.offset
         if ph == "lift":
             return np.array([eef[0], eef[1], carry_z]), 1.0

@@ -30,11 +30,13 @@ from dit_policy.envs import libero_expert as lx
 PUSH_SPEED = 0.6  # action units (x POS_SCALE m per step) while pushing or pulling
 HANDLE_ABOVE = 0.08  # m above a handle before descending onto it
 OPENED = -0.15  # wooden/white cabinet drawer qpos when pulled out (LIBERO's open range is qpos < -0.14)
+CLOSE_TILT = np.deg2rad(35)  # the hand pushing a drawer shut leans this far from straight down, fingertips first
 TILT = np.deg2rad(75)  # the hand pinches a drawer handle pointing this far from straight down, into the drawer
 CLOSED = -0.002  # ... and shut (LIBERO's close range is qpos > -0.005 for these)
 KNOB_TURNED = 0.7  # rad; LIBERO's stove is on at >= 0.5
 RETREAT = 0.10  # m the hand rises after a step before the next begins
 SURFACE_TOL = 0.02  # m a surface may lie above its region site and still be the one the site marks
+RIM_REACH = 0.03  # m beyond a region's box where a container's walls still count as its rim
 DOWN = np.array([1.0, 0.0, 0.0, 0.0])  # x y z w: the hand pointing straight down, fingers along world y (reset)
 FINE_GAIN = 3.0  # position gain for the last centimetres (LIBERO's OSC leaves ~1 cm of steady error at GAIN)
 
@@ -93,6 +95,7 @@ class Site:
 
     centre: Anchor
     surface: Anchor
+    rim: Anchor  # the highest point of the container's walls about the region (= surface for a flat one)
     size: np.ndarray  # (3,) LIBERO's half sizes
     inside: bool  # a container's interior (a drawer, the microwave): lowered into, not onto
     joint: str | None  # the slide joint that opens the container it lies in
@@ -195,11 +198,16 @@ def geometry_of(lenv: le.LiberoEnv, goal: list[list[str]]) -> Geometry:
         slot, joint = _chain(model, body, roots)
         tree = _subtree(model, body if joint is not None else (next(
             (k for k, v in roots.items() if v == slot), body)))
-        tops = [hi[2] for lo, hi in _geom_boxes(model, data, tree)
+        boxes = _geom_boxes(model, data, tree)
+        tops = [hi[2] for lo, hi in boxes
                 if lo[0] <= centre[0] <= hi[0] and lo[1] <= centre[1] <= hi[1] and hi[2] <= centre[2] + SURFACE_TOL]
         surface = np.array([centre[0], centre[1], max(tops) if tops else centre[2]])
+        half = np.abs(np.asarray(e.object_sites_dict[name].size, np.float64))[:2] + RIM_REACH
+        walls = [hi[2] for lo, hi in boxes if np.all(lo[:2] <= centre[:2] + half) and np.all(hi[:2] >= centre[:2] - half)]
+        rim = np.array([centre[0], centre[1], max([surface[2], *walls])])
         inside = pred[0] == "in"
         sites[name] = Site(_anchor(lenv, body, centre, roots), _anchor(lenv, body, surface, roots),
+                           _anchor(lenv, body, rim, roots),
                            np.asarray(e.object_sites_dict[name].size, np.float64), inside,
                            model.joint(joint).name if joint is not None else None)
     handles, handle_axes = {}, {}
@@ -325,20 +333,37 @@ class _Carry(lx.LiberoObjectExpert):
 
     def _begin(self, v: lx.View) -> None:
         super()._begin(v)
+        finger = lx._rotate(v.eef_quat, np.array([0.0, 1.0, 0.0]))
+        self.target_quat = _level(lx._rotate(lx._yaw_quat(lx.grasp_yaw(v)), finger))  # level, whatever came before
         bottom, top = lx._bottom_z(v), lx.top_of(v.obj_pos, v.obj_quat, v.obj_points)
         self.grasp_z = bottom + max(min(0.5 * (top - bottom), GRASP_HEIGHT), 0.008)
         self.obj_top = top
+        self.slide = np.zeros(3)  # where along the object's long side the fingers close (`Place._slide`)
+        # open the fingers only as wide as the object's narrow side needs (LIBERO's gripper action sets the
+        # finger positions: -1 fully open, FINGER_OPEN apart; +1 shut), to keep clear of its neighbours
+        finger = lx._rotate(self.target_quat, np.array([0.0, 1.0, 0.0]))
+        pts = [lx._rotate(v.obj_quat, p) for p in v.obj_points]
+        width = 2.0 * max((abs(float(p @ finger)) for p in pts), default=FINGER_OPEN)
+        self.opening = min(width + GRASP_ROOM, FINGER_OPEN)
+        self.open_grip = float(np.clip(1.0 - 2.0 * self.opening / FINGER_OPEN, -1.0, 1.0))
+
+    def _ready(self, v: lx.View) -> bool:
+        turn = lx._axis_angle(lx._quat_mul(self.target_quat, lx._quat_conj(v.eef_quat)))
+        return float(np.linalg.norm(turn)) < READY_TURN
 
     def _waypoint(self, v: lx.View) -> tuple[np.ndarray, float]:
         eef, ph = v.eef_pos, self.phase
         if ph == "above":
             z = max(self.grasp_z + lx.ABOVE, self.obj_top + 0.05, eef[2] if self.t_phase == 0 else 0.0)
-            return np.array([v.obj_pos[0], v.obj_pos[1], z]), -1.0
+            g = v.obj_pos + self.slide
+            return np.array([g[0], g[1], z]), self.open_grip
         if ph == "descend":
-            return np.array([v.obj_pos[0], v.obj_pos[1], self.grasp_z]), -1.0
+            g = v.obj_pos + self.slide
+            return np.array([g[0], g[1], self.grasp_z]), self.open_grip
         if ph == "close":
             return self.grasp if self.grasp is not None else eef, 1.0
-        carry_z = max(self.grasp_z + lx.LIFT, v.target_top + lx.PLACE_CLEAR + self.hang)
+        over = v.target_top if self.clear_top is None else max(v.target_top, self.clear_top)
+        carry_z = max(self.grasp_z + lx.LIFT, over + lx.PLACE_CLEAR + self.hang)
         if ph == "lift":
             return np.array([eef[0], eef[1], carry_z]), 1.0
         if ph == "carry":
@@ -349,6 +374,12 @@ class _Carry(lx.LiberoObjectExpert):
 
 
 GRASP_HEIGHT = 0.05  # m above an object's bottom where tall objects are grasped
+FINGER_OPEN = 0.08  # m between the Panda's fingers fully open
+FINGER_THICK = 0.012  # m from a finger's inner face to its outer one
+GRASP_ROOM = 0.03  # m the open fingers leave about an object's narrow side, in all
+SLIDE_SHARE = 0.5  # the grasp point slides at most this share of the object's half length along its long side
+SLIDE_ENOUGH = 0.02  # m of room around each open finger beyond which sliding gains nothing
+READY_TURN = 0.1  # rad: the hand starts down onto an object only once turned this close to its grasp
 RELEASED = 12  # steps of rising with the gripper open that end a Place step
 
 
@@ -382,8 +413,10 @@ class Place(Step):
 
     def __init__(self, obj: str, target: str) -> None:
         self.obj, self.target, self.name = obj, target, f"place {obj} -> {target}"
-        rim = "bowl" in obj or "plate" in obj  # dishes are pinched by the rim
+        rim = any(k in obj for k in ("bowl", "plate", "mug"))  # hollow ones are pinched by the rim
         self.expert: lx.LiberoObjectExpert = lx.PlaceOnExpert() if rim else _Carry()
+        self.handled = "mug" in obj  # its widest corner is the handle's: the wall is at the median radius
+        self.expert.track = True
         self.done = False
 
     def view(self, scene: Scene, geo: Geometry) -> lx.View:
@@ -391,13 +424,41 @@ class Place(Step):
         if self.target in geo.sites:
             site = geo.sites[self.target]
             spot, top = _clear_spot(site, scene, geo, self.obj), float(site.surface.at(scene)[2])
+            self.expert.clear_top = float(site.rim.at(scene)[2])
         else:
             spot, tq = scene.poses[self.target]
             top = lx.top_of(spot, tq, geo.points[self.target])
         return lx.View(scene.eef_pos, scene.eef_quat, pos, quat, spot, geo.points[self.obj], top)
 
+    def _slide(self, view: lx.View, scene: Scene, geo: Geometry) -> np.ndarray:
+        """The grasp point's offset (3,) along the object's long side that keeps the open fingers furthest
+        from the other objects (a neighbour standing within a finger's reach of the object's middle)."""
+        finger = lx._rotate(self.expert.target_quat, np.array([0.0, 1.0, 0.0]))
+        finger[2] = 0.0
+        finger /= max(np.linalg.norm(finger), 1e-9)
+        along = np.cross([0.0, 0.0, 1.0], finger)
+        pts = np.stack([lx._rotate(view.obj_quat, p) for p in view.obj_points]) if len(view.obj_points) else None
+        half = float(np.abs(pts @ along).max()) if pts is not None else 0.0
+        others = [(scene.poses[n], geo.points[n]) for n in geo.points if n != self.obj and n in scene.poses
+                  and len(geo.points[n])]
+
+        def room(off: float) -> float:
+            reach = self.expert.opening / 2 + FINGER_THICK
+            tips = [view.obj_pos + off * along + k * reach * finger for k in (-1.0, 1.0)]
+            return min([SLIDE_ENOUGH, *(_rect_distance(t, pose, p) for t in tips for pose, p in others)])
+
+        offs = np.linspace(-SLIDE_SHARE * half, SLIDE_SHARE * half, 9)
+        best = max(offs, key=lambda o: (round(room(o), 3), -abs(o)))
+        return best * along
+
     def act(self, scene: Scene, geo: Geometry) -> np.ndarray:
-        action = self.expert.act(self.view(scene, geo))
+        view = self.view(scene, geo)
+        if self.handled and self.expert.radius is None and len(view.obj_points):
+            self.expert.radius = float(np.median(np.linalg.norm(view.obj_points[:, :2], axis=1)))
+        if isinstance(self.expert, _Carry) and self.expert.target_quat is None:
+            self.expert._begin(view)
+            self.expert.slide = self._slide(view, scene, geo)
+        action = self.expert.act(view)
         if self.expert.phase == "release" and self.expert.t_phase >= RELEASED:
             self.done = True
         return action
@@ -551,30 +612,35 @@ class OpenDrawer(Step):
 
 
 class CloseDrawer(Step):
-    """Push a drawer shut: the closed hand lowered in front of its handle, pushed in until closed."""
+    """Push a drawer shut by its handle: the closed hand, its fingers across the push (thin along it) and
+    pitched to lead with the fingertips (the hand's back clear of the drawer above), pushed in until closed."""
 
     def __init__(self, joint: str) -> None:
         self.joint, self.name, self.phase, self.t = joint, f"close {joint}", "above", 0
+        self.quat: np.ndarray | None = None
 
     def act(self, scene: Scene, geo: Geometry) -> np.ndarray:
         handle = geo.handles[self.joint]
         bar, pull = handle.at(scene), -handle.direction(scene)
         pull = pull / max(np.linalg.norm(pull), 1e-9)
-        front = bar + pull * 0.04
+        if self.quat is None:
+            level = _level(np.cross([0.0, 0.0, 1.0], pull))
+            self.quat = lx._quat_mul(_quat_about(np.cross([0.0, 0.0, -1.0], -pull), CLOSE_TILT), level)
+        front = bar + pull * 0.05
         self.t += 1
         if self.phase == "above":
             target = front + np.array([0.0, 0.0, HANDLE_ABOVE])
             if np.linalg.norm(target - scene.eef_pos) < 0.012 or self.t > 80:
                 self.phase, self.t = "lower", 0
-            return _to(target, scene, 1.0, None)
+            return _to(target, scene, 1.0, self.quat)
         if self.phase == "lower":
-            if np.linalg.norm(front - scene.eef_pos) < 0.008 or self.t > 40:
+            if np.linalg.norm(front - scene.eef_pos) < 0.01 or self.t > 40:
                 self.phase, self.t = "push", 0
-            return _to(front, scene, 1.0, None)
+            return _to(front, scene, 1.0, self.quat)
         if self.phase == "push":
             if scene.joints[self.joint] >= CLOSED or self.t > 100:
                 self.phase, self.t = "release", 0
-            return _to(bar - pull * 0.03, scene, 1.0, None, cap=PUSH_SPEED)
+            return _to(bar - pull * 0.03, scene, 1.0, self.quat, cap=PUSH_SPEED)
         self.done = self.t >= RELEASED
         return _to(scene.eef_pos + pull * 0.02 + np.array([0.0, 0.0, 0.02]), scene, -1.0, None)
 
