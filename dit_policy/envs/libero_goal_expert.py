@@ -95,7 +95,7 @@ class Site:
 
     centre: Anchor
     surface: Anchor
-    rim: Anchor  # the highest point of the container's walls about the region (= surface for a flat one)
+    rim: Anchor  # the highest point of a container's walls about the region (= surface for an "on" region)
     size: np.ndarray  # (3,) LIBERO's half sizes
     inside: bool  # a container's interior (a drawer, the microwave): lowered into, not onto
     joint: str | None  # the slide joint that opens the container it lies in
@@ -204,8 +204,8 @@ def geometry_of(lenv: le.LiberoEnv, goal: list[list[str]]) -> Geometry:
         surface = np.array([centre[0], centre[1], max(tops) if tops else centre[2]])
         half = np.abs(np.asarray(e.object_sites_dict[name].size, np.float64))[:2] + RIM_REACH
         walls = [hi[2] for lo, hi in boxes if np.all(lo[:2] <= centre[:2] + half) and np.all(hi[:2] >= centre[:2] - half)]
-        rim = np.array([centre[0], centre[1], max([surface[2], *walls])])
         inside = pred[0] == "in"
+        rim = np.array([centre[0], centre[1], max([surface[2], *walls]) if inside else surface[2]])
         sites[name] = Site(_anchor(lenv, body, centre, roots), _anchor(lenv, body, surface, roots),
                            _anchor(lenv, body, rim, roots),
                            np.asarray(e.object_sites_dict[name].size, np.float64), inside,
@@ -333,11 +333,13 @@ class _Carry(lx.LiberoObjectExpert):
 
     def _begin(self, v: lx.View) -> None:
         super()._begin(v)
-        finger = lx._rotate(v.eef_quat, np.array([0.0, 1.0, 0.0]))
-        self.target_quat = _level(lx._rotate(lx._yaw_quat(lx.grasp_yaw(v)), finger))  # level, whatever came before
         bottom, top = lx._bottom_z(v), lx.top_of(v.obj_pos, v.obj_quat, v.obj_points)
         self.grasp_z = bottom + max(min(0.5 * (top - bottom), GRASP_HEIGHT), 0.008)
         self.obj_top = top
+        along = _narrowest(v, self.grasp_z)
+        finger = lx._rotate(v.eef_quat, np.array([0.0, 1.0, 0.0]))
+        turn = (np.arctan2(along[1], along[0]) - np.arctan2(finger[1], finger[0]) + np.pi / 2) % np.pi - np.pi / 2
+        self.target_quat = lx._quat_mul(lx._yaw_quat(turn), v.eef_quat)  # the least yaw, the hand's own tilt kept
         self.slide = np.zeros(3)  # where along the object's long side the fingers close (`Place._slide`)
         # open the fingers only as wide as the object's narrow side needs (LIBERO's gripper action sets the
         # finger positions: -1 fully open, FINGER_OPEN apart; +1 shut), to keep clear of its neighbours
@@ -374,9 +376,12 @@ class _Carry(lx.LiberoObjectExpert):
 
 
 GRASP_HEIGHT = 0.05  # m above an object's bottom where tall objects are grasped
+ROUND_TOL = 0.005  # m: grasp directions this near the narrowest count as narrowest (the least turn wins)
+GRASP_BAND = 0.012  # m above and below the grasp height that the fingers' pads span
 FINGER_OPEN = 0.08  # m between the Panda's fingers fully open
 FINGER_THICK = 0.012  # m from a finger's inner face to its outer one
 GRASP_ROOM = 0.03  # m the open fingers leave about an object's narrow side, in all
+ELONGATED = 1.5  # an object slides its grasp only if its long side is this many times its narrow one
 SLIDE_SHARE = 0.5  # the grasp point slides at most this share of the object's half length along its long side
 SLIDE_ENOUGH = 0.02  # m of room around each open finger beyond which sliding gains nothing
 READY_TURN = 0.1  # rad: the hand starts down onto an object only once turned this close to its grasp
@@ -406,6 +411,22 @@ def _clear_spot(site: Site, scene: Scene, geo: Geometry, obj: str) -> np.ndarray
     if clearance(centre) >= 0.0:
         return centre
     return max(grid, key=lambda p: (clearance(p), -float(np.linalg.norm(p - centre))))
+
+
+def _narrowest(v: lx.View, z: float) -> np.ndarray:
+    """The horizontal direction (3,) across which the object is narrowest at height `z` (its collision boxes
+    that reach within GRASP_BAND of it: a moka pot's body below its handle and spout), to close the fingers
+    along; world x for a shapeless object."""
+    if len(v.obj_points) < 8:
+        return np.array([1.0, 0.0, 0.0])
+    boxes = np.stack([lx._rotate(v.obj_quat, p) for p in v.obj_points]).reshape(-1, 8, 3) + v.obj_pos
+    band = [b for b in boxes if b[:, 2].min() <= z + GRASP_BAND and b[:, 2].max() >= z - GRASP_BAND]
+    pts = np.concatenate(band or list(boxes))[:, :2]  # (n, 2)
+    dirs = [np.array([np.cos(a), np.sin(a), 0.0]) for a in np.linspace(0.0, np.pi, 24, endpoint=False)]
+    widths = [float(np.ptp(pts @ d[:2])) for d in dirs]
+    finger = lx._rotate(v.eef_quat, np.array([0.0, 1.0, 0.0]))
+    near = [d for d, w in zip(dirs, widths) if w <= min(widths) + ROUND_TOL]  # a round one: the least turn
+    return max(near, key=lambda d: abs(float(d @ finger)))
 
 
 class Place(Step):
@@ -439,6 +460,8 @@ class Place(Step):
         along = np.cross([0.0, 0.0, 1.0], finger)
         pts = np.stack([lx._rotate(view.obj_quat, p) for p in view.obj_points]) if len(view.obj_points) else None
         half = float(np.abs(pts @ along).max()) if pts is not None else 0.0
+        if pts is None or half < ELONGATED * float(np.abs(pts @ finger).max()):
+            return np.zeros(3)  # a round (or square) object is grasped through its middle
         others = [(scene.poses[n], geo.points[n]) for n in geo.points if n != self.obj and n in scene.poses
                   and len(geo.points[n])]
 
