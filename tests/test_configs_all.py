@@ -27,7 +27,8 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 CONFIGS = sorted((REPO / "configs").glob("*.yaml"))
 LAUNCH = sorted((REPO / "launch").glob("*.yaml"))
 RENDERED = {"metaworld_mt10_image.yaml", "metaworld_mt10_pixels.yaml", "libero_object.yaml",
-            "libero_object_privileged.yaml", "libero_spatial.yaml",
+            "libero_object_privileged.yaml", "libero_spatial.yaml", "libero_goal.yaml", "libero_10.yaml",
+            "libero_4.yaml",
             "ogbench_scene_pixels.yaml"}  # generate camera / LIBERO demos first: slow
 SAWYER, UR5E = "sawyer_metaworld", "ur5e_ogbench_scene"
 # What every shrunk run changes: one step of 4 samples, a tiny trunk, a small shuffle buffer, no logger/eval.
@@ -96,6 +97,23 @@ def _recipe(name: str, request, tmp_path: Path) -> tuple[list[str], list[str]]:
         return [f"data.root={tmp_path / 'libero'}", "data.generate.episodes_per_task=1",
                 f"data.generate.tasks=[{first}]", "data.generate.workers=1"], \
             ["panda_libero_privileged" if "privileged" in name else "panda_libero_scene"]
+    if name in ("libero_goal.yaml", "libero_10.yaml"):  # 1 demo of one task (the expert's plan of skills)
+        pytest.importorskip("libero", reason="needs pip install -e '.[libero]'")
+        from dit_policy.eval.suites import get_suite
+
+        task = get_suite("libero-goal").tasks()[0] if "goal" in name else get_suite("libero-10").tasks()[2]
+        return [f"data.root={tmp_path / 'libero'}", "data.generate.episodes_per_task=1",
+                f"data.generate.tasks=[{task}]", "data.generate.workers=1"], ["panda_libero_scene"]
+    if name == "libero_4.yaml":  # its four sources: here two tiny datasets of one suite each
+        pytest.importorskip("libero", reason="needs pip install -e '.[libero]'")
+        from data_tools.libero_gen import generate_libero
+        from dit_policy.eval.suites import get_suite
+
+        for suite in ("libero-goal", "libero-spatial"):
+            generate_libero(tmp_path / suite, suite=suite, episodes_per_task=1, tasks=[get_suite(suite).tasks()[0]],
+                            state="scene", progress=False)
+        return [f"data.sources=[{{path: {tmp_path / 'libero-goal'}, weight: 1.0}}, "
+                f"{{path: {tmp_path / 'libero-spatial'}, weight: 1.0}}]"], ["panda_libero_scene"]
     if name == "pusht.yaml":  # its own generate block (source pusht), 2 demos
         pytest.importorskip("gym_pusht", reason="needs pip install -e '.[pusht]'")
         return [f"data.root={tmp_path / 'pusht'}", "data.generate.episodes=2", "data.generate.workers=1"], \

@@ -21,7 +21,7 @@ from torch.utils.data import IterableDataset
 
 from dit_policy.data.global_order import part_batches
 from dit_policy.data.images import Augmenter
-from dit_policy.data.normalize import Normalizer
+from dit_policy.data.normalize import Normalizer, pooled_stats
 from dit_policy.data.stream import EpisodeWindowStream, collate_windows, global_split, shard_urls, split_part
 
 
@@ -108,24 +108,29 @@ class MixtureStream(IterableDataset):
 
 
 def embodiments_and_normalizers(manifests: list[dict], state_mode: str, action_mode: str):
-    """Embodiment specs in first-seen order and one Normalizer per embodiment (from its first source).
+    """Embodiment specs in first-seen order and one Normalizer per embodiment.
 
-    Two sources of one embodiment must agree on its dims; differing stats warn (the first source's win).
+    Two sources of one embodiment must agree on its dims; their stats are pooled (`pooled_stats`, weighted by
+    frames), so each source's states normalize as one dataset's would (e.g. LIBERO's four suites on one scene
+    layout: objects absent from one suite are present in another).
     """
     specs: dict[str, dict] = {}
-    norms: dict[str, Normalizer] = {}
+    groups: dict[str, list[dict]] = {}
     for m in manifests:
         emb = m["embodiment"]
         name = emb["name"]
-        norm = Normalizer(name, m["stats"], state_mode, action_mode)
-        if name not in specs:
-            specs[name], norms[name] = emb, norm
-            continue
-        if (emb["state_dim"], emb["action_dim"]) != (specs[name]["state_dim"], specs[name]["action_dim"]):
+        if name in specs and (emb["state_dim"], emb["action_dim"]) != (specs[name]["state_dim"],
+                                                                       specs[name]["action_dim"]):
             raise ValueError(f"two sources of embodiment '{name}' disagree on dims: "
                              f"{specs[name]['state_dim']}/{specs[name]['action_dim']} vs "
                              f"{emb['state_dim']}/{emb['action_dim']}")
-        norms[name].warn_if_differs(norm, f"another source of '{name}'")
+        specs.setdefault(name, emb)
+        groups.setdefault(name, []).append(m)
+    norms = {}
+    for name, ms in groups.items():
+        stats = ms[0]["stats"] if len(ms) == 1 else pooled_stats(
+            [m["stats"] for m in ms], [int(m.get("num_frames") or 1) for m in ms])
+        norms[name] = Normalizer(name, stats, state_mode, action_mode)
     return list(specs.values()), norms
 
 

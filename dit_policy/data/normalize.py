@@ -75,6 +75,24 @@ class FieldNorm:
         return y * self.scale + self.offset
 
 
+def pooled_stats(stats: list[dict], frames: list[int]) -> dict:
+    """One set of {"state", "action"} stats for several datasets of one embodiment, weighted by their frame
+    counts: the pooled mean and std (exact), the widest min and max (exact), and the widest q01 and q99 (a
+    bound: the pooled quantiles lie between the datasets' own)."""
+    if len(stats) != len(frames) or not stats or min(frames) <= 0:
+        raise ValueError(f"pooled_stats needs one positive frame count per dataset, got {frames}")
+    w = np.asarray(frames, np.float64) / float(sum(frames))
+    out = {}
+    for part in ("state", "action"):
+        s = {k: np.stack([np.asarray(d[part][k], np.float64) for d in stats]) for k in STAT_KEYS}  # (n, D)
+        mean = w @ s["mean"]
+        var = w @ (s["std"] ** 2 + s["mean"] ** 2) - mean**2
+        out[part] = {"mean": mean, "std": np.sqrt(np.maximum(var, 0.0)), "min": s["min"].min(0),
+                     "max": s["max"].max(0), "q01": s["q01"].min(0), "q99": s["q99"].max(0)}
+        out[part] = {k: [float(x) for x in v] for k, v in out[part].items()}
+    return out
+
+
 class Normalizer:
     """Normalization of one embodiment's state and action, built from manifest stats."""
 

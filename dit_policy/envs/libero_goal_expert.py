@@ -552,6 +552,8 @@ class TurnOn(Step):
     def act(self, scene: Scene, geo: Geometry) -> np.ndarray:
         knob = geo.knobs[self.joint]
         q = scene.joints[self.joint]
+        if self.t == 0 and q * knob.sign >= KNOB_TURNED:  # on already
+            self.done = True
         grip_pt = knob.axis.at(scene) + np.array([0.0, 0.0, knob.top - KNOB_GRIP])
         if self.quat is None:
             carrier = scene.poses[knob.axis.body][1] if knob.axis.body else np.array([0.0, 0.0, 0.0, 1.0])
@@ -610,6 +612,8 @@ class OpenDrawer(Step):
         self.t += 1
         rot_err = float(np.linalg.norm(lx._axis_angle(lx._quat_mul(self.quat, lx._quat_conj(scene.eef_quat)))))
         q = scene.joints[self.joint]
+        if self.t == 1 and q <= OPENED:  # open already (libero-10's drawers may start so)
+            self.done = True
         if self.phase == "front":
             target = bar - approach * 0.08
             if (np.linalg.norm(target - scene.eef_pos) < 0.012 or stalled) and rot_err < 0.1 or self.t > 100:
@@ -651,6 +655,8 @@ class CloseDrawer(Step):
             self.quat = lx._quat_mul(_quat_about(np.cross([0.0, 0.0, -1.0], -pull), CLOSE_TILT), level)
         front = bar + pull * 0.05
         self.t += 1
+        if self.t == 1 and scene.joints[self.joint] >= CLOSED:  # shut already
+            self.done = True
         if self.phase == "above":
             target = front + np.array([0.0, 0.0, HANDLE_ABOVE])
             if np.linalg.norm(target - scene.eef_pos) < 0.012 or self.t > 80:

@@ -166,3 +166,31 @@ def test_differs_from_lists_differing_stats() -> None:
     assert norm.differs_from(wider) == [f"action.{k}" for k in STAT_KEYS]
     with pytest.warns(UserWarning, match=r"state\.mean, action\.max"):
         norm.warn_if_differs(other, "the dataset")
+
+
+def _stats(x: np.ndarray) -> dict:
+    return {"mean": x.mean(0), "std": x.std(0), "min": x.min(0), "max": x.max(0),
+            "q01": np.quantile(x, 0.01, axis=0), "q99": np.quantile(x, 0.99, axis=0)}
+
+
+def test_pooled_stats_of_two_datasets_are_those_of_their_union():
+    from dit_policy.data.mixture import embodiments_and_normalizers
+    from dit_policy.data.normalize import pooled_stats
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(0.0, 1.0, (300, 3)) * [1.0, 1.0, 0.0]  # a dim constant in one dataset (an absent object)
+    b = rng.normal(2.0, 0.5, (100, 3))
+    both = np.concatenate([a, b])
+    pooled = pooled_stats([{"state": _stats(a), "action": _stats(a)}, {"state": _stats(b), "action": _stats(b)}],
+                          [len(a), len(b)])
+    for k in ("mean", "std", "min", "max"):
+        np.testing.assert_allclose(pooled["state"][k], _stats(both)[k], rtol=1e-9, atol=1e-9)
+    assert np.all(np.asarray(pooled["state"]["q01"]) <= _stats(both)["q01"] + 1e-12)  # a bound on the quantiles
+    assert np.all(np.asarray(pooled["state"]["q99"]) >= _stats(both)["q99"] - 1e-12)
+    emb = {"name": "r", "state_dim": 3, "action_dim": 3}
+    manifests = [{"embodiment": emb, "num_frames": len(x), "stats": {"state": _stats(x), "action": _stats(x)}}
+                 for x in (a, b)]
+    _, norms = embodiments_and_normalizers(manifests, "mean_std", "mean_std")
+    np.testing.assert_allclose(norms["r"].state.offset, both.mean(0), rtol=1e-5, atol=1e-6)  # one normalizer
+    with pytest.raises(ValueError, match="frame count"):
+        pooled_stats([manifests[0]["stats"]], [0])
