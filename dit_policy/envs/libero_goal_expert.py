@@ -20,7 +20,7 @@ sites, drawer handles) measured once in a private env (`geometry_of`), each an `
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 

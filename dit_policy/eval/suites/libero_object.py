@@ -32,9 +32,9 @@ import numpy as np
 
 from dit_policy.envs import libero_env as le
 from dit_policy.envs import libero_pro as lp
+from dit_policy.envs.libero_goal_expert import GOAL_SUITES
 from dit_policy.eval.metrics import perturbation_report
 from dit_policy.eval.runner import Episode
-from dit_policy.envs.libero_goal_expert import GOAL_SUITES
 from dit_policy.eval.suite import PERTURB
 from dit_policy.eval.suites.metaworld import MetaWorldSuite
 
@@ -220,7 +220,6 @@ class LiberoExpertPolicy:
     def _task_objects(self, task: str) -> tuple:
         if task not in self._points:
             from dit_policy.envs import libero_expert as lx
-
             from dit_policy.envs import libero_goal_expert as gx
 
             lenv = le.make_env(self.suite.name, task)
