@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from dit_policy.envs import libero_env as le
+from dit_policy.envs import libero_geometry as lg
 from dit_policy.envs import libero_goal_expert as gx
+from dit_policy.envs import libero_skills as ls
 from dit_policy.eval.failures import classify_goal
 from dit_policy.eval.suites import get_suite, list_suites
 
@@ -29,21 +31,21 @@ def test_suites_use_libero_s_instructions_and_new_heldout_paraphrases(name: str)
     assert suite.eval_seeds(suite.tasks()[0], 20) == list(range(20))
 
 
-def _anchor(x: float, y: float, z: float, joint: str | None = None) -> gx.Anchor:
-    return gx.Anchor(None, np.array([x, y, z]), joint, np.array([0.0, 1.0, 0.0]) if joint else np.zeros(3))
+def _anchor(x: float, y: float, z: float, joint: str | None = None) -> lg.Anchor:
+    return lg.Anchor(None, np.array([x, y, z]), joint, np.array([0.0, 1.0, 0.0]) if joint else np.zeros(3))
 
 
-def _site(inside: bool, joint: str | None = None) -> gx.Site:
+def _site(inside: bool, joint: str | None = None) -> lg.Site:
     a = _anchor(0.0, 0.2, 0.9, joint)
-    return gx.Site(a, a, a, np.array([0.04, 0.04, 0.01]), inside, joint)
+    return lg.Site(a, a, a, np.array([0.04, 0.04, 0.01]), inside, joint)
 
 
 def _box(hx: float, hy: float, hz: float) -> np.ndarray:
     return np.array([[x, y, z] for x in (-hx, hx) for y in (-hy, hy) for z in (-hz, hz)])
 
 
-def _geometry(sites: dict, points: dict | None = None) -> gx.Geometry:
-    return gx.Geometry(points or {}, sites, {DRAWER: _anchor(0.0, -0.1, 1.0, DRAWER)},
+def _geometry(sites: dict, points: dict | None = None) -> lg.Geometry:
+    return lg.Geometry(points or {}, sites, {DRAWER: _anchor(0.0, -0.1, 1.0, DRAWER)},
                        {DRAWER: np.array([1.0, 0.0, 0.0])}, {}, np.array([-0.66, 0.0, 0.9]))
 
 
@@ -61,32 +63,32 @@ def test_plan_opens_a_closed_drawer_first_places_then_closes_last() -> None:
         gx.plan_of([["close", "microwave_1"]], geo)
 
 
-def _scene(poses: dict) -> gx.Scene:
-    return gx.Scene(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(2),
+def _scene(poses: dict) -> lg.Scene:
+    return lg.Scene(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(2),
                     {n: (np.array(p, np.float64), np.array([0.0, 0.0, 0.0, 1.0])) for n, p in poses.items()},
                     dict.fromkeys(le.SCENE_JOINTS, 0.0))
 
 
-def _sweep_clearance(route: list[np.ndarray], start: np.ndarray, scene: gx.Scene, geo: gx.Geometry) -> float:
+def _sweep_clearance(route: list[np.ndarray], start: np.ndarray, scene: lg.Scene, geo: lg.Geometry) -> float:
     """The least gap (m) between the pushed plate's footprint and the cheese along the route's segments."""
     pts = [start, *route]
-    r = gx._footprint("plate_1", scene, geo)
-    return min(gx._rect_distance(a + (b - a) * f, scene.poses["cream_cheese_1"], geo.points["cream_cheese_1"]) - r
+    r = ls._footprint("plate_1", scene, geo)
+    return min(ls._rect_distance(a + (b - a) * f, scene.poses["cream_cheese_1"], geo.points["cream_cheese_1"]) - r
                for a, b in zip(pts, pts[1:]) for f in np.linspace(0.0, 1.0, 50))
 
 
 def test_push_route_goes_round_an_object_in_the_way_and_straight_when_clear() -> None:
     plate, cheese = _box(0.07, 0.07, 0.01), _box(0.04, 0.02, 0.01)
-    site = gx.Site(_anchor(0.0, 0.3, 0.9), _anchor(0.0, 0.3, 0.9), _anchor(0.0, 0.3, 0.9),
+    site = lg.Site(_anchor(0.0, 0.3, 0.9), _anchor(0.0, 0.3, 0.9), _anchor(0.0, 0.3, 0.9),
                    np.array([0.04, 0.04, 0.007]), False, None)
     geo = _geometry({"front": site}, {"plate_1": plate, "cream_cheese_1": cheese})
     start = np.array([0.0, 0.0])
     blocked = _scene({"plate_1": [0.0, 0.0, 0.9], "cream_cheese_1": [0.0, 0.15, 0.9]})  # right in the way
-    route = gx.push_route("plate_1", site, blocked, geo)
-    assert len(route) >= 2 and _sweep_clearance(route, start, blocked, geo) >= gx.PUSH_MARGIN - 0.005
+    route = ls.push_route("plate_1", site, blocked, geo)
+    assert len(route) >= 2 and _sweep_clearance(route, start, blocked, geo) >= ls.PUSH_MARGIN - 0.005
     assert np.all(np.abs(route[-1] - [0.0, 0.3]) <= site.size[:2])  # ends inside the region
     clear = _scene({"plate_1": [0.0, 0.0, 0.9], "cream_cheese_1": [0.3, -0.2, 0.9]})
-    assert len(gx.push_route("plate_1", site, clear, geo)) == 1  # nothing in the way: one straight push
+    assert len(ls.push_route("plate_1", site, clear, geo)) == 1  # nothing in the way: one straight push
 
 
 def _states(moves: dict[str, np.ndarray], joints: dict[str, np.ndarray] | None = None, steps: int = 5) -> np.ndarray:
