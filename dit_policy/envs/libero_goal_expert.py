@@ -51,11 +51,16 @@ class _Carry(lx.LiberoObjectExpert):
         bottom, top = lx._bottom_z(v), lx.top_of(v.obj_pos, v.obj_quat, v.obj_points)
         self.grasp_z = bottom + max(min(0.5 * (top - bottom), GRASP_HEIGHT), 0.008)
         self.obj_top = top
-        along = _narrowest(v, self.grasp_z)
+        along, width = _narrowest(v, self.grasp_z)
+        high = top - FINGER_LENGTH  # a tall object narrower up there (a bottle's neck): held there, the palm
+        if high > self.grasp_z + 0.02 and _narrowest(v, high)[1] < width:  # clear of its top
+            self.grasp_z = high
+            along = _narrowest(v, high)[0]
         finger = lx._rotate(v.eef_quat, np.array([0.0, 1.0, 0.0]))
         turn = (np.arctan2(along[1], along[0]) - np.arctan2(finger[1], finger[0]) + np.pi / 2) % np.pi - np.pi / 2
         self.target_quat = lx._quat_mul(lx._yaw_quat(turn), v.eef_quat)  # the least yaw, the hand's own tilt kept
         self.slide = np.zeros(3)  # where along the object's long side the fingers close (`Place._slide`)
+        self.gap = lx.PLACE_GAP  # m above the target's surface where the object is let go (`Place` sets it)
         # open the fingers only as wide as the object's narrow side needs (LIBERO's gripper action sets the
         # finger positions: -1 fully open, FINGER_OPEN apart; +1 shut), to keep clear of its neighbours
         finger = lx._rotate(self.target_quat, np.array([0.0, 1.0, 0.0]))
@@ -86,7 +91,7 @@ class _Carry(lx.LiberoObjectExpert):
         if ph == "carry":
             return np.array([v.basket_pos[0], v.basket_pos[1], carry_z]), 1.0
         if ph == "lower":
-            return np.array([v.basket_pos[0], v.basket_pos[1], v.target_top + lx.PLACE_GAP + self.hang]), 1.0
+            return np.array([v.basket_pos[0], v.basket_pos[1], v.target_top + self.gap + self.hang]), 1.0
         return eef + np.array([0.0, 0.0, 0.02]), -1.0
 
 
@@ -94,11 +99,13 @@ GRASP_HEIGHT = 0.05  # m above an object's bottom where tall objects are grasped
 ROUND_TOL = 0.005  # m: grasp directions this near the narrowest count as narrowest (the least turn wins)
 GRASP_BAND = 0.012  # m above and below the grasp height that the fingers' pads span
 FINGER_OPEN = 0.08  # m between the Panda's fingers fully open
+FINGER_LENGTH = 0.04  # m the fingertips reach below the palm (a grasp lower on a tall object puts the palm on it)
 FINGER_THICK = 0.012  # m from a finger's inner face to its outer one
 GRASP_ROOM = 0.03  # m the open fingers leave about an object's narrow side, in all
 ELONGATED = 1.5  # an object slides its grasp only if its long side is this many times its narrow one
 SLIDE_SHARE = 0.5  # the grasp point slides at most this share of the object's half length along its long side
 SLIDE_ENOUGH = 0.02  # m of room around each open finger beyond which sliding gains nothing
+SET_DOWN = -0.01  # m: an object set on a region's surface is lowered this far past it (the hand stops on contact)
 READY_TURN = 0.1  # rad: the hand starts down onto an object only once turned this close to its grasp
 
 
@@ -121,12 +128,12 @@ def _clear_spot(site: Site, scene: Scene, geo: Geometry, obj: str) -> np.ndarray
     return max(grid, key=lambda p: (clearance(p), -float(np.linalg.norm(p - centre))))
 
 
-def _narrowest(v: lx.View, z: float) -> np.ndarray:
-    """The horizontal direction (3,) across which the object is narrowest at height `z` (its collision boxes
-    that reach within GRASP_BAND of it: a moka pot's body below its handle and spout), to close the fingers
-    along; world x for a shapeless object."""
+def _narrowest(v: lx.View, z: float) -> tuple[np.ndarray, float]:
+    """(the horizontal direction (3,) across which the object is narrowest at height `z`, that width (m)): its
+    collision boxes that reach within GRASP_BAND of it (a moka pot's body below its handle and spout), to close
+    the fingers along; world x for a shapeless object."""
     if len(v.obj_points) < 8:
-        return np.array([1.0, 0.0, 0.0])
+        return np.array([1.0, 0.0, 0.0]), FINGER_OPEN
     boxes = np.stack([lx._rotate(v.obj_quat, p) for p in v.obj_points]).reshape(-1, 8, 3) + v.obj_pos
     band = [b for b in boxes if b[:, 2].min() <= z + GRASP_BAND and b[:, 2].max() >= z - GRASP_BAND]
     pts = np.concatenate(band or list(boxes))[:, :2]  # (n, 2)
@@ -134,7 +141,7 @@ def _narrowest(v: lx.View, z: float) -> np.ndarray:
     widths = [float(np.ptp(pts @ d[:2])) for d in dirs]
     finger = lx._rotate(v.eef_quat, np.array([0.0, 1.0, 0.0]))
     near = [d for d, w in zip(dirs, widths) if w <= min(widths) + ROUND_TOL]  # a round one: the least turn
-    return max(near, key=lambda d: abs(float(d @ finger)))
+    return max(near, key=lambda d: abs(float(d @ finger))), min(widths)
 
 
 class Place(Step):
@@ -154,6 +161,8 @@ class Place(Step):
             site = geo.sites[self.target]
             spot, top = _clear_spot(site, scene, geo, self.obj), float(site.surface.at(scene)[2])
             self.expert.clear_top = float(site.rim.at(scene)[2])
+            if not site.inside and isinstance(self.expert, _Carry):
+                self.expert.gap = SET_DOWN  # onto a surface: lowered into contact (LIBERO's check wants it)
         else:
             spot, tq = scene.poses[self.target]
             top = lx.top_of(spot, tq, geo.points[self.target])
