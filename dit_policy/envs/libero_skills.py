@@ -230,7 +230,8 @@ def push_route(obj: str, site: Site, scene: Scene, geo: Geometry) -> list[np.nda
     """Waypoints (xy, (2,)) for the centre of a pushed disc-like `obj` into `site`: the shortest path over a
     PUSH_GRID grid of centre positions within PUSH_REACH of the robot's base that keeps PUSH_MARGIN from every
     other object's footprint (an object already nearer than that may not be approached further), to the
-    region point nearest its centre that is clear; the path's corners are the waypoints."""
+    region point nearest its centre that is clear (if none is, the one that overlaps the others least, which
+    may then be approached that far); the path's corners are the waypoints."""
     import heapq
 
     start = scene.poses[obj][0][:2]
@@ -246,10 +247,15 @@ def push_route(obj: str, site: Site, scene: Scene, geo: Geometry) -> list[np.nda
     centre = site.centre.at(scene)[:2]
     goals = [centre + np.array([dx * site.size[0], dy * site.size[1]])
              for dx in np.linspace(-0.8, 0.8, 9) for dy in np.linspace(-0.8, 0.8, 9)]
-    goals = sorted((g for g in goals if ok(g)), key=lambda g: float(np.linalg.norm(g - centre)))
-    if not goals:
-        return [centre]
-    goal = goals[0]
+    clear = sorted((g for g in goals if ok(g)), key=lambda g: float(np.linalg.norm(g - centre)))
+    if clear:
+        goal = clear[0]
+    else:  # no point of the region is clear (an object beside it): the least overlap, approached that far
+        def room(g: np.ndarray) -> float:
+            return min((_rect_distance(g, pose, pts) - r for pose, pts in others), default=1.0)
+
+        goal = max(goals, key=room)
+        floor = [min(f, _rect_distance(goal, pose, pts) - r - 0.002) for (pose, pts), f in zip(others, floor)]
     cell = PUSH_GRID
     node = lambda p: (int(round((p[0] - start[0]) / cell)), int(round((p[1] - start[1]) / cell)))  # noqa: E731
     at = lambda n: start + np.array(n, np.float64) * cell  # noqa: E731
