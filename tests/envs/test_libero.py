@@ -118,7 +118,7 @@ def lenv():
     env.env.close()
 
 
-@pytest.mark.parametrize("name", ["libero-object", "libero-spatial"])
+@pytest.mark.parametrize("name", ["libero-object", "libero-spatial", "libero-goal", "libero-10"])
 def test_suite_matches_libero_s_benchmark(name: str) -> None:
     _libero()
     suite = get_suite(name)
