@@ -160,6 +160,9 @@ def generate_libero(out_dir: str | Path, suite: str = "libero-object", episodes_
         raise ValueError(f"tasks must be distinct tasks of suite {suite!r}, got {tasks}")
     if not 1 <= episodes_per_task <= 4000:
         raise ValueError(f"episodes_per_task must be in [1, 4000], got {episodes_per_task}")
+    from dit_policy.envs.libero_goal_expert import check_scripted
+
+    check_scripted(suite, tasks)
     if extra_steps < 0 or episodes_per_shard < 1 or workers < 1:
         raise ValueError("extra_steps must be >= 0, episodes_per_shard and workers >= 1")
     le.demo_seed(seed, 0, 0)  # checks the seed range

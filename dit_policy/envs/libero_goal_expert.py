@@ -36,10 +36,22 @@ from dit_policy.envs.libero_skills import (
     _to,
 )
 
-__all__ = ["GOAL_SUITES", "GoalExpert", "Place", "expert_of", "geometry_of", "plan_of", "scene_now", "scene_of",
-           "task_goal"]
+__all__ = ["GOAL_SUITES", "GoalExpert", "Place", "check_scripted", "expert_of", "geometry_of", "plan_of",
+           "scene_now", "scene_of", "task_goal"]
 
 GOAL_SUITES: tuple[str, ...] = ("libero-goal", "libero-10")  # the suites whose expert is a GoalExpert
+# tasks whose goal needs a skill the expert lacks: the microwave's hinged door (closing it, and setting a mug
+# inside through its front); `check_scripted` refuses them in one line
+UNSCRIPTED: dict[str, tuple[str, ...]] = {
+    "libero-10": ("KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it",)}
+
+
+def check_scripted(suite: str, tasks) -> None:
+    """ValueError naming the first of `tasks` of `suite` that has no scripted expert (`UNSCRIPTED`)."""
+    for task in tasks:
+        if task in UNSCRIPTED.get(suite, ()):
+            raise ValueError(f"task '{task}' of {suite} has no scripted expert (no skill yet for the microwave's "
+                             f"door): leave it out (--tasks / data.generate.tasks)")
 
 
 class _Carry(lx.LiberoObjectExpert):

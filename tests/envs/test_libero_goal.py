@@ -63,6 +63,15 @@ def test_plan_opens_a_closed_drawer_first_places_then_closes_last() -> None:
         gx.plan_of([["close", "microwave_1"]], geo)
 
 
+def test_tasks_without_a_scripted_expert_are_refused_in_one_line(tmp_path) -> None:
+    from data_tools.libero_gen import generate_libero
+
+    microwave = get_suite("libero-10").tasks()[9]
+    with pytest.raises(ValueError, match="no scripted expert.*microwave.*leave it out"):
+        generate_libero(tmp_path / "d", "libero-10", episodes_per_task=1, tasks=[microwave], progress=False)
+    gx.check_scripted("libero-10", get_suite("libero-10").tasks()[:9])  # the other nine have one
+
+
 def _scene(poses: dict) -> lg.Scene:
     return lg.Scene(np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(2),
                     {n: (np.array(p, np.float64), np.array([0.0, 0.0, 0.0, 1.0])) for n, p in poses.items()},

@@ -225,6 +225,7 @@ class LiberoExpertPolicy:
             lenv = le.make_env(self.suite.name, task)
             le.reset(lenv, 0)
             if self.suite.name in GOAL_SUITES:  # (goal predicates, Geometry)
+                gx.check_scripted(self.suite.name, [task])
                 goal = gx.task_goal(lenv)
                 self._points[task] = goal, gx.geometry_of(lenv, goal)
             else:
