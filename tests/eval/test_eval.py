@@ -208,7 +208,7 @@ def test_cli_missing_checkpoint_one_line_error() -> None:
 @pytest.mark.parametrize(
     ("argv", "match"),
     [
-        (["--policy", "expert", "--suite", "libero-10"], "unknown suite 'libero-10'"),
+        (["--policy", "expert", "--suite", "libero-100"], "unknown suite 'libero-100'"),
         (["--policy", "expert", "--tasks", "reach-v3,fly-v3"], "fly-v3"),
         (["--suite", "metaworld-mt10"], "--checkpoint"),
         (["--policy", "expert", "--seed", "200"], "--seed"),
