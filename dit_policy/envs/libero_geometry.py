@@ -102,7 +102,6 @@ class Geometry:
     points: dict[str, np.ndarray]  # object -> (n, 3) collision-box corners in its body frame
     sites: dict[str, Site]  # region site name -> Site
     handles: dict[str, Anchor]  # slide joint -> its handle bar's centre
-    handle_axes: dict[str, np.ndarray]  # slide joint -> the bar's long axis in its body's frame (3,)
     knobs: dict[str, Knob]  # knob joint -> its Knob
     base: np.ndarray  # (3,) the robot's base position
 
@@ -126,9 +125,7 @@ def _anchor(lenv: le.LiberoEnv, body: int, point: np.ndarray, roots: dict[int, s
     if slot is None:
         return Anchor(None, np.array(point, np.float64))
     rid = next(k for k, v in roots.items() if v == slot)
-    w, x, y, z = data.xquat[rid]
-    quat = np.array([x, y, z, w])
-    inv = lx._quat_conj(quat)
+    inv = lx._quat_conj(scene_pose_of(data, roots, slot))
     local = lx._rotate(inv, np.asarray(point) - data.xpos[rid])
     if joint is None:
         return Anchor(slot, local)
@@ -193,17 +190,14 @@ def geometry_of(lenv: le.LiberoEnv, goal: list[list[str]]) -> Geometry:
                            _anchor(lenv, body, rim, roots),
                            np.asarray(e.object_sites_dict[name].size, np.float64), inside,
                            model.joint(joint).name if joint is not None else None)
-    handles, handle_axes = {}, {}
+    handles = {}
     for j in range(model.njnt):
         name = model.joint(j).name
         if name not in le.SCENE_JOINTS or model.jnt_type[j] != 2:
             continue
-        h, axis = _handle(model, data, int(model.jnt_bodyid[j]))
+        h = _handle(model, data, int(model.jnt_bodyid[j]))
         if h is not None:
             handles[name] = _anchor(lenv, int(model.jnt_bodyid[j]), h, roots)
-            rid = next(k for k, v in roots.items() if v == handles[name].body)
-            w, x, y, z = data.xquat[rid]
-            handle_axes[name] = lx._rotate(lx._quat_conj(np.array([x, y, z, w])), axis)
     knobs = {}
     for j in range(model.njnt):
         name = model.joint(j).name
@@ -215,33 +209,20 @@ def geometry_of(lenv: le.LiberoEnv, goal: list[list[str]]) -> Geometry:
             bar = lx._rotate(lx._quat_conj(quat), _knob_bar(model, data, b))
             sign = float(np.sign((data.xmat[b].reshape(3, 3) @ model.jnt_axis[j])[2]) or 1.0)
             knobs[name] = Knob(anchor, bar, sign, _knob_top(model, data, b))
-    return Geometry(points, sites, handles, handle_axes, knobs, np.asarray(e.robots[0].base_pos, np.float64))
+    return Geometry(points, sites, handles, knobs, np.asarray(e.robots[0].base_pos, np.float64))
 
 
-def _handle(model, data, drawer: int) -> tuple[np.ndarray | None, np.ndarray]:
-    """(centre of the drawer's handle bar (3,), the bar's long axis in the world (3,)): the geom of the drawer
-    body that sticks out furthest along its opening direction, among the small ones."""
+def _handle(model, data, drawer: int) -> np.ndarray | None:
+    """The centre (3,) of the drawer's handle bar: the geom of the drawer body that sticks out furthest along its
+    opening direction, among the small ones (None without one)."""
     j = next(j for j in range(model.njnt) if model.jnt_bodyid[j] == drawer)
     pull = -(data.xmat[drawer].reshape(3, 3) @ model.jnt_axis[j])  # opening moves qpos negative
     boxes = _geom_boxes(model, data, {drawer})
-    if not boxes:
-        return None, np.zeros(3)
     centres = np.array([(lo + hi) / 2 for lo, hi in boxes])
-    ext = np.array([hi - lo for lo, hi in boxes])
-    small = [k for k in range(len(boxes)) if ext[k].max() < 0.12]
+    small = [k for k, (lo, hi) in enumerate(boxes) if (hi - lo).max() < 0.12]
     if not small:
-        return None, np.zeros(3)
-    k = max(small, key=lambda k: float(centres[k] @ pull))
-    # the bar spans its mounts: every small geom within 3 cm of the outermost along the pull direction
-    near = [i for i in small if float((centres[k] - centres[i]) @ pull) < 0.03]
-    lo = np.min([boxes[i][0] for i in near], 0)
-    hi = np.max([boxes[i][1] for i in near], 0)
-    span = hi - lo
-    span[2] = 0.0
-    span -= np.abs(pull) * span  # the long axis lies across the pull direction
-    axis = span / max(np.linalg.norm(span), 1e-9)
-    centre = centres[k].copy()
-    return centre, axis
+        return None
+    return centres[max(small, key=lambda k: float(centres[k] @ pull))].copy()
 
 
 def scene_pose_of(data, roots: dict[int, str], slot: str | None) -> np.ndarray:

@@ -125,6 +125,18 @@ def _quat_about(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.array([*(axis * np.sin(angle / 2)), np.cos(angle / 2)])
 
 
+def _handle_pose(geo: Geometry, joint: str, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """(the drawer's handle bar centre (3,), the unit direction (3,) that pulls it open) in `scene`."""
+    handle = geo.handles[joint]
+    pull = -handle.direction(scene)
+    return handle.at(scene), pull / max(np.linalg.norm(pull), 1e-9)
+
+
+def _tilted(level: np.ndarray, pull: np.ndarray, angle: float) -> np.ndarray:
+    """Hand orientation `level` (pointing down) leaned `angle` from down towards the drawer (against `pull`)."""
+    return lx._quat_mul(_quat_about(np.cross([0.0, 0.0, -1.0], -pull), angle), level)
+
+
 class OpenDrawer(Step):
     """Pull a drawer out by its handle bar: the hand tilted to point nearly level into the drawer (clear of the
     handle above and the table below), fingers straddling the bar top and bottom, closed, pulled until open."""
@@ -134,12 +146,9 @@ class OpenDrawer(Step):
         self.quat: np.ndarray | None = None
 
     def act(self, scene: Scene, geo: Geometry) -> np.ndarray:
-        handle = geo.handles[self.joint]
-        bar, pull = handle.at(scene), -handle.direction(scene)
-        pull = pull / max(np.linalg.norm(pull), 1e-9)
-        if self.quat is None:
-            level = _across(scene, pull)  # fingers along the pull direction, pointing down
-            self.quat = lx._quat_mul(_quat_about(np.cross([0.0, 0.0, -1.0], -pull), TILT), level)
+        bar, pull = _handle_pose(geo, self.joint, scene)
+        if self.quat is None:  # fingers along the pull direction, leaned into the drawer
+            self.quat = _tilted(_across(scene, pull), pull, TILT)
         approach = lx._rotate(self.quat, np.array([0.0, 0.0, 1.0]))
         stalled = self.last is not None and self.t > 10 and np.linalg.norm(scene.eef_pos - self.last) < 5e-4
         self.last = scene.eef_pos
@@ -181,12 +190,9 @@ class CloseDrawer(Step):
         self.quat: np.ndarray | None = None
 
     def act(self, scene: Scene, geo: Geometry) -> np.ndarray:
-        handle = geo.handles[self.joint]
-        bar, pull = handle.at(scene), -handle.direction(scene)
-        pull = pull / max(np.linalg.norm(pull), 1e-9)
-        if self.quat is None:
-            level = _level(np.cross([0.0, 0.0, 1.0], pull))
-            self.quat = lx._quat_mul(_quat_about(np.cross([0.0, 0.0, -1.0], -pull), CLOSE_TILT), level)
+        bar, pull = _handle_pose(geo, self.joint, scene)
+        if self.quat is None:  # fingers across the push, leaned to lead with the fingertips
+            self.quat = _tilted(_level(np.cross([0.0, 0.0, 1.0], pull)), pull, CLOSE_TILT)
         front = bar + pull * 0.05
         self.t += 1
         if self.t == 1 and scene.joints[self.joint] >= CLOSED:  # shut already

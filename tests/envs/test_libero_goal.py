@@ -45,8 +45,8 @@ def _box(hx: float, hy: float, hz: float) -> np.ndarray:
 
 
 def _geometry(sites: dict, points: dict | None = None) -> lg.Geometry:
-    return lg.Geometry(points or {}, sites, {DRAWER: _anchor(0.0, -0.1, 1.0, DRAWER)},
-                       {DRAWER: np.array([1.0, 0.0, 0.0])}, {}, np.array([-0.66, 0.0, 0.9]))
+    return lg.Geometry(points or {}, sites, {DRAWER: _anchor(0.0, -0.1, 1.0, DRAWER)}, {},
+                       np.array([-0.66, 0.0, 0.9]))
 
 
 def test_plan_opens_a_closed_drawer_first_places_then_closes_last() -> None:
